@@ -1,0 +1,1 @@
+"""Subcommand modules: each defines `register(subparsers)` and sets `func` on its parsers."""

@@ -1,0 +1,311 @@
+"""Pinhole cameras with OpenCV's 5-coefficient distortion, and rigs of them.
+
+A world point X maps to pixels as x = K · distort(R·X + t) (world → camera, like Panoptic and OpenCV).
+Every routine is vectorised over points; `Rig` stacks the parameters so it is vectorised over cameras too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_EPS_DEPTH = 1e-9
+
+
+def rodrigues_to_matrix(rvec: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) from axis-angle vectors (..., 3)."""
+    r = np.asarray(rvec, dtype=np.float64)
+    theta = np.linalg.norm(r, axis=-1, keepdims=True)
+    k = np.where(theta > 1e-12, r / np.maximum(theta, 1e-300), 0.0)
+    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
+    zero = np.zeros_like(kx)
+    kmat = np.stack([zero, -kz, ky, kz, zero, -kx, -ky, kx, zero], axis=-1).reshape(r.shape[:-1] + (3, 3))
+    s, c = np.sin(theta)[..., None], np.cos(theta)[..., None]
+    eye = np.broadcast_to(np.eye(3), kmat.shape)
+    return eye + s * kmat + (1.0 - c) * (kmat @ kmat)
+
+
+def matrix_to_rodrigues(R: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (3,) of a rotation matrix (3, 3); exact near 0 and pi."""
+    R = np.asarray(R, dtype=np.float64)
+    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    if theta < 1e-8:
+        return np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    if np.pi - theta < 1e-4:
+        # Near pi the antisymmetric part vanishes: take the axis from the symmetric part.
+        sym = (R + np.eye(3)) / 2.0
+        axis = sym[np.argmax(np.diag(sym))]
+        axis = axis / np.linalg.norm(axis)
+        return axis * theta
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return w * (theta / (2.0 * np.sin(theta)))
+
+
+def distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Apply OpenCV distortion (k1, k2, p1, p2, k3) to normalised coordinates (..., 2).
+
+    `dist` is (5,) or broadcastable as (..., 5) against xy's leading axes.
+    """
+    d = np.asarray(dist, dtype=np.float64)
+    k1, k2, p1, p2, k3 = (d[..., i] for i in range(5))
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return np.stack([xd, yd], axis=-1)
+
+
+def undistort_normalized(xy_d: np.ndarray, dist: np.ndarray, iterations: int = 20) -> np.ndarray:
+    """Invert `distort_normalized` by fixed-point iteration (OpenCV's method), then polish with Newton steps."""
+    d = np.asarray(dist, dtype=np.float64)
+    xy_d = np.asarray(xy_d, dtype=np.float64)
+    if not np.any(d):
+        return xy_d.copy()
+    k1, k2, p1, p2, k3 = (d[..., i] for i in range(5))
+    xy = xy_d.copy()
+    for _ in range(iterations):
+        x, y = xy[..., 0], xy[..., 1]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        xy = np.stack([(xy_d[..., 0] - dx) / radial, (xy_d[..., 1] - dy) / radial], axis=-1)
+    # Newton polish: fixed-point iteration converges slowly for strong distortion.
+    for _ in range(3):
+        resid = distort_normalized(xy, d) - xy_d
+        J = _distortion_jacobian(xy, d)
+        det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+        safe = np.abs(det) > 1e-12
+        det = np.where(safe, det, 1.0)
+        step_x = (J[..., 1, 1] * resid[..., 0] - J[..., 0, 1] * resid[..., 1]) / det
+        step_y = (-J[..., 1, 0] * resid[..., 0] + J[..., 0, 0] * resid[..., 1]) / det
+        xy = xy - np.where(safe[..., None], np.stack([step_x, step_y], axis=-1), 0.0)
+    return xy
+
+
+def _distortion_jacobian(xy: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """d distort / d (x, y): (..., 2, 2)."""
+    k1, k2, p1, p2, k3 = (d[..., i] for i in range(5))
+    x, y = xy[..., 0], xy[..., 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    dradial_dr2 = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+    dxd_dx = radial + x * dradial_dr2 * 2 * x + 2 * p1 * y + p2 * 6 * x
+    dxd_dy = x * dradial_dr2 * 2 * y + 2 * p1 * x + p2 * 2 * y
+    dyd_dx = y * dradial_dr2 * 2 * x + p1 * 2 * x + 2 * p2 * y
+    dyd_dy = radial + y * dradial_dr2 * 2 * y + p1 * 6 * y + 2 * p2 * x
+    return np.stack([np.stack([dxd_dx, dxd_dy], -1), np.stack([dyd_dx, dyd_dy], -1)], -2)
+
+
+@dataclass
+class Camera:
+    """One calibrated camera. R, t map world to camera coordinates; dist is (k1, k2, p1, p2, k3)."""
+
+    K: np.ndarray
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    width: int = 0
+    height: int = 0
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        self.K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
+        self.R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
+        self.t = np.asarray(self.t, dtype=np.float64).reshape(3)
+        dist = np.asarray(self.dist, dtype=np.float64).ravel()
+        if dist.size > 5:
+            raise ValueError(f"camera {self.name!r}: {dist.size} distortion coefficients; only 5 are supported")
+        self.dist = np.pad(dist, (0, 5 - dist.size))
+        self.width, self.height = int(self.width), int(self.height)
+
+    # -- validation -------------------------------------------------------------------------------------
+    def validate(self) -> None:
+        """Raise ValueError if the parameters cannot describe a real camera."""
+        who = f"camera {self.name!r}"
+        for label, arr in (("K", self.K), ("R", self.R), ("t", self.t), ("dist", self.dist)):
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{who}: {label} has non-finite values")
+        if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or abs(np.linalg.det(self.K)) < 1e-12:
+            raise ValueError(f"{who}: K is singular or has a non-positive focal length")
+        if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-5) or np.linalg.det(self.R) < 0:
+            raise ValueError(f"{who}: R is not a rotation matrix")
+        if self.width < 0 or self.height < 0:
+            raise ValueError(f"{who}: negative image size {self.width}x{self.height}")
+
+    # -- geometry ---------------------------------------------------------------------------------------
+    @property
+    def center(self) -> np.ndarray:
+        """Camera centre in world coordinates, -Rᵀt."""
+        return -self.R.T @ self.t
+
+    @property
+    def P(self) -> np.ndarray:
+        """3x4 projection matrix K[R|t] (for undistorted pixels)."""
+        return self.K @ np.hstack([self.R, self.t[:, None]])
+
+    @property
+    def rvec(self) -> np.ndarray:
+        return matrix_to_rodrigues(self.R)
+
+    def world_to_camera(self, points: np.ndarray) -> np.ndarray:
+        return np.asarray(points, dtype=np.float64) @ self.R.T + self.t
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Pixels (..., 2) of world points (..., 3), distortion included; NaN behind the camera."""
+        return Rig([self]).project(np.asarray(points, dtype=np.float64)[None])[0, 0]
+
+    def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
+        """Remove lens distortion: distorted pixels (..., 2) -> ideal pinhole pixels (..., 2)."""
+        return Rig([self]).undistort_pixels(np.asarray(pixels, dtype=np.float64)[None])[0]
+
+    def distort_pixels(self, pixels: np.ndarray) -> np.ndarray:
+        """Inverse of `undistort_pixels`."""
+        return Rig([self]).distort_pixels(np.asarray(pixels, dtype=np.float64)[None])[0]
+
+    def pixel_to_ray(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(origin (3,), unit directions (..., 3)) in world coordinates for distorted pixels (..., 2)."""
+        origins, dirs = Rig([self]).pixel_to_ray(np.asarray(pixels, dtype=np.float64)[None])
+        return origins[0], dirs[0]
+
+    def scaled(self, factor: float) -> Camera:
+        """The same camera with images resized by `factor` (pixel-centre convention)."""
+        K = self.K.copy()
+        K[:2] *= factor
+        K[0, 2] = (self.K[0, 2] + 0.5) * factor - 0.5
+        K[1, 2] = (self.K[1, 2] + 0.5) * factor - 0.5
+        return Camera(K, self.R, self.t, self.dist, round(self.width * factor), round(self.height * factor),
+                      self.name)
+
+
+class Rig(Sequence[Camera]):
+    """An ordered set of cameras with their parameters stacked, for vectorised geometry over views.
+
+    Shapes: K (V, 3, 3), R (V, 3, 3), t (V, 3), dist (V, 5), sizes (V, 2) as (width, height).
+    """
+
+    def __init__(self, cameras: Iterable[Camera]):
+        self.cameras: list[Camera] = list(cameras)
+        if not self.cameras:
+            raise ValueError("a rig needs at least one camera")
+        self.K = np.stack([c.K for c in self.cameras])
+        self.R = np.stack([c.R for c in self.cameras])
+        self.t = np.stack([c.t for c in self.cameras])
+        self.dist = np.stack([c.dist for c in self.cameras])
+        self.sizes = np.array([(c.width, c.height) for c in self.cameras], dtype=np.int64)
+        self.P = self.K @ np.concatenate([self.R, self.t[:, :, None]], axis=2)  # (V, 3, 4)
+        self.centers = -np.einsum("vji,vj->vi", self.R, self.t)  # (V, 3)
+        self.has_distortion = bool(np.any(self.dist))
+
+    @classmethod
+    def of(cls, cameras: Rig | Iterable[Camera]) -> Rig:
+        return cameras if isinstance(cameras, Rig) else cls(cameras)
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return Rig(self.cameras[i])
+        return self.cameras[i]
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.cameras]
+
+    def subset(self, indices: Sequence[int]) -> Rig:
+        return Rig([self.cameras[i] for i in indices])
+
+    def validate(self) -> None:
+        for cam in self.cameras:
+            cam.validate()
+
+    # -- geometry ---------------------------------------------------------------------------------------
+    def to_camera(self, points: np.ndarray) -> np.ndarray:
+        """Camera coordinates (..., V, P, 3) of world points (..., P, 3)."""
+        X = np.asarray(points, dtype=np.float64)
+        return np.einsum("vij,...pj->...vpi", self.R, X) + self.t[:, None, :]
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Pixels (..., V, P, 2) of world points (..., P, 3) in every view; NaN behind a camera."""
+        Xc = self.to_camera(points)
+        z = Xc[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = Xc[..., :2] / np.where(z > _EPS_DEPTH, z, np.nan)[..., None]
+        if self.has_distortion:
+            xy = distort_normalized(xy, self.dist[:, None, :])
+        return self._normalized_to_pixels(xy)
+
+    def depth(self, points: np.ndarray) -> np.ndarray:
+        """Depth along each optical axis (..., V, P) of world points (..., P, 3)."""
+        return self.to_camera(points)[..., 2]
+
+    def _normalized_to_pixels(self, xy: np.ndarray) -> np.ndarray:
+        K = self.K[:, None]  # (V, 1, 3, 3) broadcasting over points
+        u = K[..., 0, 0] * xy[..., 0] + K[..., 0, 1] * xy[..., 1] + K[..., 0, 2]
+        v = K[..., 1, 1] * xy[..., 1] + K[..., 1, 2]
+        return np.stack([u, v], axis=-1)
+
+    def _pixels_to_normalized(self, pixels: np.ndarray) -> np.ndarray:
+        K = self.K[:, None]
+        y = (pixels[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
+        x = (pixels[..., 0] - K[..., 0, 2] - K[..., 0, 1] * y) / K[..., 0, 0]
+        return np.stack([x, y], axis=-1)
+
+    def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
+        """Ideal pinhole pixels (..., V, P, 2) from distorted pixels (..., V, P, 2)."""
+        pixels = np.asarray(pixels, dtype=np.float64)
+        if not self.has_distortion:
+            return pixels.copy()
+        xy = undistort_normalized(self._pixels_to_normalized(pixels), self.dist[:, None, :])
+        return self._normalized_to_pixels(xy)
+
+    def distort_pixels(self, pixels: np.ndarray) -> np.ndarray:
+        """Distorted pixels (..., V, P, 2) from ideal pinhole pixels (..., V, P, 2)."""
+        pixels = np.asarray(pixels, dtype=np.float64)
+        if not self.has_distortion:
+            return pixels.copy()
+        xy = distort_normalized(self._pixels_to_normalized(pixels), self.dist[:, None, :])
+        return self._normalized_to_pixels(xy)
+
+    def pixel_to_ray(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rays for distorted pixels (..., V, P, 2): origins (V, 3) and unit world directions (..., V, P, 3)."""
+        pixels = np.asarray(pixels, dtype=np.float64)
+        xy = self._pixels_to_normalized(pixels)
+        if self.has_distortion:
+            xy = undistort_normalized(xy, self.dist[:, None, :])
+        d_cam = np.concatenate([xy, np.ones_like(xy[..., :1])], axis=-1)
+        d_world = np.einsum("vji,...vpj->...vpi", self.R, d_cam)
+        d_world /= np.linalg.norm(d_world, axis=-1, keepdims=True)
+        return self.centers.copy(), d_world
+
+    def in_image(self, pixels: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """(..., V, P) bool: pixels inside each view's image (finite and within its width and height)."""
+        w = self.sizes[:, 0][:, None].astype(np.float64)
+        h = self.sizes[:, 1][:, None].astype(np.float64)
+        x, y = pixels[..., 0], pixels[..., 1]
+        with np.errstate(invalid="ignore"):
+            return (x >= -0.5 - margin) & (x < w - 0.5 + margin) & (y >= -0.5 - margin) & (y < h - 0.5 + margin)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """R, t (world → camera, OpenCV axes: +z forward, +y down) for a camera at `eye` looking at `target`."""
+    eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:  # looking along `up`: pick any perpendicular
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ eye
+
+
+def intrinsics(focal: float, width: int, height: int) -> np.ndarray:
+    """K with square pixels and the principal point at the image centre (pixel-centre convention)."""
+    return np.array([[focal, 0.0, (width - 1) / 2.0], [0.0, focal, (height - 1) / 2.0], [0.0, 0.0, 1.0]])

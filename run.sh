@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# One entry point that also does all set-up on a fresh machine.
+#   ./run.sh demo        the main job: synthetic capture, bootstrapping round, browser UI
+#   ./run.sh test        the test suite (pytest arguments may follow)
+#   ./run.sh ARGS...     any other mvboot command
+set -euo pipefail
+cd "$(dirname "$0")"
+VENV=.venv
+stamp="$VENV/.mvboot-installed"
+if [ ! -x "$VENV/bin/mvboot" ] || [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  echo "setting up $VENV (first run only) ..." >&2
+  python3 -m venv "$VENV"
+  "$VENV/bin/pip" install -q --upgrade pip
+  # The CPU build of torch lies on local disk; install it first so nothing pulls a CUDA build.
+  "$VENV/bin/pip" install -q torch==2.13.0
+  "$VENV/bin/pip" install -q -e '.[test]'
+  touch "$stamp"
+fi
+# Browser tests drive Debian's chromium headless.
+need_browser() { [ -x /usr/bin/chromium ] || { echo "installing chromium ..." >&2;
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >&2; }; }
+cmd="${1:-demo}"
+[ $# -gt 0 ] && shift
+case "$cmd" in
+  test) need_browser; exec "$VENV/bin/python" -m pytest "$@" ;;
+  *) exec "$VENV/bin/mvboot" "$cmd" "$@" ;;
+esac

@@ -270,9 +270,6 @@ def _node_to_python(node) -> Any:
         if set(node.keys()) >= {"rows", "cols", "data"}:  # a matrix written without the opencv-matrix tag
             return np.asarray(_node_to_python(node.getNode("data"))).reshape(
                 int(node.getNode("rows").real()), int(node.getNode("cols").real()))
-        mat = node.mat()
-        if mat is not None:
-            return mat
         return {k: _node_to_python(node.getNode(k)) for k in node.keys()}
     if node.isSeq():
         return [_node_to_python(node.at(i)) for i in range(node.size())]

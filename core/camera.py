@@ -59,7 +59,7 @@ def distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
     return np.stack([xd, yd], axis=-1)
 
 
-def undistort_normalized(xy_d: np.ndarray, dist: np.ndarray, iterations: int = 20) -> np.ndarray:
+def undistort_normalized(xy_d: np.ndarray, dist: np.ndarray, iterations: int = 4, newton: int = 2) -> np.ndarray:
     """Invert `distort_normalized` by fixed-point iteration (OpenCV's method), then polish with Newton steps."""
     d = np.asarray(dist, dtype=np.float64)
     xy_d = np.asarray(xy_d, dtype=np.float64)
@@ -75,7 +75,7 @@ def undistort_normalized(xy_d: np.ndarray, dist: np.ndarray, iterations: int = 2
         dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
         xy = np.stack([(xy_d[..., 0] - dx) / radial, (xy_d[..., 1] - dy) / radial], axis=-1)
     # Newton polish: fixed-point iteration converges slowly for strong distortion.
-    for _ in range(3):
+    for _ in range(newton):
         resid = distort_normalized(xy, d) - xy_d
         J = _distortion_jacobian(xy, d)
         det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
@@ -155,22 +155,32 @@ class Camera:
     def world_to_camera(self, points: np.ndarray) -> np.ndarray:
         return np.asarray(points, dtype=np.float64) @ self.R.T + self.t
 
+    def _via_rig(self, method: str, arr: np.ndarray, out_dim: int) -> np.ndarray:
+        """Apply a vectorised Rig method to (..., d) inputs of this one camera."""
+        arr = np.asarray(arr, dtype=np.float64)
+        flat = arr.reshape(1, -1, arr.shape[-1])  # (V=1, P, d)
+        out = getattr(Rig([self]), method)(flat)
+        return out.reshape(arr.shape[:-1] + (out_dim,))
+
     def project(self, points: np.ndarray) -> np.ndarray:
         """Pixels (..., 2) of world points (..., 3), distortion included; NaN behind the camera."""
-        return Rig([self]).project(np.asarray(points, dtype=np.float64)[None])[0, 0]
+        arr = np.asarray(points, dtype=np.float64)
+        return Rig([self]).project(arr.reshape(-1, 3))[0].reshape(arr.shape[:-1] + (2,))
 
     def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
         """Remove lens distortion: distorted pixels (..., 2) -> ideal pinhole pixels (..., 2)."""
-        return Rig([self]).undistort_pixels(np.asarray(pixels, dtype=np.float64)[None])[0]
+        return self._via_rig("undistort_pixels", pixels, 2)
 
     def distort_pixels(self, pixels: np.ndarray) -> np.ndarray:
         """Inverse of `undistort_pixels`."""
-        return Rig([self]).distort_pixels(np.asarray(pixels, dtype=np.float64)[None])[0]
+        return self._via_rig("distort_pixels", pixels, 2)
 
     def pixel_to_ray(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(origin (3,), unit directions (..., 3)) in world coordinates for distorted pixels (..., 2)."""
-        origins, dirs = Rig([self]).pixel_to_ray(np.asarray(pixels, dtype=np.float64)[None])
-        return origins[0], dirs[0]
+        rig = Rig([self])
+        arr = np.asarray(pixels, dtype=np.float64)
+        dirs = rig.normalized_to_rays(rig.normalized_undistorted(arr.reshape(1, -1, 2)))
+        return self.center, dirs.reshape(arr.shape[:-1] + (3,))
 
     def scaled(self, factor: float) -> Camera:
         """The same camera with images resized by `factor` (pixel-centre convention)."""
@@ -197,8 +207,9 @@ class Rig(Sequence[Camera]):
         self.t = np.stack([c.t for c in self.cameras])
         self.dist = np.stack([c.dist for c in self.cameras])
         self.sizes = np.array([(c.width, c.height) for c in self.cameras], dtype=np.int64)
-        self.P = self.K @ np.concatenate([self.R, self.t[:, :, None]], axis=2)  # (V, 3, 4)
-        self.centers = -np.einsum("vji,vj->vi", self.R, self.t)  # (V, 3)
+        with np.errstate(invalid="ignore", over="ignore"):  # non-finite cameras are reported by validate()
+            self.P = self.K @ np.concatenate([self.R, self.t[:, :, None]], axis=2)  # (V, 3, 4)
+            self.centers = -np.einsum("vji,vj->vi", self.R, self.t)  # (V, 3)
         self.has_distortion = bool(np.any(self.dist))
 
     @classmethod
@@ -256,13 +267,27 @@ class Rig(Sequence[Camera]):
         x = (pixels[..., 0] - K[..., 0, 2] - K[..., 0, 1] * y) / K[..., 0, 0]
         return np.stack([x, y], axis=-1)
 
+    def normalized_undistorted(self, pixels: np.ndarray) -> np.ndarray:
+        """Ideal normalised image coordinates (..., V, P, 2) (z = 1 plane) of distorted pixels (..., V, P, 2)."""
+        xy = self._pixels_to_normalized(np.asarray(pixels, dtype=np.float64))
+        return undistort_normalized(xy, self.dist[:, None, :]) if self.has_distortion else xy
+
+    def normalized_to_pixels(self, xy: np.ndarray) -> np.ndarray:
+        """Ideal pixels (..., V, P, 2) of normalised image coordinates (..., V, P, 2)."""
+        return self._normalized_to_pixels(np.asarray(xy, dtype=np.float64))
+
+    def normalized_to_rays(self, xy: np.ndarray) -> np.ndarray:
+        """Unit world directions (..., V, P, 3) of normalised image coordinates (..., V, P, 2)."""
+        d_cam = np.concatenate([xy, np.ones_like(xy[..., :1])], axis=-1)
+        d_world = np.einsum("vji,...vpj->...vpi", self.R, d_cam)
+        return d_world / np.linalg.norm(d_world, axis=-1, keepdims=True)
+
     def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
         """Ideal pinhole pixels (..., V, P, 2) from distorted pixels (..., V, P, 2)."""
         pixels = np.asarray(pixels, dtype=np.float64)
         if not self.has_distortion:
             return pixels.copy()
-        xy = undistort_normalized(self._pixels_to_normalized(pixels), self.dist[:, None, :])
-        return self._normalized_to_pixels(xy)
+        return self._normalized_to_pixels(self.normalized_undistorted(pixels))
 
     def distort_pixels(self, pixels: np.ndarray) -> np.ndarray:
         """Distorted pixels (..., V, P, 2) from ideal pinhole pixels (..., V, P, 2)."""
@@ -274,14 +299,7 @@ class Rig(Sequence[Camera]):
 
     def pixel_to_ray(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rays for distorted pixels (..., V, P, 2): origins (V, 3) and unit world directions (..., V, P, 3)."""
-        pixels = np.asarray(pixels, dtype=np.float64)
-        xy = self._pixels_to_normalized(pixels)
-        if self.has_distortion:
-            xy = undistort_normalized(xy, self.dist[:, None, :])
-        d_cam = np.concatenate([xy, np.ones_like(xy[..., :1])], axis=-1)
-        d_world = np.einsum("vji,...vpj->...vpi", self.R, d_cam)
-        d_world /= np.linalg.norm(d_world, axis=-1, keepdims=True)
-        return self.centers.copy(), d_world
+        return self.centers.copy(), self.normalized_to_rays(self.normalized_undistorted(pixels))
 
     def in_image(self, pixels: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """(..., V, P) bool: pixels inside each view's image (finite and within its width and height)."""

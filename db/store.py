@@ -30,7 +30,7 @@ from sqlalchemy.pool import StaticPool
 from core.camera import Camera as CoreCamera
 from core.camera import Rig
 from core.skeleton import FINGER_NAMES
-from db.arrays import decode_many, encode_many, raw
+from db.arrays import NDArray, decode_many, encode_many, raw
 from db.models import (
     DECISIONS,
     IMAGE_STATUSES,
@@ -454,7 +454,7 @@ class Store:
         with self.session() as s:
             rows = s.execute(select(Frame.id, Frame.number).where(Frame.capture_id == capture_id)
                              .order_by(Frame.number)).all()
-        arr = np.array(rows, dtype=np.int64).reshape(-1, 2)
+        arr = np.array([tuple(r) for r in rows], dtype=np.int64).reshape(-1, 2)
         return arr[:, 0].copy(), arr[:, 1].copy()
 
     def add_images(self, capture_id: int, paths: Sequence[str], *, frame_ids: Sequence[int | None] | None = None,
@@ -516,14 +516,28 @@ class Store:
         ok = np.zeros((F, V), dtype=bool)
         paths: list[list[str | None]] = [[None] * V for _ in range(F)]
         status: list[list[str | None]] = [[None] * V for _ in range(F)]
-        root = Path(cap.root)
+        root = cap.root.rstrip("/\\") + os.sep
         for r in rows:
             f, v = f_of[r.frame_id], v_of[r.camera_id]
             ids[f, v] = r.id
             ok[f, v] = r.status == "ok"
-            paths[f][v] = str(root / r.path)
+            paths[f][v] = root + r.path
             status[f][v] = r.status
         return ImageGrid(frame_ids, numbers, [c.name for c in cams], ids, ok, paths, status)
+
+    def _id_grid(self, capture_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(frame ids (F,), frame numbers (F,), image ids (F, V) with -1 where none), vectorised."""
+        frame_ids, numbers = self.frames(capture_id)
+        with self.session() as s:
+            V = s.scalar(select(func.count()).select_from(Camera).where(Camera.capture_id == capture_id)) or 0
+            rows = s.execute(select(Image.id, Image.frame_id, Camera.index).join(Camera, Camera.id == Image.camera_id)
+                             .where(Image.capture_id == capture_id, Image.frame_id.is_not(None))).all()
+        ids = np.full((len(frame_ids), V), -1, dtype=np.int64)
+        if rows:
+            a = np.array([tuple(r) for r in rows], dtype=np.int64)
+            order = np.argsort(frame_ids)
+            ids[order[np.searchsorted(frame_ids, a[:, 1], sorter=order)], a[:, 2]] = a[:, 0]
+        return frame_ids, numbers, ids
 
     def images(self, capture_id: int | None = None, *, status: str | None = None,
                frame_ids: Sequence[int] | None = None, image_ids: Sequence[int] | None = None) -> list[ImageRow]:
@@ -758,8 +772,7 @@ class Store:
     def get_detections(self, capture_id: int, model_id: int, *, hand: int = 0, person: int = 0,
                        frame_ids: Sequence[int] | None = None) -> DetectionArrays:
         """Detections on the capture's (F, V) grid (F in frame-number order, or `frame_ids` order)."""
-        grid = self.image_grid(capture_id)
-        ids, fids, numbers = grid.image_ids, grid.frame_ids, grid.frame_numbers
+        fids, numbers, ids = self._id_grid(capture_id)
         if frame_ids is not None:
             row_of = {int(f): i for i, f in enumerate(fids)}
             try:
@@ -1305,20 +1318,61 @@ def _empty_labels() -> LabelArrays:
 
 
 def _upsert(s: Session, model: type[Base], rows: list[dict[str, Any]], keys: list[str], update_cols: list[str]) -> None:
-    """INSERT ... ON CONFLICT (keys) DO UPDATE/NOTHING, batched (SQLite and PostgreSQL)."""
+    """INSERT ... ON CONFLICT (keys) DO UPDATE/NOTHING as one driver-level executemany (SQLite, PostgreSQL).
+
+    Values go through each column's bind processor once per value, except pre-encoded array bytes
+    (db.arrays.encode_many), which go straight to the driver; Python-side column defaults are filled in."""
     if not rows:
         return
-    name = s.get_bind().dialect.name
-    if name == "sqlite":
-        from sqlalchemy.dialects.sqlite import insert
-    elif name == "postgresql":
-        from sqlalchemy.dialects.postgresql import insert
+    conn = s.connection()
+    dialect = conn.dialect
+    if dialect.name not in ("sqlite", "postgresql"):  # pragma: no cover
+        raise StoreError(f"upsert is not implemented for {dialect.name}")
+    table = model.__table__
+    cols = [c for c in table.columns if c.name in rows[0] or (c.default is not None and not c.primary_key)]
+    procs = []
+    for c in cols:
+        if isinstance(c.type, NDArray):
+            nd = c.type
+            procs.append(lambda v, nd=nd: v if v is None or isinstance(v, bytes) else nd.process_bind_param(v, None))
+        else:
+            procs.append(c.type.dialect_impl(dialect).bind_processor(dialect))
+    defaults = {}
+    for c in cols:
+        if c.default is not None and not c.primary_key:
+            defaults[c.name] = c.default
+    names = [c.name for c in cols]
+    quote = dialect.identifier_preparer.quote
+    if dialect.paramstyle == "qmark":
+        marks = ", ".join("?" for _ in names)
+    elif dialect.paramstyle in ("pyformat", "format"):
+        marks = ", ".join("%s" for _ in names)
     else:  # pragma: no cover
-        raise StoreError(f"upsert is not implemented for {name}")
-    stmt = insert(model.__table__)
-    if update_cols:
-        stmt = stmt.on_conflict_do_update(index_elements=keys, set_={c: stmt.excluded[c] for c in update_cols})
-    else:
-        stmt = stmt.on_conflict_do_nothing(index_elements=keys)
-    for chunk in _chunks(rows, 5000):
-        s.execute(stmt, list(chunk))
+        raise StoreError(f"unsupported driver paramstyle {dialect.paramstyle}")
+    sql = (f"INSERT INTO {quote(table.name)} ({', '.join(quote(n) for n in names)}) VALUES ({marks}) "
+           f"ON CONFLICT ({', '.join(quote(k) for k in keys)}) ")
+    sql += ("DO UPDATE SET " + ", ".join(f"{quote(c)} = excluded.{quote(c)}" for c in update_cols)
+            if update_cols else "DO NOTHING")
+    columns = []  # column-wise: one pass per column, then zip into row tuples
+    for name, proc in zip(names, procs, strict=True):
+        if name in rows[0]:
+            vals = [r[name] for r in rows]
+        else:  # a Python-side default, evaluated once for the whole batch
+            d = defaults[name]
+            vals = [d.arg(None) if d.is_callable else d.arg] * len(rows)
+        if proc is not None:
+            last_in: Any = object()
+            last_out: Any = None
+            out = []
+            for v in vals:
+                if v is None:
+                    out.append(None)
+                    continue
+                if v is not last_in:  # shared values (one `now`, one {}) are processed once
+                    last_in, last_out = v, proc(v)
+                out.append(last_out)
+            vals = out
+        columns.append(vals)
+    params = list(zip(*columns, strict=True))
+    for chunk in _chunks(params, 5000):
+        conn.exec_driver_sql(sql, list(chunk))

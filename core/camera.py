@@ -59,32 +59,38 @@ def distort_normalized(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
     return np.stack([xd, yd], axis=-1)
 
 
-def undistort_normalized(xy_d: np.ndarray, dist: np.ndarray, iterations: int = 4, newton: int = 2) -> np.ndarray:
-    """Invert `distort_normalized` by fixed-point iteration (OpenCV's method), then polish with Newton steps."""
+def undistort_normalized(xy_d: np.ndarray, dist: np.ndarray, tol: float = 1e-12, max_newton: int = 8) -> np.ndarray:
+    """Invert `distort_normalized`: two fixed-point steps (OpenCV's method) for a start, then Newton's method until
+    the distortion of the estimate matches the input within `tol` (normalised units; 1e-12 ≈ 1e-9 px).
+    Written out element-wise on x and y: this runs on every detection of every view.
+    """
     d = np.asarray(dist, dtype=np.float64)
     xy_d = np.asarray(xy_d, dtype=np.float64)
     if not np.any(d):
         return xy_d.copy()
     k1, k2, p1, p2, k3 = (d[..., i] for i in range(5))
-    xy = xy_d.copy()
-    for _ in range(iterations):
-        x, y = xy[..., 0], xy[..., 1]
+    xd, yd = xy_d[..., 0], xy_d[..., 1]
+    x, y = xd.copy(), yd.copy()
+    for _ in range(2):
         r2 = x * x + y * y
         radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        xy = np.stack([(xy_d[..., 0] - dx) / radial, (xy_d[..., 1] - dy) / radial], axis=-1)
-    # Newton polish: fixed-point iteration converges slowly for strong distortion.
-    for _ in range(newton):
-        resid = distort_normalized(xy, d) - xy_d
-        J = _distortion_jacobian(xy, d)
-        det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-        safe = np.abs(det) > 1e-12
-        det = np.where(safe, det, 1.0)
-        step_x = (J[..., 1, 1] * resid[..., 0] - J[..., 0, 1] * resid[..., 1]) / det
-        step_y = (-J[..., 1, 0] * resid[..., 0] + J[..., 0, 0] * resid[..., 1]) / det
-        xy = xy - np.where(safe[..., None], np.stack([step_x, step_y], axis=-1), 0.0)
-    return xy
+        x, y = ((xd - 2.0 * p1 * x * y - p2 * (r2 + 2.0 * x * x)) / radial,
+                (yd - p1 * (r2 + 2.0 * y * y) - 2.0 * p2 * x * y) / radial)
+    for _ in range(max_newton):
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dr = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+        fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+        fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+        if not np.nanmax(np.abs(fx) + np.abs(fy), initial=0.0) > tol:
+            break
+        a = radial + 2.0 * x * x * dr + 2.0 * p1 * y + 6.0 * p2 * x
+        b = 2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y
+        c = radial + 2.0 * y * y * dr + 6.0 * p1 * y + 2.0 * p2 * x
+        det = a * c - b * b  # the Jacobian is symmetric
+        det = np.where(np.abs(det) > 1e-12, det, np.inf)  # singular: no step
+        x, y = x - (c * fx - b * fy) / det, y - (a * fy - b * fx) / det
+    return np.stack([x, y], axis=-1)
 
 
 def _distortion_jacobian(xy: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -279,8 +285,8 @@ class Rig(Sequence[Camera]):
     def normalized_to_rays(self, xy: np.ndarray) -> np.ndarray:
         """Unit world directions (..., V, P, 3) of normalised image coordinates (..., V, P, 2)."""
         d_cam = np.concatenate([xy, np.ones_like(xy[..., :1])], axis=-1)
-        d_world = np.einsum("vji,...vpj->...vpi", self.R, d_cam)
-        return d_world / np.linalg.norm(d_world, axis=-1, keepdims=True)
+        d_world = d_cam @ self.R  # row vectors: (Rᵀ d)ᵀ = dᵀ R, batched over views
+        return d_world / np.sqrt(np.sum(d_world * d_world, axis=-1, keepdims=True))
 
     def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
         """Ideal pinhole pixels (..., V, P, 2) from distorted pixels (..., V, P, 2)."""

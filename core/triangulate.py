@@ -87,7 +87,7 @@ def dlt(points2d: np.ndarray, projections: np.ndarray, weights: np.ndarray | Non
     # Pixel rows scale with the focal length: divide it out so views weigh by `weights` alone.
     scale = w / np.maximum(np.linalg.norm(Pm[..., 0, :3], axis=-1), 1e-300)
     A = np.concatenate([rows_x * scale[..., None], rows_y * scale[..., None]], axis=-2)  # (..., 2V, 4)
-    M = np.einsum("...ki,...kj->...ij", A, A)
+    M = A.swapaxes(-1, -2) @ A
     _, vecs = np.linalg.eigh(M)
     X = vecs[..., :, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -222,7 +222,7 @@ def _ransac(u: np.ndarray, cand: np.ndarray, score_conf: np.ndarray, rig: Rig, P
     N, V, G, _ = u.shape
     centers = (rig.centers - c0) / s0  # (V, 3)
     rows = np.arange(N)[:, None]
-    if V * (V - 1) // 2 <= max_hypotheses:
+    if V * (V - 1) // 2 <= max_hypotheses // 4:
         pairs = _pairs_all(V)
         va, vb = (np.broadcast_to(pairs[:, i], (N, len(pairs))) for i in (0, 1))
         inl, key = _score_hypotheses(u, cand, rays, centers, Pn, va, vb, sigma)

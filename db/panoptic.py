@@ -253,11 +253,15 @@ def import_panoptic(store: Store, directory: str | Path, *, frames: range | None
     # images: frame numbers per camera folder
     img_dir = root / IMAGE_DIR
     per_cam: list[dict[int, Path]] = []
+    no_folder = []
     for cam in rig:
         files = _numbered(img_dir / cam.name, re.escape(cam.name) + r"_(\d{8})\.(?:jpg|jpeg|png)")
         if not (img_dir / cam.name).is_dir():
-            warning(f"{img_dir / cam.name}: no image folder for camera {cam.name}; its images are recorded missing")
+            no_folder.append(cam.name)
         per_cam.append(files)
+    if no_folder and len(no_folder) < len(rig):
+        warning(f"{img_dir}: no image folder for camera(s) {', '.join(no_folder[:8])}"
+                f"{' ...' if len(no_folder) > 8 else ''}; their images are recorded missing")
     if img_dir.is_dir():
         extra = sorted(p.name for p in img_dir.iterdir() if p.is_dir() and p.name not in set(rig.names))
         if extra:

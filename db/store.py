@@ -140,6 +140,7 @@ class ImageRow:
     height: int | None
     status: str
     message: str | None
+    extra: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -558,7 +559,8 @@ class Store:
             out = []
             for img, number, cidx, cname, root in s.execute(q):
                 out.append(ImageRow(img.id, img.capture_id, img.frame_id, number, cidx, cname,
-                                    str(Path(root) / img.path), img.width, img.height, img.status, img.message))
+                                    str(Path(root) / img.path), img.width, img.height, img.status, img.message,
+                                    dict(img.extra or {})))
         return out
 
     # -- capture ground truth and body joints --------------------------------------------------------------
@@ -1106,6 +1108,10 @@ class Store:
                            reason=f"undo of verdict {last.id}", supersedes_id=last.id, created_at=now)
             s.add(undo)
             cand = s.get(Candidate, last.candidate_id)
+            # one claim per reviewer: the frame they were on goes back to the queue
+            s.execute(update(Candidate).where(Candidate.lease_reviewer == reviewer, Candidate.id != cand.id,
+                                              Candidate.decision.is_(None))
+                      .values(lease_reviewer=None, lease_expires_at=None).execution_options(synchronize_session=False))
             cand.decision = None
             cand.lease_reviewer, cand.lease_expires_at = reviewer, now + timedelta(seconds=lease_seconds)
             s.flush()

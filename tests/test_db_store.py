@@ -381,3 +381,16 @@ def test_status_counts(loaded):
     assert st["captures"][0]["frames"] == 4 and st["captures"][0]["images_by_status"] == {"ok": 12}
     assert st["models"][0]["name"] == "d0" and st["rounds"][0]["index"] == 0
     assert os.path.basename(st["db"]) == "m.db"
+
+
+def test_undo_returns_reviewer_to_previous_frame(loaded):
+    store, cid, _, rid = loaded
+    fids, _ = store.frames(cid)
+    cids = store.set_candidates(rid, fids[:3])
+    store.add_verdict(store.next_candidate(rid, "ann").id, "ann", "accept")
+    on = store.next_candidate(rid, "ann")
+    assert on.id == cids[1]
+    store.undo_last_verdict("ann", round_id=rid)
+    assert store.next_candidate(rid, "ann").id == cids[0]  # the undone frame, claimed again
+    assert store.next_candidate(rid, "bob").id == cids[1]  # ann's claim on the next one was released
+    assert store.get_candidate(cids[0]).lease_reviewer == "ann"

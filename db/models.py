@@ -152,6 +152,7 @@ class Hand2DGT(Base):
     in_image: Mapped[Any] = mapped_column(NDArray("|b1", (P,)))
     azimuth_deg: Mapped[float | None] = mapped_column(Float)
     elevation_deg: Mapped[float | None] = mapped_column(Float)
+    hand_size_px: Mapped[float | None] = mapped_column(Float)  # PCK normalising length in this view
 
 
 class Model(Base):

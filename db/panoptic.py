@@ -344,7 +344,7 @@ def import_panoptic(store: Store, directory: str | Path, *, frames: range | None
         _upsert(s, Body3D, body_rows, ["frame_id", "body_id"], ["joints"])
         g2 = [dict(r, image_id=image_of[(r.pop("frame"), r.pop("view"))]) for r in gt2d_rows]
         _upsert(s, Hand2DGT, g2, ["image_id", "hand"],
-                ["points", "visible", "in_image", "azimuth_deg", "elevation_deg"])
+                ["points", "visible", "in_image", "azimuth_deg", "elevation_deg", "hand_size_px"])
         report_ids = (cap.id, cap.name)
         new_frames = s.scalar(select(func.count()).select_from(Frame).where(Frame.capture_id == cap.id)) \
             - n_frames_before
@@ -398,6 +398,7 @@ def _gt2d_rows(path: Path, gt: dict[str, np.ndarray], rig: Rig, numbers: set[int
             raise CaptureImportError(f"{path}: {key} has shape {arr.shape}, expected {(F, V, 2, P)}")
     az = np.asarray(gt.get("azimuth_deg", np.full((F, V, 2), np.nan)), dtype=np.float64)
     el = np.asarray(gt.get("elevation_deg", np.full((F, V, 2), np.nan)), dtype=np.float64)
+    hs = np.asarray(gt.get("hand_size_px", np.full((F, V, 2), np.nan)), dtype=np.float64)
     view_of = {n: i for i, n in enumerate(rig.names)}
     unknown = [n for n in names if n not in view_of]
     if unknown:
@@ -413,7 +414,8 @@ def _gt2d_rows(path: Path, gt: dict[str, np.ndarray], rig: Rig, numbers: set[int
                 out.append({"frame": int(n), "view": view_of[name], "hand": hand, "points": pts[fi, vi, hand],
                             "visible": vis[fi, vi, hand], "in_image": inim[fi, vi, hand],
                             "azimuth_deg": _f(az[fi, vi, hand]) if az.shape == (F, V, 2) else None,
-                            "elevation_deg": _f(el[fi, vi, hand]) if el.shape == (F, V, 2) else None})
+                            "elevation_deg": _f(el[fi, vi, hand]) if el.shape == (F, V, 2) else None,
+                            "hand_size_px": _f(hs[fi, vi, hand]) if hs.shape == (F, V, 2) else None})
     return out
 
 

@@ -608,17 +608,20 @@ class Store:
 
     def get_gt_hands2d(self, capture_id: int) -> dict[str, np.ndarray]:
         """Synthetic 2D ground truth on the (F, V) grid: points (F, V, 2, 21, 2) NaN where absent, visible and
-        in_image (F, V, 2, 21) bool, azimuth_deg and elevation_deg (F, V, 2), has (F, V, 2) bool, frame_ids (F,)."""
+        in_image (F, V, 2, 21) bool, azimuth_deg, elevation_deg and hand_size_px (F, V, 2), has (F, V, 2) bool,
+        frame_ids (F,)."""
         grid = self.image_grid(capture_id)
         F, V = grid.image_ids.shape
         pos = {int(i): (f, v) for (f, v), i in np.ndenumerate(grid.image_ids) if i >= 0}
         out = {"frame_ids": grid.frame_ids, "points": np.full((F, V, 2, P, 2), np.nan, dtype=np.float32),
                "visible": np.zeros((F, V, 2, P), bool), "in_image": np.zeros((F, V, 2, P), bool),
                "azimuth_deg": np.full((F, V, 2), np.nan), "elevation_deg": np.full((F, V, 2), np.nan),
+               "hand_size_px": np.full((F, V, 2), np.nan),
                "has": np.zeros((F, V, 2), bool)}
         with self.session() as s:
             rows = s.execute(select(Hand2DGT.image_id, Hand2DGT.hand, raw(Hand2DGT.points), raw(Hand2DGT.visible),
-                                    raw(Hand2DGT.in_image), Hand2DGT.azimuth_deg, Hand2DGT.elevation_deg)
+                                    raw(Hand2DGT.in_image), Hand2DGT.azimuth_deg, Hand2DGT.elevation_deg,
+                                    Hand2DGT.hand_size_px)
                              .join(Image, Image.id == Hand2DGT.image_id).where(Image.capture_id == capture_id)).all()
         if rows:
             fv = np.array([pos[r[0]] for r in rows])
@@ -629,6 +632,7 @@ class Store:
             out["in_image"][idx] = decode_many([r[4] for r in rows], "|b1", (P,))
             out["azimuth_deg"][idx] = np.array([np.nan if r[5] is None else r[5] for r in rows])
             out["elevation_deg"][idx] = np.array([np.nan if r[6] is None else r[6] for r in rows])
+            out["hand_size_px"][idx] = np.array([np.nan if r[7] is None else r[7] for r in rows])
             out["has"][idx] = True
         return out
 

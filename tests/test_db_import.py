@@ -62,7 +62,8 @@ def make_panoptic(root: Path, n_views: int = 3, frames=(0, 1, 2, 3), seq: str = 
         p2[:, :, 1] = np.nan  # no left hand
         np.savez(root / "gt" / "hands2d.npz", points2d=p2, visible=np.ones((F, V, 2, 21), bool),
                  in_image=np.ones((F, V, 2, 21), bool), azimuth_deg=np.full((F, V, 2), 10.0),
-                 elevation_deg=np.full((F, V, 2), 60.0), frames=np.array(frames), camera_names=np.array(rig.names))
+                 elevation_deg=np.full((F, V, 2), 60.0), hand_size_px=np.full((F, V, 2), 25.0),
+                 frames=np.array(frames), camera_names=np.array(rig.names))
         p3 = pts.copy()
         p3[:, 1] = np.nan
         np.savez(root / "gt" / "hands3d.npz", points3d=p3, frames=np.array(frames))
@@ -221,7 +222,7 @@ def test_synthetic_capture_gt(tmp_path):
     z = np.load(cap_dir / "gt" / "hands2d.npz")
     np.testing.assert_array_equal(gt["points"][:, :, 0], z["points2d"][:, :, 0])
     assert gt["has"][:, :, 0].all() and not gt["has"][:, :, 1].any()
-    assert np.all(gt["elevation_deg"][:, :, 0] == 60.0)
+    assert np.all(gt["elevation_deg"][:, :, 0] == 60.0) and np.all(gt["hand_size_px"][:, :, 0] == 25.0)
     _, h3, _ = store.get_hands3d(rep.capture_id, source="synthetic")
     np.testing.assert_allclose(h3[:, 0], np.load(cap_dir / "gt" / "hands3d.npz")["points3d"][:, 0])
 

@@ -1,0 +1,200 @@
+"""`mvboot train`, `mvboot eval`, `mvboot detect`: the CPM hand keypoint detector (paper §4, §6).
+
+    mvboot train --data DIR [--data DIR ...] --arch cpu --epochs N --out model.pt [--seed 0] [--resume]
+    mvboot eval --model model.pt --data DIR --plot pck.png [--json metrics.json]
+    mvboot detect --model model.pt IMAGE... [--out DIR] [--box CX,CY,SIDE] [--hand left]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train a CPM hand keypoint detector on singles folders",
+                              description="Train a Convolutional Pose Machine (Simon et al. 2017, §4) on synthetic "
+                                          "singles folders (labels.json + images/). Writes a checkpoint after every "
+                                          "epoch; --resume continues a killed run.")
+    p.add_argument("--data", action="append", required=True, metavar="DIR", help="singles folder (repeatable)")
+    p.add_argument("--arch", choices=("cpu", "paper"), default=None, help="network (default cpu, or that of --init)")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--out", required=True, help="checkpoint to write (after every epoch)")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-fraction", type=float, default=0.1, help="held-out fraction for validation (default 0.1)")
+    p.add_argument("--val-data", action="append", metavar="DIR", help="separate validation singles folder(s)")
+    p.add_argument("--patience", type=int, default=None, help="early stopping after this many epochs without gain")
+    p.add_argument("--limit", type=int, default=None, help="use only the first N samples")
+    p.add_argument("--input-size", type=int, default=None, help="network input side in pixels")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after the last epoch that fits")
+    p.add_argument("--no-augment", action="store_true", help="train on plain crops")
+    p.add_argument("--init", default=None, metavar="CKPT", help="fine-tune from this checkpoint")
+    p.add_argument("--vgg19", default=None, metavar="PT", help="paper arch: local VGG-19 state dict for the backbone")
+    p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.add_argument("--export", default=None, metavar="PT", help="also write a small fp16 inference copy here")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_train)
+
+    p = subparsers.add_parser("eval", help="PCK curves, per-joint PCK, pixel errors and outliers by view angle",
+                              description="Evaluate a detector on singles folders (paper §6): PCK@σ normalised by "
+                                          "each example's hand_size_px, PCK per joint type, mean pixel error, "
+                                          "outliers binned by view azimuth/elevation; easy (|elevation| >= 45°) "
+                                          "vs hard views.")
+    p.add_argument("--model", required=True)
+    p.add_argument("--data", action="append", required=True, metavar="DIR")
+    p.add_argument("--plot", default=None, metavar="PNG", help="write the plots here")
+    p.add_argument("--json", default=None, metavar="FILE", help="write all numbers here")
+    p.add_argument("--box", choices=("test", "train"), default="test",
+                   help="test: 2.2 × hand_size_px (default); train: 2.2 × tight box of the joints")
+    p.add_argument("--limit", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None)
+    p.set_defaults(func=run_eval)
+
+    p = subparsers.add_parser("detect", help="detect hand keypoints in images; writes drawn images and JSON",
+                              description="Run a detector on images. Without --box each image is taken as a crop "
+                                          "around one hand (box = the whole image).")
+    p.add_argument("--model", required=True)
+    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.add_argument("--out", default="detections", help="output folder (default ./detections)")
+    p.add_argument("--box", default=None, metavar="CX,CY,SIDE", help="hand box in pixels (same for every image)")
+    p.add_argument("--hand", choices=("right", "left"), default="right")
+    p.add_argument("--threads", type=int, default=None)
+    p.set_defaults(func=run_detect)
+
+
+def _load_samples(dirs: list[str], limit: int | None):
+    from core.train import load_singles
+
+    samples = []
+    for d in dirs:
+        samples += load_singles(d)
+    return samples[:limit] if limit else samples
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from core.detector.checkpoint import export_checkpoint
+    from core.train import NO_AUGMENT, Augment, TrainConfig, train
+
+    samples = _load_samples(args.data, args.limit)
+    val = _load_samples(args.val_data, None) if args.val_data else None
+    model = {"input_size": args.input_size} if args.input_size else {}
+    cfg = TrainConfig(arch=args.arch, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                      val_fraction=args.val_fraction, patience=args.patience, threads=args.threads,
+                      time_limit_s=args.max_minutes * 60 if args.max_minutes else None,
+                      augment=NO_AUGMENT if args.no_augment else Augment(), model=model)
+    if args.vgg19:
+        if (args.arch or "cpu") != "paper":
+            raise ValueError("--vgg19 needs --arch paper")
+        cfg.model["vgg19"] = args.vgg19
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=0, unit="batch", dynamic_ncols=True)
+
+    def progress(info: dict) -> None:
+        if bar is None:
+            return
+        if info["kind"] == "step":
+            if info["step"] == 1:
+                bar.reset(total=info["steps"])
+                bar.set_description(f"epoch {info['epoch']}/{info['epochs']}")
+            bar.update(1)
+            bar.set_postfix(loss=f"{info['loss']:.1f}", sps=f"{info['samples_per_s']:.0f}")
+        elif info["kind"] == "epoch":
+            m = info["metrics"]
+            val_txt = (f" val PCK@0.2 {m['val_pck@0.2']:.3f} @0.1 {m['val_pck@0.1']:.3f}"
+                       if "val_pck@0.2" in m else "")
+            bar.write(f"epoch {m['epoch']}: loss {m['train_loss']:.2f}{val_txt} "
+                      f"({m['train_samples_per_s']:.0f} samples/s, {m['epoch_s']:.0f} s)"
+                      + (" *best*" if info["best"] else "") + (f" stopped ({info['stopped']})"
+                                                               if info["stopped"] else ""))
+
+    t0 = time.perf_counter()
+    result = train(samples, args.out, cfg, val_samples=val, progress=progress, resume=args.resume,
+                   init=args.init, overwrite=args.force)
+    if bar is not None:
+        bar.close()
+    if args.export:
+        export_checkpoint(args.out, args.export)
+    last = result["metrics"][-1] if result["metrics"] else {}
+    print(json.dumps({"out": result["out"], "epochs_done": result["epochs_done"], "best_epoch": result["best_epoch"],
+                      "stopped": result["stopped"], "wall_s": round(time.perf_counter() - t0, 1),
+                      "train_samples": len(samples), "last": {k: v for k, v in last.items()
+                                                              if not isinstance(v, list)}}, indent=1))
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from core.detector import Detector
+    from core.evaluate import evaluate_detector, plot_summary, write_json
+
+    det = Detector.load(args.model, threads=args.threads)
+    samples = _load_samples(args.data, args.limit)
+    if not samples:
+        raise ValueError(f"no samples in {', '.join(args.data)}")
+    t0 = time.perf_counter()
+    _, summary = evaluate_detector(det, samples, box=args.box)
+    summary["model"] = str(args.model)
+    summary["data"] = list(args.data)
+    summary["seconds"] = round(time.perf_counter() - t0, 2)
+    if args.json:
+        write_json(summary, args.json)
+    if args.plot:
+        names = ", ".join(Path(d).name for d in args.data)
+        plot_summary(summary, args.plot, title=f"{Path(args.model).name} on {names}")
+    print(f"{len(samples)} hands, {summary['seconds']} s ({args.box} boxes)")
+    print(f"{'views':8s} {'hands':>6s} {'PCK@0.1':>8s} {'PCK@0.2':>8s} {'AUC':>6s} {'px err':>7s}")
+    for name, g in summary["groups"].items():
+        def f(v):
+            return "   –" if v is None else f"{v:.3f}"
+        print(f"{name:8s} {g['examples']:6d} {f(g['pck@0.1']):>8s} {f(g['pck@0.2']):>8s} {f(g['auc']):>6s} "
+              f"{(g['mean_px_error'] or float('nan')):7.2f}")
+    jt = summary["groups"]["all"]["pck@0.2_per_joint_type"]
+    print("PCK@0.2 per joint type: " + ", ".join(f"{k} {('–' if v is None else f'{v:.3f}')}" for k, v in jt.items()))
+    return 0
+
+
+def run_detect(args: argparse.Namespace) -> int:
+    import cv2
+
+    from core.crop import square_box_of_image
+    from core.detector import Detector
+    from core.draw import draw_hand
+    from core.train import load_image
+
+    det = Detector.load(args.model, threads=args.threads)
+    box = None
+    if args.box:
+        try:
+            box = np.array([float(v) for v in args.box.split(",")])
+        except ValueError:
+            raise ValueError(f"--box {args.box!r}: expected CX,CY,SIDE") from None
+        if box.shape != (3,):
+            raise ValueError(f"--box {args.box!r}: expected CX,CY,SIDE")
+    images = [(p, load_image(p)) for p in args.images]  # all readable before any work
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for path, img in images:
+        b = box if box is not None else square_box_of_image(img.shape[1], img.shape[0])
+        try:
+            kp, conf = det.detect(img, b[None], args.hand)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+        stem = Path(path).stem
+        drawn = draw_hand(img.copy(), kp[0], radius=max(2, round(img.shape[0] / 80)),
+                          thickness=max(1, round(img.shape[0] / 120)))
+        cv2.imwrite(str(out / f"{stem}.jpg"), cv2.cvtColor(drawn, cv2.COLOR_RGB2BGR))
+        (out / f"{stem}.json").write_text(json.dumps({
+            "image": str(path), "model": str(args.model), "hand": args.hand, "box": b.tolist(),
+            "keypoints": kp[0].round(3).tolist(), "confidence": conf[0].round(4).tolist()}, indent=1))
+        print(f"{path}: mean confidence {conf[0].mean():.3f} -> {out / (stem + '.jpg')}")
+    return 0

@@ -1,0 +1,458 @@
+"""Training the CPM detector: samples from any source, augmentation, checkpoints per epoch, resume, early stopping.
+
+A training set is any sequence of `Sample`s (image, box, keypoints, weights): `load_singles` reads the synthetic
+singles layout (docs/conventions.md); the SQLite store can provide its own list later. Everything random is drawn
+from generators seeded by `(seed, epoch, sample index)`, so a run is reproducible and a run resumed from its
+last checkpoint ends with the same weights as an uninterrupted one (same thread count).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from core.crop import apply_affine, crop_images, crop_matrices, crop_to_image, training_boxes
+from core.detector.checkpoint import check_compatible, load_checkpoint, load_weights, save_checkpoint
+from core.detector.config import make_config
+from core.detector.maps import cpm_loss, decode_maps, make_targets
+from core.detector.model import CPM
+from core.evaluate import keypoint_mask, normalized_errors, pck
+from core.skeleton import NUM_KEYPOINTS
+
+TRAIN_SCALE = 2.2
+
+
+# -- samples -------------------------------------------------------------------------------------------------------
+def load_image(src: str | Path | np.ndarray | bytes, name: str | None = None) -> np.ndarray:
+    """RGB uint8 `(H, W, 3)` from a file path, encoded bytes or an array; ValueError naming the file if unreadable."""
+    if isinstance(src, np.ndarray):
+        if src.ndim != 3 or src.shape[2] != 3 or src.dtype != np.uint8:
+            raise ValueError(f"{name or 'image'}: expected an RGB uint8 (H, W, 3) array, got {src.shape} {src.dtype}")
+        return src
+    if isinstance(src, bytes | bytearray | memoryview):
+        data = np.frombuffer(src, np.uint8)
+    else:
+        path = Path(src)
+        name = name or str(path)
+        try:
+            data = np.fromfile(path, np.uint8)
+        except OSError as exc:
+            raise ValueError(f"{name}: cannot read image ({exc.strerror or exc})") from None
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if img is None:
+        raise ValueError(f"{name or 'image'}: not a readable image (corrupt or unknown format)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+@dataclass
+class Sample:
+    """One hand: an image (path or RGB array), keypoints `(P, 2)` in its pixels (NaN = missing), weights `(P,)`.
+
+    `box` is the training box `(cx, cy, side)` (default: the paper's rule, 2.2 × the tight box of the joints);
+    `norm` the PCK normalising length in pixels (default: the tight box's larger side B); `test_box` the test-time
+    box (default: 2.2 × `norm` around the tight box's centre). `meta` carries view angles and the like.
+    """
+
+    image: str | Path | np.ndarray
+    keypoints: np.ndarray
+    weights: np.ndarray | None = None
+    hand: str = "right"
+    box: np.ndarray | None = None
+    norm: float | None = None
+    test_box: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.keypoints = np.asarray(self.keypoints, dtype=np.float64).reshape(-1, 2)
+        P = len(self.keypoints)
+        finite = np.all(np.isfinite(self.keypoints), axis=-1)
+        self.weights = (np.ones(P) if self.weights is None else np.asarray(self.weights, np.float64)) * finite
+        if self.hand not in ("right", "left"):
+            raise ValueError(f"{self.name}: hand must be 'right' or 'left', not {self.hand!r}")
+        if not (self.weights > 0).any() and (self.box is None or self.norm is None):
+            raise ValueError(f"{self.name}: a sample without keypoints needs an explicit box and norm")
+        if self.box is None:
+            self.box = training_boxes(self.keypoints[None], self.weights[None] > 0, TRAIN_SCALE)[0]
+        self.box = np.asarray(self.box, np.float64).reshape(3)
+        if self.norm is None:
+            self.norm = float(self.box[2] / TRAIN_SCALE)
+        if self.test_box is None:
+            self.test_box = np.array([self.box[0], self.box[1], TRAIN_SCALE * self.norm])
+        self.test_box = np.asarray(self.test_box, np.float64).reshape(3)
+
+    @property
+    def name(self) -> str:
+        return self.meta.get("name") or (str(self.image) if not isinstance(self.image, np.ndarray) else "<array>")
+
+
+def load_singles(folder: str | Path, occluded_weight: float = 1.0) -> list[Sample]:
+    """Samples of a synthetic singles folder (`labels.json` + `images/`, docs/conventions.md).
+
+    Every labelled keypoint gets weight 1, occluded ones (`visible` False) `occluded_weight`. The PCK normaliser is
+    `hand_size_px`, and the test box is 2.2 × hand_size_px around the centre of the joints' tight box.
+    """
+    folder = Path(folder)
+    labels = folder / "labels.json"
+    if not labels.is_file():
+        raise FileNotFoundError(f"{labels}: no such file (expected a singles folder with labels.json)")
+    try:
+        doc = json.loads(labels.read_text())
+        items = doc["items"]
+    except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{labels}: not a singles labels file ({type(exc).__name__}: {exc})") from None
+    samples = []
+    for i, it in enumerate(items):
+        try:
+            kp = np.asarray(it["keypoints"], dtype=np.float64)
+            if kp.shape != (NUM_KEYPOINTS, 2):
+                raise ValueError(f"keypoints have shape {kp.shape}, expected ({NUM_KEYPOINTS}, 2)")
+            vis = np.asarray(it.get("visible", [True] * NUM_KEYPOINTS), bool)
+            w = np.where(vis, 1.0, occluded_weight)
+            img = folder / it["image"]
+            meta = {k: it[k] for k in ("azimuth_deg", "elevation_deg", "hand_size_px", "width", "height") if k in it}
+            meta["visible"] = vis
+            meta["name"] = str(img)
+            hs = it.get("hand_size_px")
+            s = Sample(img, kp, w, hand=it.get("hand", "right"), meta=meta,
+                       norm=float(hs) if hs is not None and float(hs) > 0 else None)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{labels}: item {i}: {exc}") from None
+        samples.append(s)
+    return samples
+
+
+def iter_eval_batches(samples: Sequence[Sample], box: str = "test", batch_size: int = 64
+                      ) -> Iterator[tuple[list[np.ndarray], np.ndarray, list[str]]]:
+    """(images, boxes (B, 3), hands) batches for detection, with the test-time or the training box."""
+    if box not in ("test", "train"):
+        raise ValueError(f"box must be 'test' or 'train', not {box!r}")
+    for i in range(0, len(samples), batch_size):
+        chunk = samples[i:i + batch_size]
+        images = [load_image(s.image, s.name) for s in chunk]
+        boxes = np.stack([s.test_box if box == "test" else s.box for s in chunk])
+        yield images, boxes, [s.hand for s in chunk]
+
+
+# -- augmentation -------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Augment:
+    """Random crop geometry and photometric changes (all ranges symmetric unless given as (lo, hi))."""
+
+    scale: tuple[float, float] = (0.8, 1.3)  # box side multiplier, log-uniform
+    rotation_deg: float = 30.0
+    translate: float = 0.08  # fraction of the box side
+    brightness: float = 0.25
+    contrast: float = 0.3
+    saturation: float = 0.4
+    channel_gain: float = 0.1
+    blur_prob: float = 0.3
+    blur_sigma: tuple[float, float] = (0.4, 1.5)  # crop pixels
+    noise_std: float = 4.0  # grey levels, max
+
+
+NO_AUGMENT = None
+
+
+class CropSet:
+    """Turns samples into network inputs: crops `(B, S, S, 3)` uint8, keypoints in crop pixels, weights.
+
+    Encoded image files are cached in memory (decoded on every use), so an epoch reads each file once.
+    """
+
+    def __init__(self, samples: Sequence[Sample], input_size: int, seed: int = 0, augment: Augment | None = None):
+        self.samples = samples
+        self.size = int(input_size)
+        self.seed = int(seed)
+        self.augment = augment
+        self._bytes: dict[str, bytes] = {}
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def image(self, i: int) -> np.ndarray:
+        s = self.samples[i]
+        if isinstance(s.image, np.ndarray):
+            return load_image(s.image, s.name)
+        key = str(s.image)
+        if key not in self._bytes:
+            try:
+                self._bytes[key] = Path(key).read_bytes()
+            except OSError as exc:
+                raise ValueError(f"{key}: cannot read image ({exc.strerror or exc})") from None
+        return load_image(self._bytes[key], key)
+
+    def item(self, i: int, epoch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s = self.samples[i]
+        img = self.image(i)
+        box = s.box.copy()
+        angle = 0.0
+        aug = self.augment
+        rng = np.random.default_rng([self.seed, epoch, i]) if aug is not None else None
+        if aug is not None:
+            lo, hi = aug.scale
+            box[2] *= math.exp(rng.uniform(math.log(lo), math.log(hi)))
+            box[:2] += rng.uniform(-aug.translate, aug.translate, 2) * box[2]
+            angle = rng.uniform(-aug.rotation_deg, aug.rotation_deg)
+        M = crop_matrices(box[None], self.size, mirror=np.array([s.hand == "left"]), angle_deg=angle)
+        crop = crop_images([img], M, self.size)[0]
+        kp = apply_affine(M, s.keypoints[None])[0]
+        if aug is not None:
+            crop = _photometric(crop, rng, aug)
+        return crop, kp, s.weights
+
+    def batch(self, indices: Sequence[int], epoch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        items = [self.item(int(i), epoch) for i in indices]
+        return (np.stack([c for c, _, _ in items]), np.stack([k for _, k, _ in items]),
+                np.stack([w for _, _, w in items]))
+
+
+def _photometric(crop: np.ndarray, rng: np.random.Generator, aug: Augment) -> np.ndarray:
+    x = crop.astype(np.float32)
+    grey = x.mean(axis=2, keepdims=True)
+    x = grey + (x - grey) * (1.0 + rng.uniform(-aug.saturation, aug.saturation))
+    m = float(grey.mean())
+    x = (x - m) * (1.0 + rng.uniform(-aug.contrast, aug.contrast)) + m
+    x = x * (1.0 + rng.uniform(-aug.brightness, aug.brightness))
+    x = x * (1.0 + rng.uniform(-aug.channel_gain, aug.channel_gain, 3)).astype(np.float32)
+    if rng.uniform() < aug.blur_prob:
+        x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(*aug.blur_sigma)))
+    if aug.noise_std > 0:
+        x = x + rng.normal(0.0, rng.uniform(0, aug.noise_std), x.shape).astype(np.float32)
+    return np.clip(x + 0.5, 0, 255).astype(np.uint8)
+
+
+# -- training -----------------------------------------------------------------------------------------------------
+@dataclass
+class TrainConfig:
+    arch: str | None = None  # None: "cpu", or the architecture of `init`
+    epochs: int = 10
+    batch_size: int = 32
+    lr: float = 2e-3
+    min_lr_ratio: float = 0.02  # cosine decay to lr × this over all epochs
+    warmup_steps: int = 100
+    weight_decay: float = 1e-4
+    val_fraction: float = 0.1
+    patience: int | None = None  # early stopping: epochs without a better validation score
+    seed: int = 0
+    threads: int | None = None
+    time_limit_s: float | None = None  # stop after the last epoch that fits
+    augment: Augment | None = field(default_factory=Augment)
+    model: dict = field(default_factory=dict)  # DetectorConfig overrides, e.g. {"input_size": 96}; "vgg19": path
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["augment"] = None if self.augment is None else asdict(self.augment)
+        return d
+
+
+def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic train/validation split of `n` samples."""
+    perm = np.random.default_rng([seed, 7919]).permutation(n)
+    n_val = 0 if val_fraction <= 0 or n < 2 else min(n - 1, max(1, round(val_fraction * n)))
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def _lr_at(step: int, total: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    frac = min(1.0, (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps))
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
+def _to_input(crops: np.ndarray, model: CPM) -> torch.Tensor:
+    c = model.config
+    x = torch.from_numpy(crops).permute(0, 3, 1, 2).float()
+    mean = torch.tensor(c.mean).view(1, 3, 1, 1) * 255.0
+    std = torch.tensor(c.std).view(1, 3, 1, 1) * 255.0
+    return ((x - mean) / std).contiguous(memory_format=torch.channels_last)
+
+
+def _targets(kp: np.ndarray, w: np.ndarray, model: CPM) -> tuple[torch.Tensor, torch.Tensor]:
+    c = model.config
+    return make_targets(torch.from_numpy(kp).float(), torch.from_numpy(w).float(), c.map_size, c.stride, c.sigma,
+                        c.background)
+
+
+def validate(model: CPM, dataset: CropSet, indices: np.ndarray, batch_size: int = 64) -> dict:
+    """Validation loss and PCK@0.1/0.2 (normalised by each sample's `norm`) on un-augmented training boxes."""
+    if len(indices) == 0:
+        return {}
+    c = model.config
+    model.eval()
+    losses, errs, masks = [], [], []
+    with torch.inference_mode():
+        for i in range(0, len(indices), batch_size):
+            idx = indices[i:i + batch_size]
+            crops, kp, w = dataset.batch(idx, epoch=0)
+            outs = model(_to_input(crops, model))
+            t, mw = _targets(kp, w, model)
+            losses.append(float(cpm_loss(outs, t, mw)[0]) * len(idx))
+            pred, _ = decode_maps(outs[-1][:, :c.num_keypoints], c.stride, c.input_size)
+            samples = [dataset.samples[int(j)] for j in idx]
+            M = crop_matrices(np.stack([s.box for s in samples]), c.input_size,
+                              mirror=np.array([s.hand == "left" for s in samples]))
+            gt = np.stack([s.keypoints for s in samples])
+            errs.append(normalized_errors(crop_to_image(pred, M), gt, np.array([s.norm for s in samples])))
+            masks.append(keypoint_mask(gt, np.stack([s.weights for s in samples])))
+    model.train()
+    e, m = np.concatenate(errs), np.concatenate(masks)
+    return {"val_loss": sum(losses) / len(indices), "val_pck@0.1": pck(e, 0.1, m), "val_pck@0.2": pck(e, 0.2, m),
+            "val_mean_normalized_error": float(e[m].mean()) if m.any() else float("nan")}
+
+
+ProgressFn = Callable[[dict], None]
+
+
+def train(samples: Sequence[Sample], out: str | Path, config: TrainConfig | None = None, *,
+          val_samples: Sequence[Sample] | None = None, progress: ProgressFn | None = None, resume: bool = False,
+          init: str | Path | None = None, overwrite: bool = False) -> dict:
+    """Train a CPM on `samples`, writing a checkpoint to `out` after every epoch; returns the run's summary.
+
+    - `val_samples` None: a `val_fraction` of `samples` is held out (deterministic under the seed).
+    - `resume`: continue the run saved in `out` (after a kill), from its last finished epoch.
+    - `init`: fine-tune from the weights (and configuration) of another checkpoint.
+    - `progress(info)` is called after every step (`info["kind"] == "step"`) and epoch (`"epoch"`).
+    The checkpoint keeps the last weights (for resuming) and the best ones by validation PCK@0.2 (for use).
+    """
+    cfg = config or TrainConfig()
+    out = Path(out)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    if val_samples is None:
+        train_idx, val_idx = split_indices(len(samples), cfg.val_fraction, cfg.seed)
+        all_samples = list(samples)
+    else:
+        all_samples = list(samples) + list(val_samples)
+        train_idx = np.arange(len(samples))
+        val_idx = np.arange(len(samples), len(all_samples))
+    if len(train_idx) == 0:
+        raise ValueError("no training samples")
+
+    state = {"epoch": 0, "step": 0, "best_score": -math.inf, "best_epoch": 0, "bad_epochs": 0, "elapsed_s": 0.0,
+             "seed": cfg.seed, "n_train": int(len(train_idx)), "n_val": int(len(val_idx)), "stopped": None,
+             "args": cfg.to_dict()}
+    metrics: list[dict] = []
+    best_sd = prev_sd = None
+    if resume and out.exists():
+        ckpt = load_checkpoint(out)
+        if cfg.arch is not None:
+            check_compatible(ckpt, out, arch=cfg.arch)
+        model = CPM(ckpt["config"])
+        load_weights(model, ckpt["state_dict"], out)
+        prev = ckpt.get("train_state") or {}
+        if prev.get("seed") != cfg.seed or prev.get("n_train") != len(train_idx):
+            raise ValueError(f"{out}: cannot resume: it was trained with seed {prev.get('seed')} on "
+                             f"{prev.get('n_train')} samples, not seed {cfg.seed} on {len(train_idx)}")
+        state.update({k: prev[k] for k in ("epoch", "step", "best_score", "best_epoch", "bad_epochs", "elapsed_s")
+                      if k in prev})
+        metrics = list(ckpt.get("metrics") or [])
+        best_sd = ckpt.get("best_state_dict")
+        prev_sd = ckpt["state_dict"]
+        opt_state = ckpt.get("optimizer")
+        if prev.get("stopped") == "early":
+            state["stopped"] = "early"
+    else:
+        if out.exists() and not overwrite:
+            raise FileExistsError(f"{out}: exists; resume it or choose another output (or overwrite)")
+        opt_state = None
+        torch.manual_seed(cfg.seed)
+        if init is not None:
+            ick = load_checkpoint(init)
+            if cfg.arch is not None:
+                check_compatible(ick, init, arch=cfg.arch)
+            model = CPM(ick["config"])
+            sd = ick.get("best_state_dict") or ick["state_dict"]
+            load_weights(model, sd, init)
+            state["init"] = str(init)
+        else:
+            overrides = {k: v for k, v in cfg.model.items() if k != "vgg19"}
+            model = CPM(make_config(cfg.arch or "cpu", **overrides))
+            if cfg.model.get("vgg19"):
+                model.load_vgg19(cfg.model["vgg19"])
+    model = model.to(memory_format=torch.channels_last).train()
+    mc = model.config
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if opt_state is not None:
+        opt.load_state_dict(opt_state)
+
+    train_set = CropSet(all_samples, mc.input_size, cfg.seed, cfg.augment)
+    val_set = CropSet(all_samples, mc.input_size, cfg.seed, None)
+    bs = int(cfg.batch_size)
+    steps_per_epoch = max(1, len(train_idx) // bs) if len(train_idx) >= 2 * bs else max(1, math.ceil(len(train_idx)
+                                                                                                      / bs))
+    total_steps = steps_per_epoch * cfg.epochs
+    first = cfg.epochs + 1 if state["stopped"] == "early" else int(state["epoch"]) + 1
+    for epoch in range(first, cfg.epochs + 1):
+        t0 = time.perf_counter()
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(train_idx)
+        loss_sum, n_seen, stage_sums = 0.0, 0, None
+        for b in range(steps_per_epoch):
+            idx = order[b * bs:(b + 1) * bs] if b < steps_per_epoch - 1 else order[b * bs:]
+            if len(idx) < 2 and len(order) >= 2:  # batch norm needs two samples
+                idx = order[-2:]
+            lr = _lr_at(state["step"], total_steps, cfg)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            crops, kp, w = train_set.batch(idx, epoch)
+            t, mw = _targets(kp, w, model)
+            outs = model(_to_input(crops, model))
+            loss, per_stage = cpm_loss(outs, t, mw)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            state["step"] += 1
+            loss_sum += float(loss.detach()) * len(idx)
+            n_seen += len(idx)
+            stage_sums = per_stage if stage_sums is None else [a + s for a, s in zip(stage_sums, per_stage,
+                                                                                     strict=True)]
+            if progress:
+                progress({"kind": "step", "epoch": epoch, "epochs": cfg.epochs, "step": b + 1,
+                          "steps": steps_per_epoch, "loss": float(loss.detach()), "lr": lr,
+                          "samples_per_s": n_seen / max(1e-9, time.perf_counter() - t0)})
+        train_time = time.perf_counter() - t0
+        m = {"epoch": epoch, "train_loss": loss_sum / max(1, n_seen), "lr": lr,
+             "train_stage_loss": [s / steps_per_epoch for s in stage_sums],
+             "train_samples_per_s": n_seen / max(1e-9, train_time)}
+        m.update(validate(model, val_set, val_idx))
+        m["epoch_s"] = time.perf_counter() - t0
+        state["elapsed_s"] += m["epoch_s"]
+        metrics.append(m)
+        score = m.get("val_pck@0.2", -m["train_loss"])
+        score = -math.inf if score is None or not math.isfinite(score) else score
+        is_best = score > state["best_score"] + 1e-12 or state["best_epoch"] == 0
+        if is_best:
+            state.update(best_score=score, best_epoch=epoch, bad_epochs=0)
+            best_sd = None
+        else:
+            state["bad_epochs"] += 1
+            if best_sd is None:  # the previous epoch was the best: keep its weights
+                best_sd = prev_sd
+        state["epoch"] = epoch
+        stop = None
+        if cfg.patience is not None and state["bad_epochs"] >= cfg.patience:
+            stop = "early"
+        elif cfg.time_limit_s is not None and state["elapsed_s"] + m["epoch_s"] > cfg.time_limit_s \
+                and epoch < cfg.epochs:
+            stop = "time"
+        state["stopped"] = stop
+        cur_sd = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        save_checkpoint(out, {"config": mc.to_dict(), "state_dict": cur_sd, "best_state_dict": best_sd,
+                              "epoch": epoch, "metrics": metrics, "optimizer": opt.state_dict(),
+                              "train_state": state})
+        prev_sd = cur_sd
+        if progress:
+            progress({"kind": "epoch", "epoch": epoch, "epochs": cfg.epochs, "metrics": m, "best": is_best,
+                      "stopped": stop})
+        if stop:
+            break
+    return {"out": str(out), "epochs_done": int(state["epoch"]), "best_epoch": int(state["best_epoch"]),
+            "best_score": state["best_score"], "stopped": state["stopped"], "elapsed_s": state["elapsed_s"],
+            "metrics": metrics, "config": mc.to_dict()}

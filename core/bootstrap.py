@@ -1,0 +1,415 @@
+"""Multiview bootstrapping (Algorithm 1 of Simon et al. 2017) as pure steps: arrays in, arrays out.
+
+    a. hand boxes from the body (paper rule) or from the previous frame's 3D hand, and detection in every view;
+    b. robust triangulation per finger (core.triangulate);
+    c. filters, each with its outcome and reason: average inliers, average reprojection error, velocity against
+       the median velocity, bone lengths against the paper's limits, occlusion by the body;
+    d. Eq. 7 scores, the best frame per window of W frames, sorted, the N best as the review queue;
+    e. labels: the accepted 3D points reprojected into every view where they were triangulated and not occluded.
+
+The orchestration with the store (app/pipeline.py) and the UI call these; nothing here touches files or the store.
+Shapes: F frames, V views, P = 21 keypoints; world units are the capture's (`unit_m` metres per unit).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from core.camera import Rig
+from core.crop import metric_boxes
+from core.skeleton import BONES, FINGERS, NUM_KEYPOINTS, bones_over_limit
+from core.triangulate import Triangulation, triangulate
+
+Progress = Callable[[str, int, int], None]  # (stage, done, total)
+
+# Panoptic coco19 joint indices.
+COCO19 = {"neck": 0, "nose": 1, "body_center": 2, "l_shoulder": 3, "l_elbow": 4, "l_wrist": 5, "l_hip": 6,
+          "l_knee": 7, "l_ankle": 8, "r_shoulder": 9, "r_elbow": 10, "r_wrist": 11, "r_hip": 12, "r_knee": 13,
+          "r_ankle": 14, "l_eye": 15, "l_ear": 16, "r_eye": 17, "r_ear": 18}
+HANDS = ("right", "left")
+FOREARM_EXTENSION = 0.15  # hand centre beyond the wrist, × forearm length (paper §4)
+
+
+@dataclass
+class BootstrapParams:
+    """Every knob of one round; stored with the round so it can be audited and rerun."""
+
+    conf_threshold: float = 0.2  # λ
+    sigma: float = 4.0  # px, RANSAC inlier threshold
+    min_inliers: int = 3
+    groups: str = "fingers"
+    min_avg_inliers: float = 5.0  # frames with fewer average inliers per keypoint are dropped (paper §6.1)
+    max_avg_reproj_px: float = 5.0  # ... or a larger average reprojection error
+    min_keypoints: int = 11  # triangulated keypoints a frame needs to be worth reviewing
+    velocity_factor: float = 4.0  # a point moving more than factor × the median point speed + floor is suspect
+    velocity_floor_m: float = 0.02  # per frame
+    body_occlusion: bool = True  # test camera rays against body capsules when body joints exist
+    body_radius_m: float = 0.12  # torso and head capsule radius
+    limb_radius_m: float = 0.05  # upper-arm capsule radius
+    max_occluded_fraction: float = 0.2  # of inlier observations that the body hides
+    hand_size_m: float = 0.20  # metric B for boxes from 3D (≈ an outstretched hand)
+    crop_scale: float = 2.2  # box side / B
+    window: int = 15  # W
+    n_best: int | None = None  # N; default 100 per 3 minutes of video
+    fps: float = 30.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> BootstrapParams:
+        known = {f for f in cls.__dataclass_fields__}
+        return cls(**{k: v for k, v in (d or {}).items() if k in known})
+
+    def n_best_for(self, n_frames: int) -> int:
+        if self.n_best is not None:
+            return int(self.n_best)
+        return max(1, math.ceil(100 * n_frames / (180.0 * self.fps)))
+
+
+# -- a. boxes and detection -------------------------------------------------------------------------------------------
+def hand_centers_from_body(body: np.ndarray, hand: str = "right") -> np.ndarray:
+    """3D hand centres (..., 3) from coco19 bodies (..., 19, 4): 0.15 × forearm beyond the wrist (paper §4).
+
+    NaN where the wrist or elbow is missing (confidence <= 0 or non-finite).
+    """
+    b = np.asarray(body, dtype=np.float64)
+    side = "r" if hand == "right" else "l"
+    wrist, elbow = b[..., COCO19[f"{side}_wrist"], :], b[..., COCO19[f"{side}_elbow"], :]
+    ok = (wrist[..., 3] > 0) & (elbow[..., 3] > 0) & np.all(np.isfinite(wrist[..., :3] + elbow[..., :3]), axis=-1)
+    c = wrist[..., :3] + FOREARM_EXTENSION * (wrist[..., :3] - elbow[..., :3])
+    return np.where(ok[..., None], c, np.nan)
+
+
+def hand_centers_from_points(points3d: np.ndarray) -> np.ndarray:
+    """Centres (..., 3) of 3D hands (..., 21, 3): the mean of the triangulated joints (NaN where none)."""
+    pts = np.asarray(points3d, dtype=np.float64)
+    ok = np.all(np.isfinite(pts), axis=-1)
+    n = ok.sum(axis=-1)
+    with np.errstate(invalid="ignore"):
+        c = np.where(ok[..., None], pts, 0.0).sum(axis=-2) / n[..., None]
+    return np.where((n > 0)[..., None], c, np.nan)
+
+
+def boxes_from_centers(rig: Rig, centers3d: np.ndarray, params: BootstrapParams, unit_m: float) -> np.ndarray:
+    """Crop boxes (..., V, 3) = (cx, cy, side): hand centres projected, side = crop_scale × metric hand size."""
+    return metric_boxes(rig, centers3d, params.hand_size_m / unit_m, scale=params.crop_scale)
+
+
+def usable_boxes(boxes: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """(..., V) bool: boxes that are finite, positive and overlap their view's image (sizes (V, 2))."""
+    b = np.asarray(boxes, dtype=np.float64)
+    w, h = sizes[:, 0].astype(np.float64), sizes[:, 1].astype(np.float64)
+    half = b[..., 2] / 2
+    with np.errstate(invalid="ignore"):
+        return (np.all(np.isfinite(b), axis=-1) & (b[..., 2] > 1)
+                & (b[..., 0] + half > -0.5) & (b[..., 0] - half < w - 0.5)
+                & (b[..., 1] + half > -0.5) & (b[..., 1] - half < h - 0.5))
+
+
+def detect_views(detect: Callable[[list[np.ndarray], np.ndarray, str], tuple[np.ndarray, np.ndarray]],
+                 read_image: Callable[[int, int], np.ndarray | None], boxes: np.ndarray, hand: str = "right", *,
+                 batch_size: int = 64, progress: Progress | None = None, stage: str = "detect"
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Run a detector on every usable (frame, view) box.
+
+    detect(images, boxes (n, 3), hand) -> (keypoints (n, 21, 2) image px, conf (n, 21)); read_image(f, v) returns
+    an RGB uint8 image or None when it is missing or unreadable. boxes (F, V, 3) with NaN where there is none.
+    Returns keypoints (F, V, 21, 2) NaN and conf (F, V, 21) 0 where nothing was detected, and done (F, V) bool.
+    """
+    b = np.asarray(boxes, dtype=np.float64)
+    F, V = b.shape[:2]
+    kp = np.full((F, V, NUM_KEYPOINTS, 2), np.nan)
+    cf = np.zeros((F, V, NUM_KEYPOINTS))
+    done = np.zeros((F, V), bool)
+    todo = np.argwhere(np.all(np.isfinite(b), axis=-1))
+    total = len(todo)
+    for start in range(0, total, batch_size):
+        chunk = todo[start:start + batch_size]
+        images, keep = [], []
+        for f, v in chunk:
+            im = read_image(int(f), int(v))
+            if im is not None:
+                images.append(im)
+                keep.append((f, v))
+        if keep:
+            idx = np.array(keep)
+            k, c = detect(images, b[idx[:, 0], idx[:, 1]], hand)
+            kp[idx[:, 0], idx[:, 1]] = k
+            cf[idx[:, 0], idx[:, 1]] = c
+            done[idx[:, 0], idx[:, 1]] = True
+        if progress:
+            progress(stage, min(start + batch_size, total), total)
+    return kp, cf, done
+
+
+# -- c. filters -------------------------------------------------------------------------------------------------------
+FILTERS = ("keypoints", "inliers", "reproj", "velocity", "bones", "occlusion")
+
+
+@dataclass
+class FrameFilters:
+    """Per frame: passed (F,) and, per filter, ok (F,), value (F,) and a reason string where it failed."""
+
+    passed: np.ndarray
+    ok: dict[str, np.ndarray]
+    value: dict[str, np.ndarray]
+    reason: dict[str, list[str]] = field(default_factory=dict)
+
+    def as_records(self) -> list[dict[str, dict[str, Any]]]:
+        """One {filter: {"ok", "value", "reason"}} dict per frame (what the store keeps)."""
+        F = len(self.passed)
+        out = []
+        for f in range(F):
+            rec = {}
+            for name in self.ok:
+                v = float(self.value[name][f])
+                rec[name] = {"ok": bool(self.ok[name][f]), "value": None if not math.isfinite(v) else v,
+                             "reason": self.reason[name][f]}
+            out.append(rec)
+        return out
+
+    def first_reason(self, f: int) -> str:
+        return next((self.reason[n][f] for n in self.ok if not self.ok[n][f]), "")
+
+
+def point_speeds(points3d: np.ndarray, frame_numbers: np.ndarray, unit_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Backward and forward speeds (F, P) in metres per frame; NaN where a neighbour is missing."""
+    X = np.asarray(points3d, dtype=np.float64) * unit_m
+    fn = np.asarray(frame_numbers, dtype=np.float64)
+    F = len(X)
+    back = np.full(X.shape[:2], np.nan)
+    if F > 1:
+        gap = np.maximum(np.diff(fn), 1.0)[:, None]
+        back[1:] = np.linalg.norm(X[1:] - X[:-1], axis=-1) / gap
+    fwd = np.full_like(back, np.nan)
+    fwd[:-1] = back[1:]
+    return back, fwd
+
+
+def _velocity_outliers(speed: np.ndarray, params: BootstrapParams) -> tuple[np.ndarray, np.ndarray]:
+    """(F,) any-point outlier flag and the worst deviation (m/frame) against each frame's median point speed."""
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: frames without triangulated points
+        med = np.nanmedian(speed, axis=1, keepdims=True)
+        dev = np.abs(speed - med)
+        worst = np.nanmax(np.where(np.isfinite(dev), dev, -np.inf), axis=1)
+        limit = params.velocity_factor * med[:, 0] + params.velocity_floor_m
+        flag = np.nanmax(np.where(np.isfinite(dev), dev - limit[:, None], -np.inf), axis=1) > 0
+    worst = np.where(np.isfinite(worst), worst, np.nan)
+    return flag, worst
+
+
+def body_capsules(body: np.ndarray, hand: str, unit_m: float, params: BootstrapParams
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Capsules (F, C, 3) ends a and b, radii (F, C) for torso, head, shoulders and upper arms of coco19 bodies
+    (F, 19, 4). The forearms are left out: the hand's own forearm always touches it. Missing joints give NaN."""
+    b = np.asarray(body, dtype=np.float64)
+    J = COCO19
+    pairs = [("neck", "body_center", params.body_radius_m), ("neck", "nose", params.body_radius_m * 0.8),
+             ("l_shoulder", "r_shoulder", params.limb_radius_m), ("l_shoulder", "l_elbow", params.limb_radius_m),
+             ("r_shoulder", "r_elbow", params.limb_radius_m), ("l_hip", "r_hip", params.body_radius_m)]
+    ia = [J[p[0]] for p in pairs]
+    ib = [J[p[1]] for p in pairs]
+    ok = (b[..., ia, 3] > 0) & (b[..., ib, 3] > 0)
+    A = np.where(ok[..., None], b[..., ia, :3], np.nan)
+    B = np.where(ok[..., None], b[..., ib, :3], np.nan)
+    r = np.broadcast_to(np.array([p[2] for p in pairs]) / unit_m, ok.shape)
+    return A, B, r
+
+
+def _segment_distance(p0, p1, q0, q1):
+    """Distance between segments [p0, p1] and [q0, q1] (broadcast, (..., 3)) and the parameter s on p."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = np.sum(d1 * d1, -1)
+    e = np.sum(d2 * d2, -1)
+    f = np.sum(d2 * r, -1)
+    c = np.sum(d1 * r, -1)
+    b = np.sum(d1 * d2, -1)
+    den = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(den > 1e-12, np.clip((b * f - c * e) / den, 0, 1), 0.0)
+        t = (b * s + f) / e
+        t_c = np.clip(t, 0, 1)
+        s = np.where(t != t_c, np.clip((b * t_c - c) / a, 0, 1), s)
+    closest = (p0 + s[..., None] * d1) - (q0 + t_c[..., None] * d2)
+    return np.linalg.norm(closest, axis=-1), s
+
+
+def occlusion_by_body(rig: Rig, points3d: np.ndarray, body: np.ndarray | None, hand: str, unit_m: float,
+                      params: BootstrapParams) -> np.ndarray:
+    """(F, V, P) bool: the segment from camera v to keypoint p passes through a body capsule (not just at its end).
+
+    body (F, 19, 4) coco19 with NaN rows where a frame has no body; None gives all False."""
+    X = np.asarray(points3d, dtype=np.float64)
+    F, P = X.shape[:2]
+    V = len(rig)
+    if body is None or not params.body_occlusion:
+        return np.zeros((F, V, P), bool)
+    A, B, r = body_capsules(body, hand, unit_m, params)  # (F, C, 3), (F, C)
+    C0 = rig.centers[None, :, None, None, :]  # (1, V, 1, 1, 3)
+    Xp = X[:, None, :, None, :]  # (F, 1, P, 1, 3)
+    dist, s = _segment_distance(C0, Xp, A[:, None, None], B[:, None, None])  # (F, V, P, C)
+    ray_len = np.linalg.norm(Xp - C0, axis=-1)
+    # Blocked when the capsule surface lies between the camera and the point, clear of the point itself.
+    blocked = (dist < r[:, None, None]) & ((1.0 - s) * ray_len > r[:, None, None])
+    return np.any(blocked, axis=-1) & np.all(np.isfinite(X), axis=-1)[:, None, :]
+
+
+def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: BootstrapParams, unit_m: float,
+                  occluded: np.ndarray | None = None) -> FrameFilters:
+    """The paper's heuristics (§3.2, §6.1) per frame, each with its value and a readable reason."""
+    F = tri.points3d.shape[0]
+    valid = tri.valid
+    n_valid = valid.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        avg_inl = np.where(n_valid > 0, np.where(valid, tri.n_inliers, 0).sum(1) / np.maximum(n_valid, 1), 0.0)
+        avg_err = np.where(n_valid > 0, np.nansum(np.where(valid, tri.reproj_error, 0.0), 1)
+                           / np.maximum(n_valid, 1), np.nan)
+    back, fwd = point_speeds(tri.points3d, frame_numbers, unit_m)
+    flag_b, worst_b = _velocity_outliers(back, params)
+    flag_f, worst_f = _velocity_outliers(fwd, params)
+    has_b, has_f = np.isfinite(worst_b), np.isfinite(worst_f)
+    # A single bad frame disturbs the speeds on both of its sides; its neighbours only on one.
+    vel_bad = np.where(has_b & has_f, flag_b & flag_f, np.where(has_b, flag_b, flag_f))
+    vel_val = np.fmin(worst_b, worst_f)
+    over = bones_over_limit(tri.points3d, unit_m)  # (F, 20)
+    longest = np.nanmax(np.where(over, np.linalg.norm(
+        tri.points3d[:, [c for _, c in BONES]] - tri.points3d[:, [p for p, _ in BONES]], axis=-1) * unit_m, 0.0),
+        axis=1)
+    if occluded is None:
+        occ_frac = np.zeros(F)
+    else:
+        n_obs = tri.inliers.sum(axis=(1, 2))
+        occ_frac = np.where(n_obs > 0, (tri.inliers & occluded).sum(axis=(1, 2)) / np.maximum(n_obs, 1), 0.0)
+
+    ok = {
+        "keypoints": n_valid >= params.min_keypoints,
+        "inliers": avg_inl >= params.min_avg_inliers,
+        "reproj": ~(avg_err > params.max_avg_reproj_px),
+        "velocity": ~vel_bad,
+        "bones": ~over.any(axis=1),
+        "occlusion": occ_frac <= params.max_occluded_fraction,
+    }
+    value = {"keypoints": n_valid.astype(float), "inliers": avg_inl, "reproj": avg_err, "velocity": vel_val,
+             "bones": longest, "occlusion": occ_frac}
+    reason = {
+        "keypoints": [f"only {n} of 21 keypoints triangulated (< {params.min_keypoints})" for n in n_valid],
+        "inliers": [f"average inliers {a:.1f} < {params.min_avg_inliers:g}" for a in avg_inl],
+        "reproj": [f"average reprojection error {e:.2f} px > {params.max_avg_reproj_px:g} px" for e in avg_err],
+        "velocity": [f"a point moves {v * 100:.1f} cm/frame off the median speed" for v in vel_val],
+        "bones": [f"bone of {v * 100:.1f} cm exceeds the anthropometric limit" for v in longest],
+        "occlusion": [f"{v * 100:.0f} % of inlier detections are hidden by the body" for v in occ_frac],
+    }
+    for name in ok:
+        reason[name] = ["" if good else text for good, text in zip(ok[name], reason[name], strict=True)]
+    passed = np.logical_and.reduce([ok[k] for k in ok])
+    return FrameFilters(passed=passed, ok=ok, value=value, reason=reason)
+
+
+# -- d. scoring and selection -----------------------------------------------------------------------------------------
+def frame_scores(tri: Triangulation, conf: np.ndarray) -> np.ndarray:
+    """Eq. 7 per frame (F,): the sum over keypoints of the inlier views' detection confidences."""
+    return tri.score(conf)
+
+
+def select_candidates(scores: np.ndarray, passed: np.ndarray, frame_numbers: np.ndarray, window: int,
+                      n_best: int) -> np.ndarray:
+    """Indices of the review queue: per window of `window` frame numbers the passing frame with the best score,
+    then the `n_best` best of those, best first."""
+    scores = np.asarray(scores, dtype=np.float64)
+    fn = np.asarray(frame_numbers, dtype=np.int64)
+    ok = np.asarray(passed, bool) & np.isfinite(scores)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0 or n_best <= 0:
+        return np.zeros(0, dtype=np.int64)
+    win = (fn[idx] - fn.min()) // max(1, int(window))
+    order = np.lexsort((-scores[idx], win))  # by window, best score first
+    first = np.ones(order.size, bool)
+    first[1:] = win[order][1:] != win[order][:-1]
+    best = idx[order[first]]
+    best = best[np.argsort(-scores[best], kind="stable")]
+    return best[:n_best]
+
+
+# -- e. labels --------------------------------------------------------------------------------------------------------
+def finger_mask(rejected_fingers: np.ndarray) -> np.ndarray:
+    """Keypoint mask (..., 21) False for the keypoints of rejected fingers (..., 5)."""
+    rej = np.asarray(rejected_fingers, bool)
+    keep = np.ones(rej.shape[:-1] + (NUM_KEYPOINTS,), bool)
+    for f, chain in enumerate(FINGERS):
+        keep[..., list(chain)] &= ~rej[..., f:f + 1]
+    return keep
+
+
+def reprojected_labels(rig: Rig, points3d: np.ndarray, occluded: np.ndarray | None = None,
+                       keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Training labels from accepted 3D hands (N, 21, 3): keypoints (N, V, 21, 2) in every view, weights (N, V, 21)
+    1 where the joint was triangulated, kept (`keep` (N, 21)), inside the image and not occluded (N, V, 21),
+    and visibility (N, V, 21) = not occluded."""
+    X = np.asarray(points3d, dtype=np.float64)
+    N = len(X)
+    V = len(rig)
+    kp = rig.project(X)  # (N, V, 21, 2)
+    valid = np.all(np.isfinite(X), axis=-1)[:, None, :]
+    occ = np.zeros((N, V, NUM_KEYPOINTS), bool) if occluded is None else np.asarray(occluded, bool)
+    k = np.ones((N, NUM_KEYPOINTS), bool) if keep is None else np.asarray(keep, bool)
+    w = valid & k[:, None, :] & rig.in_image(kp) & ~occ
+    kp = np.where(valid[..., None], kp, np.nan)
+    return kp, w.astype(np.float32), ~occ
+
+
+# -- the round, on arrays ---------------------------------------------------------------------------------------------
+@dataclass
+class RoundResult:
+    """Everything steps b–d produce for one capture and one hand."""
+
+    tri: Triangulation
+    scores: np.ndarray  # (F,)
+    filters: FrameFilters
+    occluded: np.ndarray  # (F, V, P)
+    queue: np.ndarray  # indices into F, best first
+
+
+def triangulate_and_rank(points2d: np.ndarray, conf: np.ndarray, rig: Rig, frame_numbers: np.ndarray,
+                         params: BootstrapParams, unit_m: float, body: np.ndarray | None = None,
+                         hand: str = "right") -> RoundResult:
+    """Steps b–d on detections (F, V, 21, 2), (F, V, 21)."""
+    tri = triangulate(points2d, conf, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
+                      min_inliers=params.min_inliers, groups=params.groups)
+    occluded = occlusion_by_body(rig, tri.points3d, body, hand, unit_m, params)
+    filters = filter_frames(tri, frame_numbers, params, unit_m, occluded)
+    scores = frame_scores(tri, conf)
+    queue = select_candidates(scores, filters.passed, frame_numbers, params.window,
+                              params.n_best_for(len(frame_numbers)))
+    return RoundResult(tri=tri, scores=scores, filters=filters, occluded=occluded, queue=queue)
+
+
+# -- shadow mode ------------------------------------------------------------------------------------------------------
+def label_errors(keypoints: np.ndarray, weights: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Pixel error of each labelled keypoint with weight > 0 against ground truth (flattened, NaN-free)."""
+    e = np.linalg.norm(np.asarray(keypoints, np.float64) - np.asarray(gt, np.float64), axis=-1)
+    m = (np.asarray(weights) > 0) & np.isfinite(e)
+    return e[m]
+
+
+def false_triangulations(rig: Rig, tri: Triangulation, gt2d: np.ndarray, sigma: float) -> tuple[int, int]:
+    """(false, triangulated) keypoint counts: a triangulated keypoint is false when its reprojection lies farther
+    than σ from the true 2D joint, on average over its inlier views (the detections it rests on were wrong).
+    gt2d (F, V, 21, 2) with NaN where unknown; keypoints without any known truth in their inlier views don't count."""
+    valid = tri.valid
+    if not valid.any():
+        return 0, 0
+    proj = rig.project(np.where(valid[..., None], tri.points3d, 0.0))  # (F, V, P, 2)
+    err = np.linalg.norm(proj - np.asarray(gt2d, np.float64), axis=-1)
+    use = tri.inliers & np.isfinite(err)
+    n = use.sum(axis=1)
+    mean_err = np.where(use, err, 0.0).sum(axis=1) / np.maximum(n, 1)
+    judged = valid & (n > 0)
+    return int((judged & (mean_err > sigma)).sum()), int(judged.sum())

@@ -15,7 +15,7 @@ Nothing is ever deleted (see db.models).
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Engine, create_engine, event, func, inspect, select, tuple_, update
+from sqlalchemy import Connection, Engine, create_engine, event, func, inspect, select, tuple_, update
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import StaticPool
 
@@ -60,6 +60,10 @@ from db.models import (
 DEFAULT_DB = "mvboot.db"
 ENV_VAR = "MVBOOT_DB"
 _CHUNK = 500  # ids per IN (...) list
+
+# Schema migrations: MIGRATIONS[v](connection) upgrades a database from version v to v + 1 (run in one
+# transaction on open). A version with no path to SCHEMA_VERSION raises SchemaVersionError.
+MIGRATIONS: dict[int, Callable[[Connection], None]] = {}
 
 
 class StoreError(ValueError):
@@ -326,6 +330,14 @@ class Store:
                     s.add(Meta(key="created_at", value=utcnow().isoformat()))
             return
         version = self.schema_version()
+        if version is not None and version < SCHEMA_VERSION and all(v in MIGRATIONS
+                                                                    for v in range(version, SCHEMA_VERSION)):
+            with self.session(write=True) as s:  # one transaction: all steps or none
+                current = int(s.get(Meta, "schema_version").value)
+                for v in range(current, SCHEMA_VERSION):
+                    MIGRATIONS[v](s.connection())
+                s.get(Meta, "schema_version").value = str(SCHEMA_VERSION)
+            version = self.schema_version()
         if version != SCHEMA_VERSION:
             raise SchemaVersionError(
                 f"{self.url}: database schema version {version} but this mvboot uses version {SCHEMA_VERSION}; "

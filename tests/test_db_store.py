@@ -394,3 +394,52 @@ def test_undo_returns_reviewer_to_previous_frame(loaded):
     assert store.next_candidate(rid, "ann").id == cids[0]  # the undone frame, claimed again
     assert store.next_candidate(rid, "bob").id == cids[1]  # ann's claim on the next one was released
     assert store.get_candidate(cids[0]).lease_reviewer == "ann"
+
+
+def test_schema_migration_path(tmp_path, monkeypatch):
+    import db.store as store_mod
+
+    db = tmp_path / "m.db"
+    Store(db).close()
+    ran = []
+
+    def to_next(conn):
+        conn.exec_driver_sql("ALTER TABLE model ADD COLUMN note TEXT")
+        ran.append(SCHEMA_VERSION)
+
+    monkeypatch.setattr(store_mod, "SCHEMA_VERSION", SCHEMA_VERSION + 1)
+    monkeypatch.setattr(store_mod, "MIGRATIONS", {SCHEMA_VERSION: to_next})
+    s = Store(db)
+    assert ran == [SCHEMA_VERSION] and s.schema_version() == SCHEMA_VERSION + 1
+    Store(db)  # already migrated: nothing runs again
+    assert ran == [SCHEMA_VERSION]
+
+
+_CLAIM_SCRIPT = """
+import sys
+sys.path.insert(0, {root!r})
+from db.store import Store
+s = Store({db!r})
+got = []
+while (c := s.next_candidate({rid}, sys.argv[1])) is not None:
+    got.append(c.id)
+    s.add_verdict(c.id, sys.argv[1], "accept")
+print(" ".join(map(str, got)))
+"""
+
+
+def test_processes_never_share_a_candidate(tmp_path):
+    db = tmp_path / "m.db"
+    store = Store(db)
+    cap = store.add_capture("c", tmp_path)
+    fr = store.add_frames(cap.id, range(60))
+    rnd = store.add_round(0)
+    store.set_candidates(rnd.id, list(fr.values()))
+    code = _CLAIM_SCRIPT.format(root=str(ROOT), db=str(db), rid=rnd.id)
+    procs = [subprocess.Popen([sys.executable, "-c", code, f"p{i}"], stdout=subprocess.PIPE, text=True)
+             for i in range(2)]
+    outs = [p.communicate(timeout=60)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    ids = [int(x) for out in outs for x in out.split()]
+    assert len(ids) == 60 and len(set(ids)) == 60
+    assert len(store.effective_verdicts(rnd.id)) == 60

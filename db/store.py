@@ -96,6 +96,8 @@ def _make_engine(url: str) -> Engine:
     kwargs: dict[str, Any] = {"connect_args": {"check_same_thread": False, "timeout": 30}}
     if memory:
         kwargs["poolclass"] = StaticPool
+    else:  # viser runs callbacks in a pool of up to 32 threads; SQLite connections are cheap
+        kwargs.update(pool_size=8, max_overflow=40)
     engine = create_engine(url, **kwargs)
 
     @event.listens_for(engine, "connect")

@@ -1,0 +1,104 @@
+"""`mvboot synth ...`: synthetic multiview captures (Panoptic layout), T0 single-image sets, previews."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from tqdm import tqdm
+
+
+def _progress(it, total, desc):
+    return tqdm(it, total=total, desc=desc, unit="frame" if desc == "render" else "it", dynamic_ncols=True)
+
+
+def _rate(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text}: must be a rate within 0..1")
+    return v
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected WIDTHxHEIGHT, e.g. 480x360") from None
+    return w, h
+
+
+def register(subparsers) -> None:
+    from core.synth.rigs import DEFAULT_DISTANCE, DEFAULT_HEIGHT, DEFAULT_WIDTH, RIG_PRESETS
+
+    p = subparsers.add_parser("synth", help="synthetic hand data: captures, single-image sets, previews")
+    sub = p.add_subparsers(dest="synth_command", metavar="SUBCOMMAND")
+
+    c = sub.add_parser("capture", help="render a multiview capture in the CMU Panoptic layout (+ gt/, meta.json)")
+    c.add_argument("--rig", choices=RIG_PRESETS, default="dome31")
+    c.add_argument("--frames", type=int, default=300, help="number of frames at 30 fps (default 300)")
+    c.add_argument("--out", required=True, help="output folder")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--resolution", type=_resolution, default=None, help="WIDTHxHEIGHT (default 480x360)")
+    c.add_argument("--width", type=int, default=None)
+    c.add_argument("--height", type=int, default=None)
+    c.add_argument("--focal", type=float, default=None, help="focal length in pixels (default 900 at 480 px wide, "
+                                                             "scaled with the width)")
+    c.add_argument("--views", type=int, default=None, help="number of cameras (default: the preset's)")
+    c.add_argument("--distance", type=float, default=DEFAULT_DISTANCE, help="camera distance from the centre, cm")
+    c.add_argument("--distortion", default="mild", help="'none', 'mild' (random small barrel) or k1,k2,p1,p2,k3")
+    c.add_argument("--occluders", type=_rate, default=0.0, metavar="RATE",
+                   help="fraction of 2-s segments with a held or floating ball/cylinder/box (0..1)")
+    c.add_argument("--hands", type=int, choices=(1, 2), default=1, help="1 = right hand; 2 = both hands")
+    c.add_argument("--force", action="store_true", help="overwrite a different capture in --out")
+    c.set_defaults(func=_capture)
+
+    s = sub.add_parser("singles", help="render the T0 'Render' set: labelled crops of random hands")
+    s.add_argument("--count", type=int, default=2000)
+    s.add_argument("--out", required=True)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--size", type=int, default=256, help="crop size in pixels (square)")
+    s.add_argument("--occluders", type=_rate, default=0.2, metavar="RATE")
+    s.add_argument("--force", action="store_true")
+    s.set_defaults(func=_singles)
+
+    v = sub.add_parser("preview", help="sheet of all views of one frame with the ground-truth skeleton")
+    v.add_argument("capture", help="capture folder")
+    v.add_argument("--frame", type=int, default=0)
+    v.add_argument("--out", required=True, help="PNG to write")
+    v.add_argument("--tile-width", type=int, default=240)
+    v.set_defaults(func=_preview)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+    _ = (DEFAULT_WIDTH, DEFAULT_HEIGHT)
+
+
+def _capture(args) -> int:
+    from core.synth.capture import write_capture
+    from core.synth.rigs import DEFAULT_HEIGHT, DEFAULT_WIDTH
+
+    w, h = args.resolution or (DEFAULT_WIDTH, DEFAULT_HEIGHT)
+    w = args.width or w
+    h = args.height or h
+    t0 = time.perf_counter()
+    out = write_capture(args.out, rig=args.rig, frames=args.frames, seed=args.seed, width=w, height=h,
+                        focal=args.focal, views=args.views, distortion=args.distortion, occluders=args.occluders,
+                        hands=args.hands, distance=args.distance, force=args.force, progress=_progress)
+    print(f"wrote {out} ({args.frames} frames) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _singles(args) -> int:
+    from core.synth.capture import write_singles
+
+    t0 = time.perf_counter()
+    out = write_singles(args.out, count=args.count, seed=args.seed, size=args.size, occluders=args.occluders,
+                        force=args.force, progress=_progress)
+    print(f"wrote {out} ({args.count} crops) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _preview(args) -> int:
+    from core.synth.capture import write_preview
+
+    out = write_preview(args.capture, args.frame, args.out, tile_width=args.tile_width)
+    print(f"wrote {out}")
+    return 0

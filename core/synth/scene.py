@@ -1,0 +1,280 @@
+"""Scene content: hand surfaces from keypoints, skin tones, forearm and sleeve, occluders, backgrounds,
+lighting and sensor effects. All sampling takes a numpy Generator, so a seed fixes everything.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from core.synth.hand import HandShape
+from core.synth.render import Lighting, Scene
+
+_MIRROR = np.diag([1.0, -1.0, 1.0])
+
+# sRGB skin albedos from very light to very dark (dorsal side).
+_SKIN_SRGB = np.array([
+    [241, 213, 193], [228, 185, 160], [214, 165, 132], [196, 140, 105],
+    [168, 112, 78], [134, 86, 58], [100, 64, 44], [74, 48, 34],
+], dtype=np.float64)
+_PALM_SRGB = np.array([236, 186, 170], dtype=np.float64)
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    return (np.asarray(c, np.float64) / 255.0) ** 2.2
+
+
+_GAMMA_LUT = (np.power(np.linspace(0, 1, 4096), 1 / 2.2) * 255.0).astype(np.float32)
+
+
+def linear_to_srgb_u8(c: np.ndarray) -> np.ndarray:
+    """Linear RGB (any shape) 0..1 -> sRGB 0..255 float32 (through a 4096-entry table)."""
+    idx = (np.clip(c, 0.0, 1.0) * 4095.0 + 0.5).astype(np.int32)
+    return _GAMMA_LUT[idx]
+
+
+@dataclass
+class Skin:
+    dorsal: np.ndarray   # linear RGB
+    palm: np.ndarray
+    nail: np.ndarray
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator) -> Skin:
+        x = rng.uniform(0, len(_SKIN_SRGB) - 1)
+        i = min(int(x), len(_SKIN_SRGB) - 2)
+        f = x - i
+        c = _SKIN_SRGB[i] * (1 - f) + _SKIN_SRGB[i + 1] * f
+        c = c * (1 + rng.normal(0, 0.03, 3)) + rng.normal(0, 4)  # hue and brightness jitter
+        mix = 0.25 + 0.25 * (x / (len(_SKIN_SRGB) - 1))          # darker skin: lighter palms
+        palm = c * (1 - mix) + _PALM_SRGB * mix
+        nail = c * 0.45 + np.array([235, 200, 195]) * 0.55
+        return cls(srgb_to_linear(np.clip(c, 0, 255)), srgb_to_linear(np.clip(palm, 0, 255)),
+                   srgb_to_linear(np.clip(nail, 0, 255)))
+
+
+def random_color(rng: np.random.Generator, lo: float = 20, hi: float = 235) -> np.ndarray:
+    return rng.uniform(lo, hi, 3)
+
+
+# -- hands -----------------------------------------------------------------------------------------------
+def hand_local_surface(shape: HandShape, joints: np.ndarray) -> tuple[list, list]:
+    """Round cones [(pa, pb, ra, rb)] and ellipsoids [(centre, axes)] of a right hand in its local frame."""
+    L = shape.length
+    r = shape.radii
+    th = shape.palm_thickness
+    cones, ells = [], []
+    for f in range(5):
+        ch = [1 + 4 * f + k for k in range(4)]
+        for k in range(3):
+            a, b = joints[ch[k]], joints[ch[k + 1]]
+            ra, rb = r[f, k], r[f, k + 1]
+            if k == 2:  # the tip keypoint sits just inside the skin at the end of the finger
+                d = b - a
+                n = np.linalg.norm(d)
+                b = b - d / max(n, 1e-9) * rb * 0.6
+            cones.append((a, b, ra, rb))
+    # Palm: metacarpal cones from the wrist row to each MCP, a filler slab, the thenar and hypothenar pads.
+    base_y = np.array([-0.085, -0.03, 0.03, 0.085]) * L
+    for f in range(1, 5):
+        base = np.array([0.06 * L, base_y[f - 1], 0.0])
+        mcp = joints[1 + 4 * f]
+        cones.append((base, mcp, th, r[f, 0] * 1.08))
+    ells.append((np.array([0.21 * L, 0.03 * L, 0.004 * L]), np.diag([0.16 * L, 0.15 * L, th * 0.92])))
+    ells.append((np.array([0.16 * L, 0.135 * L, 0.012 * L]), np.diag([0.14 * L, 0.06 * L, th * 0.95])))
+    # Thenar eminence along the thumb metacarpal, pushed towards the palm centre and the palm side.
+    cmc, tmcp = joints[1], joints[2]
+    d1 = tmcp - cmc
+    ln = np.linalg.norm(d1)
+    d1 = d1 / max(ln, 1e-9)
+    inward = np.array([0.0, 1.0, 0.0]) - d1 * d1[1]
+    inward /= np.linalg.norm(inward)
+    n = np.cross(d1, inward)
+    n = n if n[2] > 0 else -n
+    centre = cmc + d1 * ln * 0.35 + inward * 0.04 * L + n * 0.01 * L
+    ells.append((centre, np.stack([d1 * ln * 0.62, inward * 0.075 * L, n * th * 1.05], 1)))
+    # Wrist: a slightly flattened bulge joining the palm to the forearm.
+    ells.append((np.array([0.02 * L, 0.0, 0.0]), np.diag([0.07 * L, 0.14 * L, th * 1.05])))
+    return cones, ells
+
+
+def add_hand(scene: Scene, shape: HandShape, joints_local: np.ndarray, R: np.ndarray, W: np.ndarray,
+             left: bool, skin: Skin, elbow: np.ndarray | None = None, sleeve: tuple | None = None) -> None:
+    """Add one hand (plus forearm) to the scene. `joints_local` is the right-hand local keypoints (21, 3);
+    R (3, 3) and W (3,) place the hand frame in the world; left hands are mirrored through y."""
+    M = R @ _MIRROR if left else R
+    scene.palm_axes.append(R[:, 2].copy())
+    ax = len(scene.palm_axes) - 1
+    mat = scene.materials.add(skin.dorsal, skin.palm, ax, spec=0.12, shininess=14.0)
+    cones, ells = hand_local_surface(shape, joints_local)
+    for a, b, ra, rb in cones:
+        scene.cone(W + M @ a, W + M @ b, ra, rb, mat)
+    for c, axes in ells:
+        scene.ellipsoid(W + M @ c, M @ axes, mat)
+    if elbow is None:
+        return
+    L = shape.length
+    u = W - elbow
+    length = np.linalg.norm(u)
+    u /= length
+    lat = R[:, 1] - u * np.dot(R[:, 1], u)
+    lat /= np.linalg.norm(lat)
+    arm = scene.materials.add(skin.dorsal, skin.dorsal, -1, spec=0.1, shininess=12.0)
+    rw, re = 0.082 * L, 0.115 * L
+    # Under a sleeve the skin stops a little after the sleeve starts; long cones are split in pieces so
+    # their screen boxes stay tight.
+    skin_end = length if sleeve is None else min(length, sleeve[0] + 1.5)
+    pieces = max(1, int(np.ceil(skin_end / 9.0)))
+    for s in (-1.0, 1.0):
+        p0 = W - u * 0.03 * L + lat * s * 0.045 * L
+        p1 = elbow + lat * s * 0.05 * L
+        for k in range(pieces):
+            f0, f1 = k / pieces * skin_end / length, (k + 1) / pieces * skin_end / length
+            scene.cone(p0 + (p1 - p0) * f0, p0 + (p1 - p0) * f1, rw + (re - rw) * f0, rw + (re - rw) * f1, arm)
+    if sleeve is not None and sleeve[0] < length:
+        start, col = sleeve
+        smat = scene.materials.add(col, col, -1, spec=0.04, shininess=6.0)
+        frac = start / length
+        pieces = max(1, int(np.ceil((length - start) / 9.0)))
+        for k in range(pieces):
+            f0 = frac + (1 - frac) * k / pieces
+            f1 = frac + (1 - frac) * (k + 1) / pieces
+            scene.cone(W - u * length * f0, W - u * length * f1, rw + (re - rw) * f0 + 0.5 + 0.4 * (f0 - frac),
+                       rw + (re - rw) * f1 + 0.5 + 0.4 * (f1 - frac), smat)
+
+
+# -- occluders -------------------------------------------------------------------------------------------
+OCCLUDER_KINDS = ("ball", "cylinder", "box")
+
+
+def sample_occluder(rng: np.random.Generator, L: float) -> dict:
+    """An occluder description in the hand's local frame (held in or in front of the palm)."""
+    kind = OCCLUDER_KINDS[int(rng.integers(len(OCCLUDER_KINDS)))]
+    col = srgb_to_linear(random_color(rng))
+    held = bool(rng.random() < 0.6)
+    if held:
+        centre = np.array([rng.uniform(0.25, 0.45) * L, rng.uniform(-0.1, 0.15) * L, rng.uniform(0.2, 0.35) * L])
+    else:  # floating near the hand, on any side
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        centre = np.array([0.45 * L, 0, 0]) + d * rng.uniform(0.35, 0.6) * L
+    q = rng.normal(size=(3, 3))
+    Rl, _ = np.linalg.qr(q)
+    if np.linalg.det(Rl) < 0:
+        Rl[:, 0] *= -1
+    size = rng.uniform(0.12, 0.25) * L
+    return {"kind": kind, "color": col, "centre": centre, "R": Rl, "size": size,
+            "aspect": rng.uniform(0.5, 1.6, 3)}
+
+
+def add_occluder(scene: Scene, occ: dict, R: np.ndarray, W: np.ndarray) -> None:
+    mat = scene.materials.add(occ["color"], occ["color"], -1, spec=0.35, shininess=40.0)
+    c = W + R @ occ["centre"]
+    Rw = R @ occ["R"]
+    s = occ["size"]
+    if occ["kind"] == "ball":
+        scene.ellipsoid(c, np.eye(3) * s, mat)
+    elif occ["kind"] == "cylinder":
+        ax = Rw[:, 0] * s * 2.0 * occ["aspect"][0]
+        scene.cone(c - ax, c + ax, s * 0.55, s * 0.55, mat)
+    else:
+        scene.box(c, Rw, s * occ["aspect"] * 0.8, mat)
+
+
+# -- lighting, background, sensor ------------------------------------------------------------------------
+def sample_lighting(rng: np.random.Generator, up: np.ndarray) -> Lighting:
+    def direction(min_up: float) -> np.ndarray:
+        while True:
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            if np.dot(d, up) >= min_up:
+                return d
+
+    tint = 1.0 + rng.normal(0, 0.04, 3)
+    return Lighting(key_dir=direction(0.1), fill_dir=direction(-0.6), key=float(rng.uniform(0.7, 1.05)),
+                    fill=float(rng.uniform(0.15, 0.4)), ambient=float(rng.uniform(0.18, 0.32)),
+                    wrap=float(rng.uniform(0.25, 0.5)), color=tint / tint.mean())
+
+
+def make_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """A random RGB uint8 background: gradient, low- and high-frequency texture and clutter shapes."""
+    w, h = int(width), int(height)
+    c0, c1 = random_color(rng, 10, 240), random_color(rng, 10, 240)
+    ang = rng.uniform(0, 2 * np.pi)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    g = (np.cos(ang) * xs / max(w, 1) + np.sin(ang) * ys / max(h, 1))
+    g = (g - g.min()) / max(float(g.max() - g.min()), 1e-6)
+    img = c0[None, None] * (1 - g[..., None]) + c1[None, None] * g[..., None]
+    low = rng.normal(0, 1, (h // 24 + 2, w // 24 + 2, 3)).astype(np.float32)
+    img += cv2.resize(low, (w, h), interpolation=cv2.INTER_CUBIC) * rng.uniform(3, 15)
+    hi = rng.normal(0, 1, (h // 2 + 1, w // 2 + 1, 1)).astype(np.float32)
+    img += cv2.resize(hi, (w, h), interpolation=cv2.INTER_LINEAR)[..., None] * rng.uniform(0, 6)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    n = int(rng.integers(3, 14))
+    scale = max(w, h)
+    for _ in range(n):
+        col = tuple(float(v) for v in random_color(rng, 0, 255))
+        kind = int(rng.integers(4))
+        cx, cy = int(rng.integers(0, w)), int(rng.integers(0, h))
+        sz = int(rng.uniform(0.03, 0.3) * scale)
+        thick = -1 if rng.random() < 0.6 else int(rng.integers(1, 6))
+        if kind == 0:
+            cv2.rectangle(img, (cx - sz, cy - sz // 2), (cx + sz, cy + sz // 2), col, thick)
+        elif kind == 1:
+            cv2.circle(img, (cx, cy), max(sz // 2, 1), col, thick)
+        elif kind == 2:
+            cv2.line(img, (cx, cy), (int(rng.integers(0, w)), int(rng.integers(0, h))), col,
+                     int(rng.integers(1, 8)))
+        else:
+            pts = (np.array([cx, cy]) + rng.normal(0, sz / 2, (5, 2))).astype(np.int32)
+            cv2.fillPoly(img, [pts], col)
+    sigma = rng.uniform(0.3, 2.0)
+    return cv2.GaussianBlur(img, (0, 0), sigma)
+
+
+@dataclass
+class Sensor:
+    """Per-camera sensor: gain, white balance, noise level and defocus blur."""
+
+    gain: float
+    wb: np.ndarray
+    noise: float
+    blur: float
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator) -> Sensor:
+        return cls(gain=float(rng.uniform(0.85, 1.15)), wb=1.0 + rng.normal(0, 0.03, 3),
+                   noise=float(rng.uniform(1.0, 5.0)), blur=float(rng.uniform(0.0, 0.9)))
+
+
+def composite(background: np.ndarray, box, color: np.ndarray | None, alpha: np.ndarray | None) -> np.ndarray:
+    """Paste a rendered region (linear colour, coverage) over a float32 sRGB background; returns a new array."""
+    img = background.astype(np.float32, copy=True)
+    if box is None:
+        return img
+    x0, y0, x1, y1 = box
+    srgb = linear_to_srgb_u8(color)
+    a = alpha[..., None]
+    reg = img[y0:y1, x0:x1]
+    reg += (srgb - reg) * a
+    return img
+
+
+def apply_sensor(img: np.ndarray, sensor: Sensor, noise_pool: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Gain, white balance, defocus blur and sensor noise (from a pre-drawn pool at a random offset) -> uint8."""
+    h, w = img.shape[:2]
+    img = cv2.multiply(img.reshape(h, w * 3),
+                       np.tile((sensor.gain * sensor.wb).astype(np.float32), w)[None].repeat(h, 0))
+    img = img.reshape(h, w, 3)
+    if sensor.blur > 0.25:
+        img = cv2.GaussianBlur(img, (0, 0), sensor.blur)
+    ph, pw = noise_pool.shape[:2]
+    oy, ox = int(rng.integers(0, ph - h + 1)), int(rng.integers(0, pw - w + 1))
+    noisy = cv2.scaleAdd(np.ascontiguousarray(noise_pool[oy:oy + h, ox:ox + w]), sensor.noise, img)
+    return np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+
+
+def noise_pool(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    return rng.normal(0, 1, (height + 32, width + 32, 3)).astype(np.float32)

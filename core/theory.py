@@ -96,21 +96,27 @@ def _log_pmf_grid(N: np.ndarray, p: np.ndarray, j: np.ndarray) -> np.ndarray:
 
 
 def _log_tail_sum(k: np.ndarray, N: np.ndarray, p: np.ndarray, upper: bool) -> np.ndarray:
-    """log Σ_{j≥k} pmf (upper) or log Σ_{j<k} pmf (lower), for 1-d arrays; chunked to bound memory."""
+    """log Σ_{j≥k} pmf (upper) or log Σ_{j<k} pmf (lower), for 1-d arrays; chunked to bound memory.
+
+    Callers sum the side away from the mean (upper only where k ≥ N·p, lower only where k ≤ N·p), so the terms
+    fall off from the first one at least like a Gaussian of the binomial's standard deviation sd = √(N p (1−p)), and
+    faster than geometrically once past it. Summation stops after 40 + 15·sd terms: what is dropped is below
+    exp(−100) of the first term, far under double precision, so the result is exact to rounding.
+    """
     out = np.empty(k.shape, dtype=np.float64)
     if k.size == 0:
         return out
-    terms = int(N.max()) + 1
-    chunk = max(1, _MAX_GRID // terms)
+    avail = (N - k + 1) if upper else k
+    sd = np.sqrt(N * p * (1.0 - p))
+    length = np.minimum(avail, np.ceil(40.0 + 15.0 * sd).astype(np.int64))
+    chunk = max(1, _MAX_GRID // max(1, int(length.max())))
     for s in range(0, k.size, chunk):
         sl = slice(s, s + chunk)
-        Nc, pc, kc = N[sl, None], p[sl, None], k[sl, None]
-        # Only the terms on the summed side are needed: j in [k, N] (upper) or [0, k−1] (lower).
-        lo = int(kc.min()) if upper else 0
-        hi = int(Nc.max()) if upper else int(kc.max()) - 1
-        j = np.arange(lo, hi + 1)[None, :]
-        lp = _log_pmf_grid(Nc, pc, j)
-        keep = (j >= kc) if upper else (j < kc)
+        Nc, pc, kc, lc = N[sl, None], p[sl, None], k[sl, None], length[sl, None]
+        m = np.arange(int(lc.max()))[None, :]
+        j = (kc + m) if upper else (kc - 1 - m)
+        keep = m < lc
+        lp = _log_pmf_grid(Nc, pc, np.where(keep, j, 0))
         lp = np.where(keep, lp, -np.inf)
         with np.errstate(divide="ignore", invalid="ignore"):
             out[sl] = logsumexp(lp, axis=1)
@@ -429,11 +435,13 @@ def random_detections(rig: Rig, trials: int, rng: np.random.Generator) -> np.nda
 
 
 def monte_carlo_false_triangulation(rig: Rig, inliers: int, sigma: float, trials: int, *, seed: int = 0,
-                                    triangulator: Callable | None = None, batch: int = 2000) -> MonteCarlo:
+                                    triangulator: Callable | None = None, all_pairs: bool = True,
+                                    batch: int = 2000) -> MonteCarlo:
     """Fraction of uniform random detections (one per view, confidence 1) that the triangulator accepts.
 
     The triangulator defaults to `core.triangulate.triangulate` run per point (groups="points") with
-    min_inliers = n and threshold σ, evaluating every view pair as a hypothesis when it accepts `max_hypotheses`.
+    min_inliers = n and threshold σ. With `all_pairs` every view pair is a RANSAC hypothesis (when the triangulator
+    takes `max_hypotheses`), which is what Result 1 counts; all_pairs=False keeps the triangulator's default budget.
     The images must be square (w × w) for the comparison with Result 1 to make sense.
     """
     V = len(rig)
@@ -447,8 +455,9 @@ def monte_carlo_false_triangulation(rig: Rig, inliers: int, sigma: float, trials
         from core.triangulate import triangulate as triangulator  # lazy: keeps the analytic part importable alone
     kwargs = dict(conf_threshold=0.2, sigma=float(sigma), min_inliers=int(inliers), groups="points")
     params = inspect.signature(triangulator).parameters
-    if "max_hypotheses" in params:
-        kwargs["max_hypotheses"] = V * (V - 1) // 2
+    if all_pairs and "max_hypotheses" in params:
+        # Generous on purpose: core.triangulate tries every pair only while C(V, 2) <= max_hypotheses / 4.
+        kwargs["max_hypotheses"] = 4 * (V * (V - 1) // 2)
     if "seed" in params:
         kwargs["seed"] = seed
     rng = np.random.default_rng(seed)

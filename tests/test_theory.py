@@ -26,9 +26,10 @@ def _exact_sf(k: int, N: int, p: float, dps: int = 60):
 # -- exact binomial tails -------------------------------------------------------------------------------------------
 def test_log_binom_sf_matches_scipy_on_moderate_values():
     rng = np.random.default_rng(0)
-    N = rng.integers(0, 200, 3000)
-    k = rng.integers(-2, 205, 3000)
+    N = rng.integers(0, 501, 3000)
+    k = rng.integers(-2, 505, 3000)
     p = rng.random(3000) ** 2
+    k[:500] = np.round(N[:500] * p[:500]) + rng.integers(-3, 4, 500)  # around the mean, where both sides matter
     ours = th.binom_sf(k, N, p)
     ref = binom.sf(k - 1, N, p)  # scipy's sf is Pr(X > k − 1) = Pr(X ≥ k)
     m = ref > 1e-200  # scipy itself loses digits deep in the subnormal-adjacent range

@@ -124,8 +124,8 @@ def _probe_jpeg(f, size: int) -> tuple[str, int | None, int | None, str | None]:
             h, w = struct.unpack(">HH", body[1:5])
             break
         f.seek(length - 2, 1)
-    f.seek(max(0, size - 64))
-    if b"\xff\xd9" not in f.read(64):
+    f.seek(max(0, size - 1024))  # some writers pad or append a little after EOI
+    if b"\xff\xd9" not in f.read(1024):
         return "corrupt", w, h, "truncated JPEG (no end-of-image marker)"
     if not w or not h:
         return "corrupt", w, h, f"JPEG frame header gives size {w}x{h}"

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Connection, Engine, create_engine, event, func, inspect, select, tuple_, update
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import StaticPool
 
@@ -291,7 +292,11 @@ class Store:
         self.engine = _make_engine(self.url)
         self._read = sessionmaker(bind=self.engine, expire_on_commit=False)
         self._write = sessionmaker(bind=self.engine.execution_options(mvboot_write=True), expire_on_commit=False)
-        self._check_schema(create)
+        try:
+            self._check_schema(create)
+        except DBAPIError as exc:
+            self.engine.dispose()
+            raise StoreError(f"{self.url}: cannot open the database: {exc.orig}") from None
 
     @classmethod
     def open(cls, db: str | os.PathLike | None = None, create: bool = True) -> Store:

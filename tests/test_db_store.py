@@ -443,3 +443,12 @@ def test_processes_never_share_a_candidate(tmp_path):
     ids = [int(x) for out in outs for x in out.split()]
     assert len(ids) == 60 and len(set(ids)) == 60
     assert len(store.effective_verdicts(rnd.id)) == 60
+
+
+def test_not_a_database_file(tmp_path):
+    bad = tmp_path / "text.db"
+    bad.write_text("hello, this is not SQLite" * 100)
+    with pytest.raises(StoreError, match="cannot open the database"):
+        Store(bad)
+    with pytest.raises(StoreError, match="cannot open"):
+        Store(tmp_path / "no" / "such" / "dir" / "m.db")

@@ -1,0 +1,188 @@
+"""`mvboot round start|finish|report`, `mvboot review --auto`, `mvboot bootstrap --rounds K --auto`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from app.commands.store import add_db_argument, open_store
+
+_PARAM_FLAGS = {  # CLI flag -> BootstrapParams field
+    "window": int, "n_best": int, "conf_threshold": float, "sigma": float, "min_inliers": int,
+    "min_avg_inliers": float, "max_avg_reproj_px": float, "min_keypoints": int, "hand_size_m": float,
+}
+
+
+class TqdmProgress:
+    """progress(stage, done, total) drawn as one tqdm bar per stage."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled
+        self.bars: dict[str, object] = {}
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+
+        bar = self.bars.get(stage)
+        if bar is None or bar.total != total:
+            if bar is not None:
+                bar.close()
+            bar = self.bars[stage] = tqdm(total=total, desc=stage, unit="it", leave=False, file=sys.stderr)
+        bar.n = done
+        bar.refresh()
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+        self.bars.clear()
+
+
+def _params(args) -> dict:
+    return {k: getattr(args, k) for k in _PARAM_FLAGS if getattr(args, k, None) is not None}
+
+
+def _add_params(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("round parameters (defaults: the paper's)")
+    for name, typ in _PARAM_FLAGS.items():
+        g.add_argument("--" + name.replace("_", "-"), dest=name, type=typ, default=None)
+    p.add_argument("--hands", default="right", help="comma-separated: right,left")
+    p.add_argument("--capture", type=int, action="append", default=None, help="capture id (repeat; default all)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("round", help="one bootstrapping round: start (detect, triangulate, rank) or finish")
+    sub = p.add_subparsers(dest="round_command", metavar="ACTION", required=True)
+    q = sub.add_parser("start", help="detect every view, triangulate per finger, filter, score, queue the N best")
+    add_db_argument(q)
+    q.add_argument("--round", type=int, default=None, help="round index (default: the latest open, else next)")
+    q.add_argument("--model", default=None, help="detector: model id, name or checkpoint path (default: previous)")
+    _add_params(q)
+    q.set_defaults(func=cmd_round_start)
+    q = sub.add_parser("finish", help="build T_{i+1} from accepted frames and train d_{i+1} on T0 ∪ T_{i+1}")
+    add_db_argument(q)
+    q.add_argument("--round", type=int, default=None)
+    q.add_argument("--epochs", type=int, default=4)
+    q.add_argument("--eval-capture", type=int, action="append", default=None,
+                   help="synthetic capture id to measure PCK before/after on (repeat)")
+    q.add_argument("--no-progress", action="store_true")
+    q.set_defaults(func=cmd_round_finish)
+    q = sub.add_parser("report", help="shadow mode: labels and false triangulations against ground truth")
+    add_db_argument(q)
+    q.add_argument("--round", type=int, default=None)
+    q.set_defaults(func=cmd_round_report)
+
+    p = subparsers.add_parser("review", help="review the round's queue (interactive review: `mvboot serve`)")
+    add_db_argument(p)
+    p.add_argument("--auto", action="store_true", help="verdicts from the filters alone (headless runs)")
+    p.add_argument("--round", type=int, default=None)
+    p.add_argument("--reviewer", default="auto")
+    p.set_defaults(func=cmd_review)
+
+    p = subparsers.add_parser("bootstrap", help="K rounds of start, review and finish")
+    add_db_argument(p)
+    p.add_argument("--rounds", type=int, default=1)
+    p.add_argument("--auto", action="store_true", help="review by the filters alone (required for now)")
+    p.add_argument("--model", default=None, help="d0 for the first round (model id, name or checkpoint path)")
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--eval-capture", type=int, action="append", default=None)
+    _add_params(p)
+    p.set_defaults(func=cmd_bootstrap)
+
+
+def _hands(args) -> tuple[str, ...]:
+    hands = tuple(h.strip() for h in args.hands.split(",") if h.strip())
+    bad = [h for h in hands if h not in ("right", "left")]
+    if bad or not hands:
+        raise ValueError(f"--hands {args.hands!r}: use right, left or right,left")
+    return hands
+
+
+def _print_round(rnd) -> None:
+    print(json.dumps({"round": rnd.index, "status": rnd.status, "model_in": rnd.model_in_id,
+                      "model_out": rnd.model_out_id, "counts": rnd.counts, "metrics": rnd.metrics}, indent=1))
+
+
+def cmd_round_start(args) -> int:
+    from app import pipeline
+
+    prog = TqdmProgress(not args.no_progress)
+    with open_store(args) as store:
+        try:
+            rnd = pipeline.start_round(store, round_index=args.round, model=args.model, capture_ids=args.capture,
+                                       params=_params(args), hands=_hands(args), progress=prog)
+        except pipeline.PipelineError as exc:
+            raise ValueError(str(exc)) from None
+        finally:
+            prog.close()
+        _print_round(rnd)
+    return 0
+
+
+def cmd_round_finish(args) -> int:
+    from app import pipeline
+
+    prog = TqdmProgress(not args.no_progress)
+    with open_store(args) as store:
+        try:
+            rnd = pipeline.finish_round(store, args.round, epochs=args.epochs, progress=prog,
+                                        eval_capture_ids=args.eval_capture)
+        except pipeline.PipelineError as exc:
+            raise ValueError(str(exc)) from None
+        finally:
+            prog.close()
+        _print_round(rnd)
+    return 0
+
+
+def cmd_round_report(args) -> int:
+    from app import pipeline
+
+    with open_store(args) as store:
+        rnd = store.get_round(args.round) if args.round is not None else store.get_round()
+        if rnd is None:
+            raise ValueError("no round yet")
+        print(json.dumps(pipeline.shadow_report(store, rnd.index), indent=1))
+    return 0
+
+
+def cmd_review(args) -> int:
+    from app import pipeline
+
+    if not args.auto:
+        print("interactive review runs in the browser: mvboot serve --db PATH", file=sys.stderr)
+        return 2
+    with open_store(args) as store:
+        try:
+            out = pipeline.auto_review(store, args.round, reviewer=args.reviewer)
+        except pipeline.PipelineError as exc:
+            raise ValueError(str(exc)) from None
+        print(json.dumps(out))
+    return 0
+
+
+def cmd_bootstrap(args) -> int:
+    from app import pipeline
+
+    if not args.auto:
+        raise ValueError("bootstrap without --auto needs a person: run `mvboot round start`, review in "
+                         "`mvboot serve`, then `mvboot round finish`")
+    prog = TqdmProgress(not getattr(args, "no_progress", False))
+    with open_store(args) as store:
+        try:
+            for k in range(args.rounds):
+                rnd = pipeline.start_round(store, model=args.model if k == 0 else None, capture_ids=args.capture,
+                                           params=_params(args), hands=_hands(args), progress=prog)
+                pipeline.auto_review(store, rnd.index)
+                rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, progress=prog,
+                                            eval_capture_ids=args.eval_capture)
+                prog.close()
+                _print_round(rnd)
+        except pipeline.PipelineError as exc:
+            raise ValueError(str(exc)) from None
+        finally:
+            prog.close()
+    return 0

@@ -1,0 +1,580 @@
+"""Bootstrapping rounds end to end: the store, the detector and core/bootstrap's pure steps wired together.
+
+Used by the CLI (`mvboot round start|finish`, `review --auto`, `bootstrap`) and by the UI's Retrain button.
+Round i takes detector d_i; its accepted frames become labels T_{i+1}; finishing it trains d_{i+1} on T0 ∪ T_{i+1}
+(paper, Algorithm 1), fine-tuning from d_i. Every step is resumable and idempotent:
+- detection stores its results batch by batch and skips images the model already detected;
+- triangulation is redone only while no verdict exists for the round;
+- labels reuse identical rows; training resumes from its own per-epoch checkpoint.
+
+Progress callbacks are `progress(stage, done, total)`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from core.bootstrap import (
+    HANDS,
+    BootstrapParams,
+    boxes_from_centers,
+    detect_views,
+    false_triangulations,
+    finger_mask,
+    hand_centers_from_body,
+    hand_centers_from_points,
+    label_errors,
+    reprojected_labels,
+    triangulate_and_rank,
+    usable_boxes,
+)
+from core.skeleton import FINGER_NAMES, FINGERS, NUM_KEYPOINTS
+from core.train import Sample, TrainConfig, train
+from db.store import Store, StoreError
+
+log = logging.getLogger("mvboot.pipeline")
+Progress = Callable[[str, int, int], None]
+
+_DETECTORS: dict[tuple[str, float], Any] = {}
+_DETECTOR_LOCK = threading.Lock()
+
+
+class PipelineError(RuntimeError):
+    """A round cannot proceed (no model, no capture, wrong state); the message says what to do."""
+
+
+# -- models -------------------------------------------------------------------------------------------------------
+def resolve_model(store: Store, model: int | str | None, round_index: int | None = None):
+    """A model row from an id, a registered name, or a checkpoint path (registered on first use).
+
+    None: the output model of the previous round, else the most recently registered model."""
+    if model is None:
+        prev = [r for r in store.rounds() if round_index is None or r.index < round_index]
+        for r in reversed(prev):
+            if r.model_out_id is not None:
+                return store.get_model(int(r.model_out_id))
+            if r.model_in_id is not None and round_index is None:
+                return store.get_model(int(r.model_in_id))
+        models = store.models()
+        if not models:
+            raise PipelineError("no detector registered: pass --model PATH (e.g. static/d0.pt)")
+        return models[-1]
+    if isinstance(model, int) or (isinstance(model, str) and model.isdigit()):
+        m = store.get_model(int(model))
+        if m is None:
+            raise PipelineError(f"no model with id {model}")
+        return m
+    m = store.get_model(str(model))
+    if m is not None:
+        return m
+    path = Path(str(model)).expanduser()
+    if not path.is_file():
+        raise PipelineError(f"{model}: neither a registered model nor a checkpoint file")
+    same = [m for m in store.models() if m.path and Path(m.path) == path.resolve()]
+    if same:
+        return same[-1]
+    from core.detector.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path)  # ValueError naming the file if it is not a detector checkpoint
+    arch = getattr(ckpt.get("config"), "arch", None)
+    name = path.stem
+    if store.get_model(name) is not None:  # another file with the same stem
+        name = f"{path.stem}-{abs(hash(str(path.resolve()))) % 10**6}"
+    return store.add_model(name, path=str(path.resolve()), architecture=arch,
+                           training_set={"source": "checkpoint file"}, metrics=ckpt.get("metrics") or {})
+
+
+def load_detector(model_row, threads: int | None = None):
+    """The model's Detector, cached by checkpoint path and modification time."""
+    from core.detector import Detector
+
+    if not model_row.path:
+        raise PipelineError(f"model {model_row.name!r} has no checkpoint path")
+    path = Path(model_row.path)
+    if not path.is_file():
+        raise PipelineError(f"{path}: checkpoint of model {model_row.name!r} is missing")
+    key = (str(path.resolve()), path.stat().st_mtime)
+    with _DETECTOR_LOCK:
+        if key not in _DETECTORS:
+            _DETECTORS[key] = Detector.load(path, threads=threads)
+        return _DETECTORS[key]
+
+
+# -- images ---------------------------------------------------------------------------------------------------------
+def read_rgb(path: str | None) -> np.ndarray | None:
+    """An image file as RGB uint8, or None if it is missing or cannot be decoded."""
+    if not path:
+        return None
+    im = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return None if im is None else cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
+
+
+def _image_reader(store: Store, grid, rows: np.ndarray):
+    """read_image(f, v) over grid rows `rows`, marking missing or corrupt images in the store (and skipping them)."""
+
+    def read(f: int, v: int) -> np.ndarray | None:
+        fi = int(rows[f])
+        if not grid.ok[fi, v]:
+            return None
+        im = read_rgb(grid.paths[fi][v])
+        if im is None:
+            image_id = int(grid.image_ids[fi, v])
+            log.warning("image %s is missing or corrupt; skipped", grid.paths[fi][v])
+            store.mark_image(image_id, "corrupt", "could not be decoded when detecting")
+            grid.ok[fi, v] = False
+        return im
+
+    return read
+
+
+# -- a. detection ---------------------------------------------------------------------------------------------------
+def _bodies_on_grid(store: Store, capture_id: int, frame_ids: np.ndarray, person: int = 0) -> np.ndarray | None:
+    """coco19 bodies (F, 19, 4) on the frame axis (NaN rows where a frame has none), or None without any."""
+    bodies = store.get_bodies(capture_id)
+    if not bodies:
+        return None
+    out = np.full((len(frame_ids), 19, 4), np.nan)
+    for i, fid in enumerate(frame_ids):
+        got = bodies.get(int(fid))
+        if got is not None and len(got[0]) > person:
+            out[i] = got[1][person]
+    return out
+
+
+def _box_corners(boxes: np.ndarray) -> np.ndarray:
+    """(cx, cy, side) → (x0, y0, x1, y1)."""
+    half = boxes[..., 2:3] / 2
+    return np.concatenate([boxes[..., :2] - half, boxes[..., :2] + half], axis=-1)
+
+
+def detect_capture(store: Store, model_row, capture_id: int, params: BootstrapParams, *, hand: str = "right",
+                   progress: Progress | None = None, batch_frames: int = 4) -> int:
+    """Detect `hand` in every view of every frame of a capture with the model, storing results as it goes.
+
+    Boxes come from the body (paper rule) where a frame has one, else from the previous frame's 3D hand
+    (triangulated on the fly) with a metric hand size. Frames whose views are all detected already are skipped.
+    Returns the number of images detected now."""
+    rig = store.rig(capture_id)
+    cap = store.get_capture(capture_id)
+    unit_m = float(cap.unit_m or 0.01)
+    grid = store.image_grid(capture_id)
+    F, V = grid.image_ids.shape
+    hand_i = HANDS.index(hand)
+    done_ids = store.detected_image_ids(model_row.id, capture_id, hand=hand_i)
+    have = np.isin(grid.image_ids, list(done_ids)) | ~grid.ok
+    todo_frames = np.flatnonzero(~have.all(axis=1))
+    if not len(todo_frames):
+        return 0
+    detector = load_detector(model_row)
+    body = _bodies_on_grid(store, capture_id, grid.frame_ids)
+    centers = np.full((F, 3), np.nan)
+    if body is not None:
+        centers = hand_centers_from_body(body, hand)
+
+    def detect(images, boxes, h):
+        return detector.detect(images, boxes, h)
+
+    n_done = 0
+    prev_center = None
+    total = len(todo_frames)
+    i = 0
+    while i < total:
+        # Frames with body boxes go in batches; others are tracked one by one from the last 3D hand.
+        f0 = todo_frames[i]
+        if np.isfinite(centers[f0]).all():
+            batch = [f for f in todo_frames[i:i + batch_frames] if np.isfinite(centers[f]).all()]
+            c = centers[batch]
+        else:
+            batch = [f0]
+            c = (prev_center if prev_center is not None else _last_known_center(store, model_row, capture_id,
+                                                                                 hand_i, f0, grid, rig, params))[None]
+        rows = np.array(batch)
+        boxes = boxes_from_centers(rig, c, params, unit_m)  # (b, V, 3)
+        if not np.isfinite(c).all():  # nothing to go on: look at the whole image
+            boxes = _whole_image_boxes(rig, len(batch))
+        boxes = np.where(usable_boxes(boxes, rig.sizes)[..., None], boxes, np.nan)
+        boxes = np.where(have[rows][..., None], np.nan, boxes)  # skip views done before
+        kp, cf, ok = detect_views(detect, _image_reader(store, grid, rows), boxes, hand)
+        sel = np.argwhere(ok)
+        if len(sel):
+            img_ids = grid.image_ids[rows[sel[:, 0]], sel[:, 1]]
+            store.bulk_add_detections(model_row.id, img_ids, kp[sel[:, 0], sel[:, 1]], cf[sel[:, 0], sel[:, 1]],
+                                      _box_corners(boxes[sel[:, 0], sel[:, 1]]), hands=hand_i)
+            n_done += len(sel)
+        if body is None or not np.isfinite(centers[batch[-1]]).all():
+            prev_center = _track_center(kp[-1:], cf[-1:], rig, params, prev_center)
+        i += len(batch)
+        if progress:
+            progress("detect", i, total)
+    return n_done
+
+
+def _whole_image_boxes(rig, n: int) -> np.ndarray:
+    side = np.minimum(rig.sizes[:, 0], rig.sizes[:, 1]).astype(np.float64)
+    b = np.stack([(rig.sizes[:, 0] - 1) / 2.0, (rig.sizes[:, 1] - 1) / 2.0, side], axis=-1)
+    return np.broadcast_to(b, (n, len(rig), 3)).copy()
+
+
+def _track_center(kp, cf, rig, params: BootstrapParams, fallback):
+    from core.triangulate import triangulate
+
+    tri = triangulate(kp, cf, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
+                      min_inliers=params.min_inliers, groups=params.groups)
+    c = hand_centers_from_points(tri.points3d)[0]
+    return c if np.isfinite(c).all() else fallback
+
+
+def _last_known_center(store, model_row, capture_id, hand_i, f0, grid, rig, params):
+    """When resuming a tracked capture: the 3D hand of the frame before `f0` from stored detections."""
+    if f0 == 0:
+        return np.full(3, np.nan)
+    det = store.get_detections(capture_id, model_row.id, hand=hand_i, frame_ids=[int(grid.frame_ids[f0 - 1])])
+    c = _track_center(det.keypoints.astype(np.float64), det.confidence.astype(np.float64), rig, params, None)
+    return c if c is not None else np.full(3, np.nan)
+
+
+# -- rounds ---------------------------------------------------------------------------------------------------------
+def _capture_ids(store: Store, capture_ids: Sequence[int] | None) -> list[int]:
+    caps = [c.id for c in store.captures() if c.kind in ("panoptic", "synthetic", "videos")]
+    if capture_ids:
+        missing = set(int(c) for c in capture_ids) - set(caps)
+        if missing:
+            raise PipelineError(f"no multiview capture with id {sorted(missing)}")
+        caps = [int(c) for c in capture_ids]
+    if not caps:
+        raise PipelineError("no multiview capture in the store: run `mvboot import panoptic DIR` first")
+    return caps
+
+
+def _open_round(store: Store, round_index: int | None):
+    if round_index is not None:
+        r = store.get_round(round_index)
+        if r is None:
+            raise PipelineError(f"no round {round_index}")
+        return r
+    r = store.get_round()
+    if r is None:
+        raise PipelineError("no round yet: run `mvboot round start`")
+    return r
+
+
+def start_round(store: Store, *, round_index: int | None = None, model: int | str | None = None,
+                capture_ids: Sequence[int] | None = None, params: BootstrapParams | dict | None = None,
+                hands: Sequence[str] = ("right",), progress: Progress | None = None):
+    """Steps a–d for round `round_index` (default: resume the latest unfinished round, else open the next).
+
+    Detects with the round's input model, triangulates per finger, filters, scores, and sets the review queue.
+    Rerunning continues an interrupted detection and recomputes the queue while no verdict exists."""
+    latest = store.get_round()
+    if round_index is None:
+        round_index = latest.index if latest is not None and latest.status not in ("finished",) else (
+            0 if latest is None else latest.index + 1)
+    existing = store.get_round(round_index)
+    if existing is not None and existing.status == "finished":
+        raise PipelineError(f"round {round_index} is finished; start round {round_index + 1}")
+    if isinstance(params, dict) or params is None:
+        base = existing.params if existing is not None else {}
+        p = BootstrapParams.from_dict({**(base or {}), **(params or {})})
+    else:
+        p = params
+    if existing is not None and existing.model_in_id is not None and model is None:
+        model_row = store.get_model(int(existing.model_in_id))
+    else:
+        model_row = resolve_model(store, model, round_index)
+    rnd = store.add_round(round_index, model_in_id=model_row.id, params=p.to_dict())
+    store.update_round(rnd.id, status="detecting", model_in_id=model_row.id, params={**p.to_dict(),
+                                                                                  "hands": list(hands)})
+    caps = _capture_ids(store, capture_ids)
+    reviewed = bool(store.effective_verdicts(rnd.id))
+    queue: list[tuple[float, int, int, int]] = []  # (score, frame id, hand, triangulation id)
+    counts: dict[str, Any] = {"frames": 0, "triangulated": 0, "passed": 0, "rejected_by": {}}
+    for cid in caps:
+        for hand in hands:
+            detect_capture(store, model_row, cid, p, hand=hand, progress=progress)
+            if reviewed:
+                continue  # the queue is under review: keep its triangulations as they are
+            res, det = _triangulate_capture(store, model_row, cid, p, hand)
+            if progress:
+                progress("triangulate", 1, 1)
+            recs = res.filters.as_records()
+            tri_ids = store.add_triangulations(
+                rnd.id, det.frame_ids, res.tri.points3d, res.tri.inliers, res.tri.reproj_error, res.scores,
+                res.filters.passed, recs, residuals=res.tri.residuals, hands=HANDS.index(hand))
+            counts["frames"] += len(det.frame_ids)
+            counts["triangulated"] += int((res.tri.valid.sum(axis=1) > 0).sum())
+            counts["passed"] += int(res.filters.passed.sum())
+            for name, ok in res.filters.ok.items():
+                counts["rejected_by"][name] = counts["rejected_by"].get(name, 0) + int((~ok).sum())
+            queue += [(float(res.scores[i]), int(det.frame_ids[i]), HANDS.index(hand), tri_ids[i])
+                      for i in res.queue]
+    if not reviewed:
+        queue.sort(key=lambda q: -q[0])
+        store.set_candidates(rnd.id, [q[1] for q in queue], np.arange(len(queue)), hands=[q[2] for q in queue],
+                             triangulation_ids=[q[3] for q in queue])
+        counts["candidates"] = len(queue)
+        store.update_round(rnd.id, counts=counts)
+    return store.update_round(rnd.id, status="review")
+
+
+def _triangulate_capture(store: Store, model_row, capture_id: int, p: BootstrapParams, hand: str):
+    rig = store.rig(capture_id)
+    cap = store.get_capture(capture_id)
+    det = store.get_detections(capture_id, model_row.id, hand=HANDS.index(hand))
+    # The synthetic renderer draws no torso or head, so its body joints cannot occlude anything.
+    body = None if cap.kind == "synthetic" else _bodies_on_grid(store, capture_id, det.frame_ids)
+    res = triangulate_and_rank(det.keypoints.astype(np.float64), det.confidence.astype(np.float64), rig,
+                               det.frame_numbers, p, float(cap.unit_m or 0.01), body=body, hand=hand)
+    return res, det
+
+
+def auto_review(store: Store, round_index: int | None = None, reviewer: str = "auto") -> dict[str, int]:
+    """Verdicts from the filters alone for every open candidate: accept those that passed, reject the rest."""
+    rnd = _open_round(store, round_index)
+    open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
+    if not open_c:
+        return {"accepted": 0, "rejected": 0}
+    tris = store.get_triangulations(rnd.id, ids=[c.triangulation_id for c in open_c if c.triangulation_id])
+    passed = dict(zip(tris.ids.tolist(), tris.passed.tolist(), strict=True))
+    decisions = ["accept" if passed.get(c.triangulation_id, False) else "reject" for c in open_c]
+    reasons = ["filters passed" if d == "accept" else "filters failed" for d in decisions]
+    store.add_verdicts([c.id for c in open_c], reviewer, decisions, reasons=reasons)
+    return {"accepted": decisions.count("accept"), "rejected": decisions.count("reject")}
+
+
+# -- e. labels and training -----------------------------------------------------------------------------------------
+def build_labels(store: Store, round_index: int | None = None, created_by: str = "bootstrap") -> int:
+    """T_{i+1}: accepted 3D hands reprojected into every view where triangulated, in the image and not occluded;
+    rejected fingers get weight 0. Idempotent. Returns the number of labels (images) written."""
+    rnd = _open_round(store, round_index)
+    accepted = store.effective_verdicts(rnd.id, decisions=["accept"])
+    if not accepted:
+        return 0
+    tris = store.get_triangulations(rnd.id, ids=[v.triangulation_id for v in accepted if v.triangulation_id])
+    by_id = {int(t): i for i, t in enumerate(tris.ids)}
+    total = 0
+    for cid in np.unique(tris.capture_ids):
+        rig = store.rig(int(cid))
+        cap = store.get_capture(int(cid))
+        grid = store.image_grid(int(cid))
+        row_of = {int(f): i for i, f in enumerate(grid.frame_ids)}
+        sel = [(v, by_id[v.triangulation_id]) for v in accepted
+               if v.triangulation_id in by_id and tris.capture_ids[by_id[v.triangulation_id]] == cid]
+        if not sel:
+            continue
+        idx = np.array([i for _, i in sel])
+        rej = np.array([[name in (v.rejected_fingers or {}) for name in FINGER_NAMES] for v, _ in sel])
+        body = None
+        if cap.kind != "synthetic":
+            body = _bodies_on_grid(store, int(cid), tris.frame_ids[idx])
+        from core.bootstrap import occlusion_by_body
+
+        occ = occlusion_by_body(rig, tris.points[idx], body, "right", float(cap.unit_m or 0.01),
+                                BootstrapParams.from_dict(rnd.params))
+        kp, w, vis = reprojected_labels(rig, tris.points[idx], occ, finger_mask(rej))
+        rows = np.array([row_of[int(f)] for f in tris.frame_ids[idx]])
+        img = grid.image_ids[rows]  # (n, V)
+        use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)
+        n, V = img.shape
+        fi, vi = np.nonzero(use)
+        if not len(fi):
+            continue
+        store.add_labels(img[fi, vi], kp[fi, vi], w[fi, vi], vis[fi, vi], source="bootstrap",
+                         round_index=rnd.index + 1, triangulation_ids=[int(tris.ids[idx[f]]) for f in fi],
+                         verdict_ids=[sel[f][0].verdict_id for f in fi], created_by=created_by,
+                         hands=[int(tris.hands[idx[f]]) for f in fi])
+        total += len(fi)
+    return total
+
+
+def samples_from_labels(labels) -> list[Sample]:
+    """core.train samples from the store's LabelArrays."""
+    out = []
+    for i in range(len(labels.label_ids)):
+        kp = np.where(labels.weight[i][:, None] > 0, labels.keypoints[i], np.nan)
+        if not np.isfinite(kp).any():
+            continue
+        out.append(Sample(labels.paths[i], kp, labels.weight[i], hand=HANDS[int(labels.hands[i])],
+                          meta={"label_id": int(labels.label_ids[i]), "source": labels.sources[i]}))
+    return out
+
+
+def default_train_config(epochs: int = 4, **kw) -> TrainConfig:
+    return TrainConfig(epochs=epochs, **kw)
+
+
+def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 4, out_dir: str | Path | None = None,
+                 config: TrainConfig | None = None, progress: Progress | None = None,
+                 eval_capture_ids: Sequence[int] | None = None, max_samples: int | None = None):
+    """Step e: build T_{i+1} and train d_{i+1} on T0 ∪ T_{i+1}, fine-tuning from d_i. The round is finished only
+    when training succeeded; a failure leaves it in review with the error recorded and d_i still in use."""
+    rnd = _open_round(store, round_index)
+    if rnd.status == "finished":
+        return rnd
+    open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
+    n_labels = build_labels(store, rnd.index)
+    model_in = store.get_model(int(rnd.model_in_id))
+    labels = store.training_labels(rounds=[rnd.index + 1], manual=True)
+    samples = samples_from_labels(labels)
+    if max_samples is not None and len(samples) > max_samples:
+        keep = np.random.default_rng(rnd.index).choice(len(samples), max_samples, replace=False)
+        samples = [samples[i] for i in np.sort(keep)]
+    if not samples:
+        raise PipelineError(f"round {rnd.index}: no training labels (accept some frames, or import T0)")
+    out_dir = Path(out_dir) if out_dir else Path(model_in.path).resolve().parent
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out = out_dir / f"d{rnd.index + 1}.pt"
+    cfg = config or default_train_config(epochs)
+    store.update_round(rnd.id, status="training", counts={"labels": n_labels, "train_samples": len(samples),
+                                                           "open_candidates": len(open_c)})
+
+    def on_train(info: dict) -> None:
+        if progress and info.get("kind") == "step":
+            total = info.get("steps", 1) * info.get("epochs", 1)
+            done = (info.get("epoch", 1) - 1) * info.get("steps", 1) + info.get("step", 0)
+            progress("train", int(done), int(max(total, 1)))
+
+    t0 = time.time()
+    try:
+        summary = train(samples, out, cfg, init=model_in.path, resume=out.exists(), progress=on_train,
+                        overwrite=not out.exists())
+    except Exception as exc:
+        store.update_round(rnd.id, status="review", metrics={"train_error": f"{type(exc).__name__}: {exc}"})
+        raise
+    model_out = store.add_model(f"{Path(out).stem}-r{rnd.index}", path=str(out.resolve()),
+                                architecture=model_in.architecture, parent_id=model_in.id,
+                                training_set={"T0": "manual labels", "bootstrap_round": rnd.index + 1,
+                                              "samples": len(samples)},
+                                metrics={"train": _small(summary)})
+    metrics: dict[str, Any] = {"train_seconds": round(time.time() - t0, 1)}
+    if eval_capture_ids:
+        metrics["pck_before"] = evaluate_on_captures(store, model_in, eval_capture_ids)
+        metrics["pck_after"] = evaluate_on_captures(store, model_out, eval_capture_ids)
+    return store.update_round(rnd.id, status="finished", model_out_id=model_out.id, metrics=metrics)
+
+
+def _small(summary: dict) -> dict:
+    return {k: v for k, v in (summary or {}).items() if isinstance(v, (int, float, str, bool)) or v is None}
+
+
+# -- shadow mode ----------------------------------------------------------------------------------------------------
+def gt_samples(store: Store, capture_id: int, hand: int = 0, min_visible: int = 8, stride: int = 1) -> list[Sample]:
+    """Evaluation samples from a synthetic capture's ground truth: every view where the hand is in the image with at
+    least `min_visible` visible joints. The PCK normaliser is the hand length (wrist → middle tip along the bones)
+    projected at the hand's depth; the test box is 2.2 × that around the joints' tight-box centre."""
+    gt = store.get_gt_hands2d(capture_id)
+    _, hands3d, _ = store.get_hands3d(capture_id, source="synthetic")  # (F, 2, 21, 3) on the frame axis
+    rig = store.rig(capture_id)
+    grid = store.image_grid(capture_id)
+    pts = gt["points"][:, :, hand].astype(np.float64)  # (F, V, 21, 2)
+    vis = gt["visible"][:, :, hand] & gt["in_image"][:, :, hand]
+    F, V = pts.shape[:2]
+    X = hands3d[:, hand]
+    chain = [0] + list(FINGERS[2])
+    length = np.sum(np.linalg.norm(np.diff(X[:, chain], axis=1), axis=-1), axis=1)  # (F,)
+    centre = np.nanmean(X, axis=1)  # (F, 3)
+    depth = rig.depth(centre[:, None, :])[..., 0]  # (F, V)
+    f = (rig.K[:, 0, 0] + rig.K[:, 1, 1]) / 2
+    norm = f[None] * length[:, None] / depth
+    out = []
+    for fi in range(0, F, stride):
+        for v in range(V):
+            if not grid.ok[fi, v] or vis[fi, v].sum() < min_visible or not np.isfinite(norm[fi, v]):
+                continue
+            kp = np.where(gt["in_image"][fi, v, hand][:, None], pts[fi, v], np.nan)
+            ok = np.isfinite(kp).all(-1)
+            c = (np.nanmin(kp[ok], 0) + np.nanmax(kp[ok], 0)) / 2
+            out.append(Sample(grid.paths[fi][v], kp, ok.astype(float), hand=HANDS[hand], norm=float(norm[fi, v]),
+                              test_box=np.array([c[0], c[1], 2.2 * norm[fi, v]]),
+                              meta={"azimuth_deg": float(gt["azimuth_deg"][fi, v, hand]),
+                                    "elevation_deg": float(gt["elevation_deg"][fi, v, hand]),
+                                    "frame": int(grid.frame_numbers[fi]), "view": v}))
+    return out
+
+
+def evaluate_on_captures(store: Store, model_row, capture_ids: Sequence[int], stride: int = 1) -> dict[str, Any]:
+    """PCK@0.1/@0.2 and pixel error of a model on ground-truth views of synthetic captures, easy / hard / all."""
+    from core.evaluate import evaluate_detector
+
+    samples = [s for cid in capture_ids for s in gt_samples(store, int(cid), stride=stride)]
+    if not samples:
+        return {}
+    _, summary = evaluate_detector(load_detector(model_row), samples)
+    g = summary["groups"]
+    return {name: {k: g[name][k] for k in ("examples", "pck@0.1", "pck@0.2", "mean_px_error")}
+            for name in ("easy", "hard", "all") if name in g}
+
+
+def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[str, Any]:
+    """Shadow mode for a round on synthetic captures: accepted labels against ground truth, and the observed
+    false-triangulation rate beside the Section 5 prediction for this rig and the input detector's PCK_σ."""
+    from core.theory import predict
+
+    rnd = _open_round(store, round_index)
+    report: dict[str, Any] = {"round": rnd.index}
+    labels = store.training_labels(rounds=[rnd.index + 1], manual=False)
+    errs, n_false, n_tri, pck_hits, pck_total, widths, views = [], 0, 0, 0, 0, [], 0
+    for cid in {int(c) for c in store.get_triangulations(rnd.id).capture_ids}:
+        gt = store.get_gt_hands2d(cid)
+        if not gt["has"].any():
+            continue
+        grid = store.image_grid(cid)
+        pos = {int(i): (f, v) for (f, v), i in np.ndenumerate(grid.image_ids) if i >= 0}
+        for i, img in enumerate(labels.image_ids):
+            if int(img) in pos:
+                f, v = pos[int(img)]
+                h = int(labels.hands[i])
+                errs.append(label_errors(labels.keypoints[i], labels.weight[i], gt["points"][f, v, h]))
+        rig = store.rig(cid)
+        views = len(rig)
+        tris = store.get_triangulations(rnd.id, capture_id=cid)
+        rows = np.array([{int(f): j for j, f in enumerate(grid.frame_ids)}[int(f)] for f in tris.frame_ids])
+        from core.triangulate import Triangulation
+
+        for h in np.unique(tris.hands):
+            m = tris.hands == h
+            tri = Triangulation(tris.points[m], tris.inliers[m], tris.reproj_error[m],
+                                tris.inliers[m].sum(axis=1), tris.residuals[m])
+            bad, tot = false_triangulations(rig, tri, gt["points"][rows[m], :, int(h)].astype(np.float64), sigma)
+            n_false += bad
+            n_tri += tot
+        det = store.get_detections(cid, int(rnd.model_in_id))
+        g = gt["points"][:, :, 0].astype(np.float64)
+        seen = gt["in_image"][:, :, 0] & (det.confidence > 0)
+        e = np.linalg.norm(det.keypoints.astype(np.float64) - g, axis=-1)
+        pck_hits += int((seen & (e <= sigma)).sum())
+        pck_total += int(seen.sum())
+        b = det.boxes
+        widths += list((b[..., 2] - b[..., 0])[np.isfinite(b[..., 0])].ravel())
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    report["labels"] = int(len(labels.label_ids))
+    report["label_keypoints"] = int(e.size)
+    report["label_median_px"] = float(np.median(e)) if e.size else None
+    report["label_share_over_sigma"] = float(np.mean(e > sigma)) if e.size else None
+    report["false_triangulation_rate"] = n_false / n_tri if n_tri else None
+    if pck_total and widths and views:
+        pck_sigma = pck_hits / pck_total
+        w = float(np.median(widths))
+        p = predict(views=views, inliers=3, pck=pck_sigma, sigma=sigma, width=w, keypoints=NUM_KEYPOINTS)
+        report["detector_pck_sigma_px"] = pck_sigma
+        report["predicted_fp_point"] = float(p.fp_point)
+        report["predicted_ft"] = float(p.ft)
+        report["crop_width_px"] = w
+    return report
+
+
+def ensure_finite(x: float) -> float | None:
+    return x if x is not None and math.isfinite(x) else None
+
+
+__all__ = ["PipelineError", "StoreError", "auto_review", "build_labels", "detect_capture", "evaluate_on_captures",
+           "finish_round", "gt_samples", "load_detector", "resolve_model", "samples_from_labels", "shadow_report",
+           "start_round"]

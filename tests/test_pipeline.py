@@ -1,0 +1,89 @@
+"""The bootstrapping round end to end on a small synthetic capture, with detections derived from ground truth
+(so the test checks the pipeline, not a detector) and a tiny detector trained for real in `finish_round`."""
+
+import numpy as np
+import pytest
+
+from app import pipeline
+from core.synth.capture import write_capture, write_singles
+from core.train import TrainConfig, load_singles, train
+from db.panoptic import import_panoptic
+from db.singles import import_singles
+from db.store import Store
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipe")
+    cap = write_capture(root / "cap", rig="dome10", frames=12, seed=3, width=240, height=180)
+    singles = write_singles(root / "singles", count=24, seed=4, size=96)
+    d0 = root / "d0.pt"
+    train(load_singles(singles), d0, TrainConfig(epochs=1, batch_size=8, augment=None, model={"input_size": 64}))
+    return root, cap, singles, d0
+
+
+def gt_detections(store, cid, model_id, rng, noise=0.8, wrong=0.1):
+    """Detections = ground truth + noise, with a share replaced by wrong pixels, stored for `model_id`."""
+    gt = store.get_gt_hands2d(cid)
+    grid = store.image_grid(cid)
+    pts = gt["points"][:, :, 0].astype(np.float64)
+    F, V = pts.shape[:2]
+    kp = pts + rng.normal(0, noise, pts.shape)
+    bad = rng.random((F, V, 21)) < wrong
+    kp[bad] += rng.uniform(25, 60, (bad.sum(), 2))
+    conf = np.where(gt["in_image"][:, :, 0], 0.9, 0.05)
+    kp = np.where(np.isfinite(kp), kp, 0.0)
+    store.bulk_add_detections(model_id, grid.image_ids.ravel(), kp.reshape(-1, 21, 2), conf.reshape(-1, 21))
+    return gt
+
+
+def test_round_queue_review_labels_and_training(world, tmp_path):
+    root, cap, singles, d0 = world
+    with Store(tmp_path / "m.db") as store:
+        cid = import_panoptic(store, cap).capture_id
+        import_singles(store, singles)
+        model = pipeline.resolve_model(store, str(d0))
+        gt = gt_detections(store, cid, model.id, np.random.default_rng(0))
+        rnd = pipeline.start_round(store, model=str(d0), params={"window": 2, "n_best": 5})
+        assert rnd.status == "review" and rnd.index == 0
+        cands = store.candidates(rnd.id)
+        assert 1 <= len(cands) <= 5
+        assert len({c.frame_number // 2 for c in cands}) == len(cands)  # at most one frame per window
+        # rerunning is idempotent: same queue
+        pipeline.start_round(store, params={"window": 2, "n_best": 5})
+        assert [c.id for c in store.candidates(rnd.id)] == [c.id for c in cands]
+        out = pipeline.auto_review(store)
+        assert out["accepted"] == len(cands)
+        n = pipeline.build_labels(store)
+        assert n > 0 and pipeline.build_labels(store) == n  # idempotent
+        labels = store.training_labels(rounds=[1], manual=False)
+        grid = store.image_grid(cid)
+        pos = {int(i): (f, v) for (f, v), i in np.ndenumerate(grid.image_ids)}
+        errs = []
+        for i, img in enumerate(labels.image_ids):
+            f, v = pos[int(img)]
+            m = labels.weight[i] > 0
+            errs.append(np.linalg.norm(labels.keypoints[i][m] - gt["points"][f, v, 0][m], axis=-1))
+        errs = np.concatenate(errs)
+        assert np.median(errs) < 1.5 and np.mean(errs > 4.0) < 0.01  # labels agree with the truth
+        report = pipeline.shadow_report(store, 0)
+        assert report["labels"] == len(labels.label_ids) and report["false_triangulation_rate"] < 0.01
+        steps = []
+        rnd = pipeline.finish_round(store, config=TrainConfig(epochs=1, batch_size=8, augment=None),
+                                    out_dir=tmp_path, progress=lambda s, d, t: steps.append((s, d, t)),
+                                    max_samples=40)
+        assert rnd.status == "finished" and rnd.model_out_id is not None
+        assert steps and steps[-1][1] == steps[-1][2]
+        d1 = store.get_model(rnd.model_out_id)
+        assert d1.parent_id == model.id and (tmp_path / "d1.pt").is_file()
+        assert pipeline.resolve_model(store, None).id == d1.id  # the next round starts from d1
+
+
+def test_errors_are_clear(tmp_path):
+    with Store(tmp_path / "e.db") as store:
+        with pytest.raises(pipeline.PipelineError, match="no detector"):
+            pipeline.start_round(store)
+        with pytest.raises(pipeline.PipelineError, match="neither a registered model"):
+            pipeline.resolve_model(store, str(tmp_path / "nope.pt"))
+        with pytest.raises(pipeline.PipelineError, match="no round"):
+            pipeline.auto_review(store)

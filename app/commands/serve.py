@@ -1,0 +1,50 @@
+"""`mvboot serve --db PATH [--host 127.0.0.1] [--port 8080]`: the browser UI (verify, annotate, retrain, dashboard)."""
+
+from __future__ import annotations
+
+import time
+
+
+def register(subparsers) -> None:
+    from app.commands.store import add_db_argument
+
+    p = subparsers.add_parser("serve", help="the browser UI: verify the queue, annotate T0, retrain, dashboard")
+    add_db_argument(p)
+    p.add_argument("--host", default="127.0.0.1",
+                   help="interface to bind (default 127.0.0.1; 0.0.0.0 exposes the UI to the network)")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--epochs", type=int, default=4, help="training epochs of the Retrain button (default 4)")
+    p.add_argument("--lease", type=float, default=900.0, help="seconds a reviewer keeps a claimed frame (default 900)")
+    p.set_defaults(func=cmd_serve)
+
+
+def finish_kwargs_for(store, epochs: int) -> dict:
+    """Retrain settings: evaluate before/after on captures with 2D ground truth (synthetic), when there are any."""
+    gt = [c["id"] for c in store.status()["captures"] if c.get("hands2d_gt")]
+    kw: dict = {"epochs": int(epochs)}
+    if gt:
+        kw["eval_capture_ids"] = gt
+    return kw
+
+
+def serve(store, host: str, port: int, *, epochs: int = 4, lease: float = 900.0, block: bool = True, **kw):
+    from app.ui.server import UIServer
+
+    ui = UIServer(store, host, port, lease_seconds=lease, finish_kwargs=finish_kwargs_for(store, epochs), **kw).start()
+    print(f"mvboot UI at {ui.url}  (Ctrl+C to stop)", flush=True)
+    if not block:
+        return ui
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        ui.stop()
+    return ui
+
+
+def cmd_serve(args) -> int:
+    from app.commands.store import open_store
+
+    store = open_store(args, create=False)
+    serve(store, args.host, args.port, epochs=args.epochs, lease=args.lease)
+    return 0

@@ -1,0 +1,141 @@
+"""The Dashboard: rounds, label counts by source, PCK per round (a plot), mean residual per camera with a
+calibration-fault flag, and the paper's Section 5 prediction for this rig and detector (core.theory.predict)."""
+
+from __future__ import annotations
+
+import base64
+import io
+import warnings
+from typing import Any
+
+import numpy as np
+
+from app.ui.retrain import pck_of
+
+_RED = "color:#ff6b6b;font-weight:bold"
+FAULT_FACTOR = 2.5  # a camera whose median residual is this many times the rig's median is flagged
+
+
+def camera_residuals(store, round_id: int, capture_id: int) -> dict[str, Any]:
+    """Median residual (px) per camera over the round's triangulated keypoints, and the flagged cameras."""
+    tris = store.get_triangulations(round_id, capture_id=capture_id)
+    if len(tris.ids) == 0:
+        return {"names": [], "median": np.zeros(0), "flagged": []}
+    res = tris.residuals  # (N, V, 21)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(res.transpose(1, 0, 2).reshape(res.shape[1], -1), axis=1)
+    names = store.rig(capture_id).names
+    overall = float(np.nanmedian(med)) if np.isfinite(med).any() else float("nan")
+    flagged = [names[v] for v in range(len(med))
+               if np.isfinite(med[v]) and np.isfinite(overall) and med[v] > FAULT_FACTOR * overall and med[v] > 4.0]
+    return {"names": names, "median": med, "overall": overall, "flagged": flagged}
+
+
+def pck_plot_png(rows: list[tuple[int, float | None, float | None]]) -> bytes | None:
+    """PNG of PCK@0.2 before and after each round (matplotlib, Agg)."""
+    pts = [(i, b, a) for i, b, a in rows if b is not None or a is not None]
+    if not pts:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.2, 2.4), dpi=90)
+    xs = [p[0] for p in pts]
+    ax.plot(xs, [np.nan if p[1] is None else p[1] for p in pts], "o--", label="before (d_i)")
+    ax.plot(xs, [np.nan if p[2] is None else p[2] for p in pts], "o-", label="after (d_i+1)")
+    ax.set_xlabel("round")
+    ax.set_ylabel("PCK@0.2")
+    ax.set_ylim(0, 1)
+    ax.set_xticks(xs)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def dashboard_html(app) -> str:
+    store = app.store
+    st = store.status()
+    parts = ["<div style='font-size:12px'>"]
+    parts.append("<b>Rounds</b><table style='width:100%;font-size:11px'><tr><th>round</th><th>status</th>"
+                 "<th>queue</th><th>decisions</th><th>PCK before</th><th>PCK after</th></tr>")
+    rows = []
+    for r in st["rounds"]:
+        b, a = pck_of(r["metrics"], "pck_before"), pck_of(r["metrics"], "pck_after")
+        rows.append((r["index"], b, a))
+        dec = ", ".join(f"{k} {v}" for k, v in sorted(r["by_decision"].items()))
+        err = (r["metrics"] or {}).get("train_error")
+        parts.append(f"<tr><td>{r['index']}</td><td>{r['status']}{' ⚠' if err else ''}</td><td>{r['candidates']}</td>"
+                     f"<td>{dec}</td><td>{'–' if b is None else f'{b:.3f}'}</td>"
+                     f"<td>{'–' if a is None else f'{a:.3f}'}</td></tr>")
+    parts.append("</table>")
+    by_src: dict[str, int] = {}
+    for lb in st["labels"]:
+        if not lb["superseded"]:
+            key = lb["source"] + ("" if lb["round_index"] is None else f" (T{lb['round_index']})")
+            by_src[key] = by_src.get(key, 0) + lb["count"]
+    parts.append("<b>Labels</b>: " + (", ".join(f"{k}: {v}" for k, v in by_src.items()) or "none") + "<br>")
+    png = pck_plot_png(rows)
+    if png:
+        parts.append(f"<img id='mvb-pck-plot' src='data:image/png;base64,{base64.b64encode(png).decode()}' "
+                     "style='width:100%'>")
+    else:
+        parts.append("<i>PCK per round: no evaluation yet (finish a round on a capture with ground truth)</i><br>")
+    rnd = store.get_round()
+    if rnd is not None:
+        caps = sorted({c.capture_id for c in store.candidates(rnd.id)}) or [c.id for c in store.captures()[:1]]
+        for cid in caps:
+            cr = camera_residuals(store, rnd.id, cid)
+            if not cr["names"]:
+                continue
+            cells = "".join(
+                f"<span style='display:inline-block;width:64px;{_RED if n in cr['flagged'] else ''}'>"
+                f"{n}: {'–' if not np.isfinite(m) else f'{m:.1f}'}</span>"
+                for n, m in zip(cr["names"], cr["median"], strict=True))
+            parts.append(f"<b>Median residual per camera (px), round {rnd.index}, capture {cid}</b><br>{cells}<br>")
+            if cr["flagged"]:
+                parts.append(f"<span id='mvb-calib-flag' style='color:#ff6b6b'>⚠ likely calibration fault: "
+                             f"{', '.join(cr['flagged'])} (residual > {FAULT_FACTOR}× the rig's median "
+                             f"{cr['overall']:.1f} px)</span><br>")
+        parts.append(prediction_html(app, rnd, caps[0] if caps else None))
+    parts.append("</div>")
+    return "".join(parts)
+
+
+def prediction_html(app, rnd, capture_id: int | None) -> str:
+    from core.theory import predict
+
+    if capture_id is None:
+        return ""
+    cap = app.capture(capture_id)
+    V = len(cap.rig)
+    tris = app.store.get_triangulations(rnd.id, capture_id=capture_id, passed_only=True)
+    width = 368.0
+    if len(tris.ids):
+        from app.ui.frames import crop_boxes
+
+        sides = []
+        for i in range(min(len(tris.ids), 50)):
+            b = crop_boxes(cap.rig.project(tris.points[i]), cap.sizes, scale=2.2 / 1.0)
+            sides += [s for s in b[:, 2] if np.isfinite(s)]
+        if sides:
+            width = float(np.median(sides))
+    prev = [r for r in app.store.rounds() if pck_of(r.metrics, "pck_after") is not None]
+    pck_known = pck_of(rnd.metrics, "pck_before") or (pck_of(prev[-1].metrics, "pck_after") if prev else None)
+    pcks = [pck_known] if pck_known is not None else [0.3, 0.5, 0.7]
+    rows = []
+    for p in pcks:
+        pr = predict(V, 3, p, sigma=4.0, width=width, keypoints=21).as_dict()
+        rows.append("<tr>" + f"<td>{p:.2f}</td>" + "".join(
+            f"<td>{v:.3g}</td>" for v in pr.values()) + "</tr>")
+        keys = list(pr)
+    head = "".join(f"<th>{k}</th>" for k in keys)
+    src = "the round's detector" if pck_known is not None else "assumed PCK values (no evaluation yet)"
+    return (f"<b>Section 5 prediction</b> (V = {V}, n = 3, σ = 4 px, crop width {width:.0f} px, {src})"
+            f"<table style='width:100%;font-size:11px'><tr><th>PCK</th>{head}</tr>{''.join(rows)}</table>")

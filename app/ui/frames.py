@@ -1,0 +1,355 @@
+"""Frame rendering for the Verify view: every view of a candidate as a small crop around the hand, with the
+reprojected skeleton (one colour per finger), the inlier views framed green and each view's residual.
+
+Fast path (≤ 50 ms for V = 31, see bench/ui_frame.py): decoded images are cached (LRU by bytes), the crop is cut
+first with one `cv2.warpAffine` straight into the tile (so drawing and encoding touch only tile pixels), raw crops
+are cached per triangulation (a toggle redraws without touching the full images) and the next candidates are
+prefetched in a background thread. Tiles are small JPEGs shown as one HTML grid of data URIs.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import threading
+import warnings
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from time import perf_counter
+
+import cv2
+import numpy as np
+
+from core.camera import Rig
+from core.draw import draw_hand
+from core.skeleton import FINGER_COLORS, FINGERS, keypoint_colors
+
+TILE = 144
+INLIER_RGB = (40, 200, 70)
+OUTLIER_RGB = (90, 90, 90)
+BACKGROUND = (32, 32, 32)
+
+
+def read_rgb(path: str | None) -> np.ndarray | None:
+    if not path:
+        return None
+    im = cv2.imread(path, cv2.IMREAD_COLOR)
+    return None if im is None else cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
+
+
+class ImageCache:
+    """Decoded RGB images by path, least recently used dropped past `max_bytes`. Thread safe."""
+
+    def __init__(self, max_bytes: int = 512 << 20):
+        self.max_bytes = int(max_bytes)
+        self._d: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def get(self, path: str | None) -> np.ndarray | None:
+        if not path:
+            return None
+        with self._lock:
+            im = self._d.get(path)
+            if im is not None:
+                self._d.move_to_end(path)
+                self.hits += 1
+                return im
+        self.misses += 1
+        im = read_rgb(path)
+        if im is None:
+            return None
+        with self._lock:
+            if path not in self._d:
+                self._d[path] = im
+                self._bytes += im.nbytes
+                while self._bytes > self.max_bytes and len(self._d) > 1:
+                    _, old = self._d.popitem(last=False)
+                    self._bytes -= old.nbytes
+        return im
+
+
+def crop_boxes(proj: np.ndarray, sizes: np.ndarray, scale: float = 1.5, min_side: float = 32.0) -> np.ndarray:
+    """Square crop boxes (V, 3) cx, cy, side around each view's projected hand (V, 21, 2); NaN where none."""
+    ok = np.all(np.isfinite(proj), axis=-1)
+    out = np.full((len(proj), 3), np.nan)
+    for v in range(len(proj)):
+        p = proj[v][ok[v]]
+        if len(p) == 0:
+            continue
+        lo, hi = p.min(0), p.max(0)
+        side = max(float((hi - lo).max()) * scale, min_side)
+        c = (lo + hi) / 2
+        # a hand projecting far outside the image (behind the camera's edge) is not worth a tile
+        w, h = sizes[v]
+        if c[0] + side / 2 < 0 or c[1] + side / 2 < 0 or c[0] - side / 2 > w or c[1] - side / 2 > h:
+            continue
+        out[v] = (c[0], c[1], side)
+    return out
+
+
+def tile_affine(box: np.ndarray, size: int) -> np.ndarray:
+    """(2, 3) image → tile pixel map (pixel-centre convention) of a square box cx, cy, side."""
+    cx, cy, side = (float(x) for x in box)
+    s = size / side
+    x0, y0 = cx - side / 2, cy - side / 2
+    return np.array([[s, 0.0, (0.5 - x0) * s - 0.5], [0.0, s, (0.5 - y0) * s - 0.5]])
+
+
+def to_tile(points: np.ndarray, M: np.ndarray) -> np.ndarray:
+    return points @ M[:, :2].T + M[:, 2]
+
+
+_KCOLS = [tuple(int(c) for c in col) for col in keypoint_colors()]
+
+
+def draw_skeleton(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """A lighter core.draw.draw_hand for small tiles: one anti-aliased polyline per finger, filled joints
+    (≈4× faster, same colours). NaN joints are skipped (and break their finger's line)."""
+    pts = np.asarray(points, dtype=np.float64)
+    ok = np.all(np.isfinite(pts), axis=-1) & (np.abs(np.nan_to_num(pts)).max(axis=-1) < 1e5)
+    ip = np.zeros(pts.shape, np.int32)
+    ip[ok] = np.round(pts[ok] * 16).astype(np.int32)
+    for f, chain in enumerate(FINGERS):
+        idx = [0, *chain]
+        run: list[int] = []
+        for k in idx + [-1]:
+            if k >= 0 and ok[k]:
+                run.append(k)
+                continue
+            if len(run) > 1:
+                cv2.polylines(image, [ip[run]], False, FINGER_COLORS[f], 1, cv2.LINE_AA, 4)
+            run = []
+    for k in np.flatnonzero(ok):
+        cv2.circle(image, (int(ip[k, 0]), int(ip[k, 1])), 2 << 4, _KCOLS[k], -1, cv2.LINE_8, 4)
+    return image
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 80) -> bytes:
+    ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:  # pragma: no cover
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+@dataclass
+class CaptureInfo:
+    """What the UI needs of a capture, loaded once: rig, image paths on the (F, V) grid, sizes."""
+
+    capture_id: int
+    rig: Rig
+    names: list[str]
+    frame_row: dict[int, int]
+    paths: list[list[str | None]]
+    image_ids: np.ndarray
+    sizes: np.ndarray  # (V, 2)
+    unit_m: float
+
+
+def load_capture(store, capture_id: int) -> CaptureInfo:
+    rig = store.rig(capture_id)
+    grid = store.image_grid(capture_id)
+    cap = store.get_capture(capture_id)
+    return CaptureInfo(capture_id, rig, list(rig.names), {int(f): i for i, f in enumerate(grid.frame_ids)},
+                       grid.paths, grid.image_ids, np.array([[c.width, c.height] for c in rig]),
+                       float(cap.unit_m or 0.01))
+
+
+@dataclass
+class FrameData:
+    """A candidate with its triangulation, projections, crop boxes and image paths (V views)."""
+
+    candidate_id: int
+    round_id: int
+    round_index: int
+    capture_id: int
+    frame_id: int
+    frame_number: int
+    rank: int
+    hand: int
+    triangulation_id: int
+    points: np.ndarray  # (21, 3)
+    inliers: np.ndarray  # (V, 21)
+    residuals: np.ndarray  # (V, 21)
+    reproj_error: np.ndarray  # (21,)
+    score: float
+    passed: bool
+    filters: dict
+    proj: np.ndarray  # (V, 21, 2)
+    boxes: np.ndarray  # (V, 3)
+    paths: list[str | None]
+    names: list[str]
+    detections: np.ndarray | None = None  # (V, 21, 2)
+
+    @property
+    def views(self) -> int:
+        return len(self.names)
+
+    @property
+    def inlier_views(self) -> np.ndarray:
+        return self.inliers.any(axis=1)
+
+    @property
+    def view_residual(self) -> np.ndarray:
+        """(V,) mean residual (px) over the view's triangulated keypoints with a detection; NaN where none."""
+        r = np.where(np.isfinite(self.residuals), self.residuals, np.nan)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmean(r, axis=1)
+
+    @property
+    def mean_error(self) -> float:
+        e = self.reproj_error[np.isfinite(self.reproj_error)]
+        return float(e.mean()) if len(e) else float("nan")
+
+    @property
+    def mean_inliers(self) -> float:
+        valid = np.all(np.isfinite(self.points), axis=-1)
+        return float(self.inliers[:, valid].sum(0).mean()) if valid.any() else 0.0
+
+
+def load_frame(store, cand, cap: CaptureInfo) -> FrameData:
+    """FrameData for a claimed candidate (a db.store.CandidateInfo)."""
+    tri = store.get_triangulation(int(cand.triangulation_id))
+    pts = np.asarray(tri.points, dtype=np.float64)
+    V = len(cap.rig)
+    res = np.asarray(tri.residuals, dtype=np.float64) if tri.residuals is not None else np.full((V, 21), np.nan)
+    proj = cap.rig.project(np.where(np.isfinite(pts), pts, np.nan))
+    row = cap.frame_row[int(cand.frame_id)]
+    return FrameData(cand.id, cand.round_id, cand.round_index, cand.capture_id, cand.frame_id, cand.frame_number,
+                     cand.rank, cand.hand, int(tri.id), pts, np.asarray(tri.inliers, bool), res,
+                     np.asarray(tri.reproj_error, np.float64), float(tri.score), bool(tri.passed),
+                     dict(tri.filters or {}), proj, crop_boxes(proj, cap.sizes), cap.paths[row], cap.names)
+
+
+@dataclass
+class RenderedFrame:
+    html: str
+    tiles: list[bytes | None]
+    ms: dict[str, float] = field(default_factory=dict)
+
+
+class FrameRenderer:
+    """Crops, draws and encodes the tiles of a frame; caches decoded images and raw crops; prefetches."""
+
+    def __init__(self, image_cache: ImageCache | None = None, tile: int = TILE, quality: int = 80,
+                 max_crops: int = 64):
+        self.images = image_cache or ImageCache()
+        self.tile = int(tile)
+        self.quality = int(quality)
+        self._crops: OrderedDict[int, list[np.ndarray | None]] = OrderedDict()
+        self._max_crops = int(max_crops)
+        self._lock = threading.Lock()
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mvboot-prefetch")
+        self._pending: set[int] = set()
+
+    def raw_crops(self, fr: FrameData) -> list[np.ndarray | None]:
+        """Undrawn tiles (V,) of a frame, cached by triangulation id."""
+        with self._lock:
+            got = self._crops.get(fr.triangulation_id)
+            if got is not None:
+                self._crops.move_to_end(fr.triangulation_id)
+                return got
+        out: list[np.ndarray | None] = []
+        for v in range(fr.views):
+            im = self.images.get(fr.paths[v]) if np.isfinite(fr.boxes[v, 0]) else None
+            if im is None:
+                out.append(None)
+                continue
+            M = tile_affine(fr.boxes[v], self.tile)
+            out.append(cv2.warpAffine(im, M, (self.tile, self.tile), flags=cv2.INTER_AREA if fr.boxes[v, 2] >
+                                      2 * self.tile else cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                      borderValue=BACKGROUND))
+        with self._lock:
+            self._crops[fr.triangulation_id] = out
+            while len(self._crops) > self._max_crops:
+                self._crops.popitem(last=False)
+        return out
+
+    def prefetch(self, frames: list[FrameData]) -> None:
+        """Decode and crop these frames in the background (the next candidates of the queue)."""
+        for fr in frames:
+            with self._lock:
+                if fr.triangulation_id in self._crops or fr.triangulation_id in self._pending:
+                    continue
+                self._pending.add(fr.triangulation_id)
+
+            def job(fr=fr):
+                try:
+                    self.raw_crops(fr)
+                finally:
+                    with self._lock:
+                        self._pending.discard(fr.triangulation_id)
+
+            self._pool.submit(job)
+
+    def render(self, fr: FrameData, *, detections: bool = False, columns: int | None = None) -> RenderedFrame:
+        t0 = perf_counter()
+        crops = self.raw_crops(fr)
+        t1 = perf_counter()
+        inl = fr.inlier_views
+        res = fr.view_residual
+        n_inl = fr.inliers.sum(axis=1)
+        kcols = keypoint_colors()
+        tiles: list[bytes | None] = []
+        for v in range(fr.views):
+            crop = crops[v]
+            if crop is None:
+                tiles.append(None)
+                continue
+            tile = crop.copy()
+            M = tile_affine(fr.boxes[v], self.tile)
+            if detections and fr.detections is not None:
+                d = to_tile(fr.detections[v].astype(np.float64), M)
+                for k in np.flatnonzero(np.all(np.isfinite(d), axis=1)):
+                    x, y = (int(round(c)) for c in d[k])
+                    cv2.drawMarker(tile, (x, y), (255, 255, 255), cv2.MARKER_TILTED_CROSS, 7, 2)
+                    cv2.drawMarker(tile, (x, y), tuple(int(c) for c in kcols[k]), cv2.MARKER_TILTED_CROSS, 7, 1)
+            draw_skeleton(tile, to_tile(fr.proj[v], M))
+            col = INLIER_RGB if inl[v] else OUTLIER_RGB
+            cv2.rectangle(tile, (1, 1), (self.tile - 2, self.tile - 2), col, 3)
+            tiles.append(encode_jpeg(tile, self.quality))
+        t2 = perf_counter()
+        cols = columns or (4 if fr.views <= 12 else 5 if fr.views <= 20 else 6)
+        cells = []
+        for v in range(fr.views):
+            name = html.escape(fr.names[v])
+            r = "–" if not np.isfinite(res[v]) else f"{res[v]:.1f} px"
+            border = "#28c846" if inl[v] else "#555"
+            if tiles[v] is None:
+                img = f'<div style="aspect-ratio:1;background:#202020;color:#888;font-size:10px;padding:4px">{name}' \
+                      '<br>no view</div>'
+            else:
+                b64 = base64.b64encode(tiles[v]).decode("ascii")
+                img = f'<img src="data:image/jpeg;base64,{b64}" style="width:100%;display:block" alt="{name}">'
+            cells.append(f'<div class="mvb-tile" data-view="{v}" data-inlier="{int(inl[v])}" '
+                         f'style="border-bottom:3px solid {border}">{img}'
+                         f'<div style="font:10px monospace;color:#ddd;background:#111;padding:1px 3px;'
+                         f'white-space:nowrap;overflow:hidden">{name} · {r} · {int(n_inl[v])} inl</div></div>')
+        body = (f'<div id="mvb-grid" data-candidate="{fr.candidate_id}" style="display:grid;'
+                f'grid-template-columns:repeat({cols},1fr);gap:3px;background:#111;padding:3px">'
+                + "".join(cells) + "</div>")
+        t3 = perf_counter()
+        return RenderedFrame(body, tiles, {"crop_ms": (t1 - t0) * 1e3, "draw_encode_ms": (t2 - t1) * 1e3,
+                                           "html_ms": (t3 - t2) * 1e3, "total_ms": (t3 - t0) * 1e3})
+
+
+def naive_render(fr: FrameData, tile: int = TILE) -> list[bytes]:
+    """Baseline for the benchmark: decode every full image, draw on it, resize, encode as PNG."""
+    out = []
+    for v in range(fr.views):
+        im = read_rgb(fr.paths[v])
+        if im is None or not np.isfinite(fr.boxes[v, 0]):
+            continue
+        draw_hand(im, fr.proj[v], radius=3, thickness=2)
+        cx, cy, side = fr.boxes[v]
+        x0, y0 = int(max(0, cx - side / 2)), int(max(0, cy - side / 2))
+        crop = im[y0:int(cy + side / 2), x0:int(cx + side / 2)]
+        if crop.size == 0:
+            continue
+        crop = cv2.resize(crop, (tile, tile))
+        ok, buf = cv2.imencode(".png", crop[..., ::-1])
+        out.append(buf.tobytes())
+    return out

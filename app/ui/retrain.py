@@ -1,0 +1,145 @@
+"""Background jobs of the UI: finish the round and retrain (pipeline.finish_round), or start the next round
+(pipeline.start_round). One job at a time (a lock); progress and ETA go to every listener (each browser's bar).
+A failed job leaves the store as the pipeline leaves it (the previous model stays active) and reports the error."""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class JobState:
+    kind: str = ""  # 'retrain' | 'next_round'
+    running: bool = False
+    stage: str = ""
+    done: int = 0
+    total: int = 0
+    started: float = 0.0
+    stage_started: float = 0.0
+    finished: float = 0.0
+    error: str | None = None
+    result: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def fraction(self) -> float:
+        if not self.running:
+            return 1.0 if self.finished and self.error is None else 0.0
+        return min(1.0, self.done / self.total) if self.total else 0.0
+
+    @property
+    def eta_s(self) -> float | None:
+        f = self.fraction
+        if not self.running or f <= 0:
+            return None
+        el = time.time() - self.stage_started
+        return el * (1 - f) / f
+
+    def summary(self) -> str:
+        if self.running:
+            eta = self.eta_s
+            eta_txt = f", about {eta:.0f} s left" if eta is not None else ""
+            return (f"**{self.kind}** running: {self.stage} {self.done}/{self.total} "
+                    f"({100 * self.fraction:.0f} %{eta_txt}; {time.time() - self.started:.0f} s elapsed)")
+        if self.error:
+            return f"**{self.kind} failed** (the previous model stays active): `{self.error}`"
+        if self.finished:
+            return f"**{self.kind} done** in {self.finished - self.started:.1f} s"
+        return "idle"
+
+
+class JobRunner:
+    """Runs one job at a time in a daemon thread; `listeners` get the JobState (throttled to ~5 Hz)."""
+
+    def __init__(self, store, *, finish_kwargs: dict | None = None, start_kwargs: dict | None = None,
+                 finish_fn: Callable | None = None, start_fn: Callable | None = None):
+        self.store = store
+        self.finish_kwargs = dict(finish_kwargs or {})
+        self.start_kwargs = dict(start_kwargs or {})
+        self._finish_fn = finish_fn
+        self._start_fn = start_fn
+        self.state = JobState()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self.listeners: list[Callable[[JobState], None]] = []
+        self._last_push = 0.0
+        self.on_done: list[Callable[[JobState], None]] = []
+
+    @property
+    def busy(self) -> bool:
+        return self.state.running
+
+    def _push(self, force: bool = False) -> None:
+        now = time.time()
+        if not force and now - self._last_push < 0.2:
+            return
+        self._last_push = now
+        for fn in list(self.listeners):
+            try:
+                fn(self.state)
+            except Exception:  # a closed browser
+                pass
+
+    def _progress(self, stage: str, done: int, total: int) -> None:
+        st = self.state
+        if stage != st.stage:
+            st.stage, st.stage_started = stage, time.time()
+        st.done, st.total = int(done), int(total)
+        self._push()
+
+    def start(self, kind: str, round_index: int | None = None) -> bool:
+        """Start a job ('retrain' or 'next_round'); False if one is running."""
+        if not self._lock.acquire(blocking=False):
+            return False
+        now = time.time()
+        self.state = JobState(kind=kind, running=True, stage="starting", started=now, stage_started=now)
+        self._push(force=True)
+        self._thread = threading.Thread(target=self._run, args=(kind, round_index), daemon=True,
+                                        name=f"mvboot-{kind}")
+        self._thread.start()
+        return True
+
+    def _run(self, kind: str, round_index: int | None) -> None:
+        from app import pipeline
+
+        st = self.state
+        try:
+            if kind == "retrain":
+                fn = self._finish_fn or pipeline.finish_round
+                rnd = fn(self.store, round_index, progress=self._progress, **self.finish_kwargs)
+            elif kind == "next_round":
+                fn = self._start_fn or pipeline.start_round
+                rnd = fn(self.store, progress=self._progress, **self.start_kwargs)
+            else:  # pragma: no cover
+                raise ValueError(kind)
+            st.result = {"round_index": rnd.index, "status": rnd.status, "metrics": dict(rnd.metrics or {}),
+                         "model_out_id": rnd.model_out_id}
+        except Exception as exc:  # shown in every browser; the pipeline keeps the previous model
+            st.error = f"{type(exc).__name__}: {exc}"
+            traceback.print_exc()
+        finally:
+            st.running = False
+            st.finished = time.time()
+            self._lock.release()
+            self._push(force=True)
+            for fn in list(self.on_done):
+                try:
+                    fn(st)
+                except Exception:
+                    traceback.print_exc()
+
+    def join(self, timeout: float | None = None) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+
+def pck_of(metrics: dict, key: str) -> float | None:
+    """PCK@0.2 (all views) from a round's metrics['pck_before'|'pck_after'], if present."""
+    m = (metrics or {}).get(key) or {}
+    m = m.get("all", m) if isinstance(m, dict) else {}
+    v = m.get("pck@0.2") if isinstance(m, dict) else None
+    return None if v is None else float(v)

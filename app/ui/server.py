@@ -1,0 +1,210 @@
+"""The viser server: one App (shared state) and, per browser, its own GUI and scene (Verify, Annotate, Dashboard,
+Retrain). Hotkeys are per-client commands (gui.add_command): Y accept, N reject, K skip, U undo, 1–5 finger
+rejects, R raw detections; in Annotate O (next click occluded), X (joint absent), U (undo click).
+W A S D Q E and the arrows are left to viser's camera."""
+
+from __future__ import annotations
+
+import ipaddress
+import secrets
+import sys
+import threading
+import traceback
+
+import viser
+
+from app.ui.annotate import AnnotateView
+from app.ui.dashboard import dashboard_html
+from app.ui.retrain import JobState, pck_of
+from app.ui.state import App
+from app.ui.verify import VerifyView
+
+STORAGE_KEY = "mvboot_reviewer"
+MODES = ("Verify", "Annotate", "Dashboard")
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost",):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def reviewer_id(client: viser.ClientHandle) -> str:
+    """The browser's reviewer id from its localStorage (created on first visit), so a reload resumes."""
+    try:
+        rid = client.local_storage.get_item(STORAGE_KEY, timeout=5.0)
+    except Exception:
+        rid = None
+    if not rid or len(rid) > 64 or not all(c.isalnum() or c in "-_." for c in rid):
+        rid = "reviewer-" + secrets.token_hex(3)
+        try:
+            client.local_storage.set_item(STORAGE_KEY, rid)
+        except Exception:
+            pass
+    return rid
+
+
+class ClientUI:
+    def __init__(self, app: App, client: viser.ClientHandle):
+        self.app = app
+        self.client = client
+        self.reviewer = reviewer_id(client)
+        gui = client.gui
+        self.mode = "Verify"
+        self.mode_buttons = gui.add_button_group("Mode", list(MODES))
+        self.mode_buttons.on_click(lambda ev: self.set_mode(ev.target.value))
+        self.f_verify = gui.add_folder("Verify")
+        with self.f_verify:
+            self.verify = VerifyView(app, client, self.reviewer)
+        self.f_annotate = gui.add_folder("Annotate", visible=False)
+        with self.f_annotate:
+            self.annotate = AnnotateView(app, client, self.reviewer)
+        self.f_dash = gui.add_folder("Dashboard", visible=False)
+        with self.f_dash:
+            self.b_dash = gui.add_button("Refresh dashboard")
+            self.dash = gui.add_html("")
+        self.b_dash.on_click(lambda _: self.refresh_dashboard())
+        with gui.add_folder("Retrain"):
+            self.job_bar = gui.add_progress_bar(0.0, animated=False)
+            self.job_md = gui.add_markdown("")
+            self.b_retrain = gui.add_button("Retrain: finish round, train next detector", icon=viser.Icon.REFRESH)
+            self.b_next_round = gui.add_button("Start next round (new queue)", icon=viser.Icon.PLAYER_PLAY,
+                                               disabled=True)
+        self.b_retrain.on_click(lambda _: self.start_job("retrain"))
+        self.b_next_round.on_click(lambda _: self.start_job("next_round"))
+        self._commands()
+        app.jobs.listeners.append(self.on_job)
+        app.jobs.on_done.append(self.on_job_done)
+        self.on_job(app.jobs.state)
+        self.verify.refresh()
+
+    def _commands(self) -> None:
+        gui = self.client.gui
+        table = [
+            ("Accept", "Y", lambda: self.verify.verdict("accept") if self.mode == "Verify" else None),
+            ("Reject", "N", lambda: self.verify.verdict("reject") if self.mode == "Verify" else None),
+            ("Skip", "K", lambda: self.verify.verdict("skip") if self.mode == "Verify" else None),
+            ("Undo", "U", lambda: self.verify.undo() if self.mode == "Verify" else self.annotate.undo()
+             if self.mode == "Annotate" else None),
+            ("Raw detections", "R", lambda: self.verify.toggle_detections()),
+            ("Next click occluded", "O", lambda: self.annotate.mark_occluded() if self.mode == "Annotate" else None),
+            ("Joint absent", "X", lambda: self.annotate.mark_absent() if self.mode == "Annotate" else None),
+        ]
+        from core.skeleton import FINGER_NAMES
+
+        for i, name in enumerate(FINGER_NAMES):
+            table.append((f"Toggle {name} reject", str(i + 1), lambda i=i: self.verify.toggle_finger(i)))
+        self.commands = []
+        for label, key, fn in table:
+            cmd = gui.add_command(label, hotkey=key)
+            cmd.on_trigger(lambda _ev, fn=fn: self._safe(fn))
+            self.commands.append(cmd)
+
+    def _safe(self, fn) -> None:
+        try:
+            fn()
+        except Exception as exc:  # keep the browser usable; show what went wrong
+            traceback.print_exc()
+            self.client.add_notification("Error", f"{type(exc).__name__}: {exc}", color="red", auto_close_seconds=6)
+
+    def set_mode(self, mode: str) -> None:
+        self.mode = mode
+        self.f_verify.visible = mode == "Verify"
+        self.f_annotate.visible = mode == "Annotate"
+        self.f_dash.visible = mode == "Dashboard"
+        self.verify.set_visible(mode == "Verify")
+        self.annotate.set_visible(mode == "Annotate")
+        if mode == "Dashboard":
+            self.refresh_dashboard()
+        elif mode == "Verify":
+            self.verify._camera_set = False
+            self.verify.redraw()
+        elif mode == "Annotate" and self.annotate.image is None:
+            self.annotate.next_image()
+
+    def refresh_dashboard(self) -> None:
+        self._safe(lambda: setattr(self.dash, "content", dashboard_html(self.app)))
+
+    # -- jobs -------------------------------------------------------------------------------------------------------
+    def start_job(self, kind: str) -> None:
+        rnd = self.app.current_round()
+        if kind == "retrain" and rnd is None:
+            self.client.add_notification("No round", "start a round first", color="red", auto_close_seconds=4)
+            return
+        if not self.app.jobs.start(kind, rnd.index if (kind == "retrain" and rnd is not None) else None):
+            self.client.add_notification("Busy", "a job is already running", color="yellow", auto_close_seconds=3)
+
+    def on_job(self, st: JobState) -> None:
+        self.job_bar.value = round(100.0 * st.fraction, 1)
+        text = st.summary()
+        if not st.running and not st.error and st.kind == "retrain" and st.result:
+            m = st.result.get("metrics", {})
+            b, a = pck_of(m, "pck_before"), pck_of(m, "pck_after")
+            text += (f"  \nround {st.result['round_index']} finished · PCK@0.2 before "
+                     f"{'–' if b is None else f'{b:.3f}'} → after {'–' if a is None else f'{a:.3f}'}")
+        self.job_md.content = text
+        self.b_retrain.disabled = st.running
+        rnd = self.app.current_round()
+        self.b_next_round.disabled = st.running or rnd is None or rnd.status != "finished"
+
+    def on_job_done(self, st: JobState) -> None:
+        if st.kind == "next_round" and not st.error:
+            self.verify.refresh()
+        if self.mode == "Dashboard":
+            self.refresh_dashboard()
+
+    def close(self) -> None:
+        for lst, fn in ((self.app.jobs.listeners, self.on_job), (self.app.jobs.on_done, self.on_job_done)):
+            if fn in lst:
+                lst.remove(fn)
+
+
+class UIServer:
+    """`UIServer(store, host, port).start()`; `.server` is the viser server, `.app` the shared state."""
+
+    def __init__(self, store, host: str = "127.0.0.1", port: int = 8080, **app_kwargs):
+        if not is_loopback(host):
+            print(f"warning: serving on {host}: anyone who can reach this machine can review and label; "
+                  "viser has no login (use 127.0.0.1 and an SSH tunnel instead)", file=sys.stderr)
+        self.app = App(store, **app_kwargs)
+        self.host, self.port = host, port
+        self.server: viser.ViserServer | None = None
+        self.clients: dict[int, ClientUI] = {}
+        self._lock = threading.Lock()
+
+    def start(self) -> UIServer:
+        self.server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        self.server.gui.configure_theme(dark_mode=True, show_logo=False)
+        self.server.scene.set_up_direction("-y")
+
+        @self.server.on_client_connect
+        def _(client: viser.ClientHandle) -> None:
+            try:
+                ui = ClientUI(self.app, client)
+            except Exception:
+                traceback.print_exc()
+                raise
+            with self._lock:
+                self.clients[client.client_id] = ui
+
+        @self.server.on_client_disconnect
+        def _(client: viser.ClientHandle) -> None:
+            with self._lock:
+                ui = self.clients.pop(client.client_id, None)
+            if ui is not None:
+                ui.close()
+
+        return self
+
+    @property
+    def url(self) -> str:
+        host = "127.0.0.1" if self.host in ("0.0.0.0", "::") else self.host
+        port = self.server.get_port() if self.server is not None else self.port
+        return f"http://{host}:{port}/"
+
+    def stop(self) -> None:
+        if self.server is not None:
+            self.server.stop()

@@ -1,0 +1,119 @@
+"""Server-wide state of the UI: the store, caches shared by every browser, per-reviewer sessions and the job runner.
+
+Browsers are identified by a reviewer id kept in their localStorage (a reload resumes: the store's lease hands the
+same candidate back to the same reviewer). Nothing here accepts a path from a browser: images are looked up by the
+ids the store gives.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.ui.frames import CaptureInfo, FrameData, FrameRenderer, ImageCache, load_capture, load_frame
+from app.ui.retrain import JobRunner
+
+
+@dataclass
+class ReviewerSession:
+    """What survives a reload for one reviewer: verdict timing for frames per minute."""
+
+    reviewer: str
+    verdict_times: list[float] = field(default_factory=list)
+    shown_at: float = field(default_factory=time.time)
+
+    def frames_per_minute(self) -> float | None:
+        t = self.verdict_times[-50:]
+        if len(t) < 2:
+            return None
+        return 60.0 * (len(t) - 1) / max(t[-1] - t[0], 1e-6)
+
+
+class App:
+    def __init__(self, store, *, lease_seconds: float = 900.0, prefetch: int = 3, finish_kwargs: dict | None = None,
+                 start_kwargs: dict | None = None, image_cache_bytes: int = 512 << 20):
+        self.store = store
+        self.lease_seconds = float(lease_seconds)
+        self.n_prefetch = int(prefetch)
+        self.images = ImageCache(image_cache_bytes)
+        self.renderer = FrameRenderer(self.images)
+        self.jobs = JobRunner(store, finish_kwargs=finish_kwargs, start_kwargs=start_kwargs)
+        self._caps: dict[int, CaptureInfo] = {}
+        self._dets: dict[tuple[int, int, int], tuple[dict[int, int], np.ndarray]] = {}
+        self._sessions: dict[str, ReviewerSession] = {}
+        self._lock = threading.RLock()
+        self.timings: list[dict[str, float]] = []  # server-side frame preparation, for the benchmark and tests
+
+    # -- shared caches ----------------------------------------------------------------------------------------------
+    def capture(self, capture_id: int) -> CaptureInfo:
+        with self._lock:
+            cap = self._caps.get(int(capture_id))
+        if cap is None:
+            cap = load_capture(self.store, int(capture_id))
+            with self._lock:
+                self._caps[int(capture_id)] = cap
+        return cap
+
+    def session(self, reviewer: str) -> ReviewerSession:
+        with self._lock:
+            return self._sessions.setdefault(reviewer, ReviewerSession(reviewer))
+
+    def current_round(self):
+        """The latest round (the one under review), or None."""
+        return self.store.get_round()
+
+    def frame(self, cand) -> FrameData:
+        return load_frame(self.store, cand, self.capture(cand.capture_id))
+
+    def detections(self, fr: FrameData, model_id: int | None) -> np.ndarray | None:
+        """Raw detections (V, 21, 2) of the round's input model for this frame (the capture's loaded once)."""
+        if model_id is None:
+            return None
+        key = (int(model_id), int(fr.capture_id), int(fr.hand))
+        with self._lock:
+            got = self._dets.get(key)
+        if got is None:
+            det = self.store.get_detections(fr.capture_id, int(model_id), hand=int(fr.hand))
+            kp = np.where(det.found[..., None, None], det.keypoints, np.nan)
+            got = ({int(f): i for i, f in enumerate(det.frame_ids)}, kp)
+            with self._lock:
+                self._dets[key] = got
+        row = got[0].get(int(fr.frame_id))
+        return None if row is None else got[1][row]
+
+    def prefetch_after(self, round_id: int, current_id: int | None) -> None:
+        """Decode and crop the next few open candidates nobody holds (what this reviewer will likely get next)."""
+        if self.n_prefetch <= 0:
+            return
+        try:
+            from db.models import utcnow
+
+            now = utcnow()
+            nxt = [c for c in self.store.candidates(round_id) if c.decision is None and c.id != current_id
+                   and (c.lease_reviewer is None or c.lease_expires_at is None or c.lease_expires_at <= now)]
+            self.renderer.prefetch([self.frame(c) for c in nxt[:self.n_prefetch] if c.triangulation_id])
+        except Exception:  # prefetching is an optimisation only
+            pass
+
+    def queue_counts(self, round_id: int) -> dict[str, int]:
+        cands = self.store.candidates(round_id)
+        out = {"total": len(cands), "accept": 0, "reject": 0, "skip": 0, "open": 0}
+        for c in cands:
+            out[c.decision or "open"] = out.get(c.decision or "open", 0) + 1
+        out["done"] = out["total"] - out["open"]
+        return out
+
+    def unlabelled_images(self, capture_id: int, limit: int = 500) -> list:
+        """Images of a capture ('ok') without a standing manual label, in frame then view order."""
+        from sqlalchemy import select
+
+        from db.models import Label
+
+        with self.store.session() as s:
+            labelled = set(s.scalars(select(Label.image_id).where(Label.source == "manual",
+                                                                  Label.superseded.is_(False))))
+        rows = [r for r in self.store.images(capture_id) if r.status in ("ok", "unchecked") and r.id not in labelled]
+        return rows[:limit]

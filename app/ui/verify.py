@@ -1,0 +1,222 @@
+"""The Verify view of one browser: the reviewer's claimed candidate as a grid of view crops (left panel) and a 3D
+hand among the camera frustums (scene), with Accept / Reject / Skip / Undo and per-finger rejects.
+
+Each verdict is committed (store.add_verdict returns after the commit) before the next frame is claimed and shown.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import viser
+import viser.transforms as tf
+
+from app.ui.frames import FrameData
+from core.skeleton import BONES, FINGER_NAMES, bone_colors, keypoint_colors
+from db.store import LeaseError, StoreError
+
+ROOT = "/verify"
+
+
+def _fmt(x: float, nd: int = 1) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+
+
+class VerifyView:
+    def __init__(self, app, client: viser.ClientHandle, reviewer: str):
+        self.app = app
+        self.client = client
+        self.reviewer = reviewer
+        self.session = app.session(reviewer)
+        self.lock = threading.Lock()
+        self.frame: FrameData | None = None
+        self.round = None
+        self._camera_set = False
+        self._scene_built_for: int | None = None
+        self.last_ms: dict[str, float] = {}
+        gui = client.gui
+        self.header = gui.add_markdown("Loading…")
+        self.progress_md = gui.add_markdown("")
+        with gui.add_folder("Verdict"):
+            self.b_accept = gui.add_button("Accept (Y)", color="green", icon=viser.Icon.CHECK)
+            self.b_reject = gui.add_button("Reject (N)", color="red", icon=viser.Icon.X)
+            self.b_skip = gui.add_button("Skip (K)", icon=viser.Icon.PLAYER_SKIP_FORWARD)
+            self.b_undo = gui.add_button("Undo (U)", icon=viser.Icon.ARROW_BACK_UP)
+        with gui.add_folder("Reject fingers (1–5)", expand_by_default=True):
+            self.fingers = [gui.add_checkbox(f"{i + 1} {name}", False) for i, name in enumerate(FINGER_NAMES)]
+            self.reason = gui.add_text("Reason", "")
+        self.show_dets = gui.add_checkbox("Raw detections (R)", False)
+        self.info_md = gui.add_markdown("")
+        self.b_accept.on_click(lambda _: self.verdict("accept"))
+        self.b_reject.on_click(lambda _: self.verdict("reject"))
+        self.b_skip.on_click(lambda _: self.verdict("skip"))
+        self.b_undo.on_click(lambda _: self.undo())
+        self.show_dets.on_update(lambda _: self.redraw())
+
+        self.panel = gui.add_panel()
+        with self.panel.add_tab("Views", viser.Icon.LAYOUT_GRID):
+            self.grid = gui.add_html("<div>no frame</div>")
+        self.panel.dock_left()
+        self.panel.set_width(720)
+        self.scene_root = client.scene.add_frame(ROOT, show_axes=False)
+        self.frustums: list = []
+
+    # -- actions ----------------------------------------------------------------------------------------------------
+    def toggle_finger(self, i: int) -> None:
+        self.fingers[i].value = not self.fingers[i].value
+
+    def toggle_detections(self) -> None:
+        self.show_dets.value = not self.show_dets.value
+
+    def verdict(self, decision: str) -> None:
+        with self.lock:
+            fr = self.frame
+            if fr is None:
+                return
+            rejected = {FINGER_NAMES[i]: self.reason.value for i, cb in enumerate(self.fingers) if cb.value}
+            if decision == "reject" and rejected:
+                rejected = {}  # the whole hand is rejected anyway
+            secs = time.time() - self.session.shown_at
+            try:
+                self.app.store.add_verdict(fr.candidate_id, self.reviewer, decision, rejected_fingers=rejected or None,
+                                           reason=self.reason.value or None, seconds=secs)
+            except LeaseError as exc:
+                self.client.add_notification("Not recorded", str(exc), color="red", auto_close_seconds=5)
+            except StoreError as exc:
+                self.client.add_notification("Not recorded", str(exc), color="red", auto_close_seconds=5)
+                return
+            else:
+                self.session.verdict_times.append(time.time())
+            for cb in self.fingers:
+                cb.value = False
+            self.reason.value = ""
+            self._load_next()
+
+    def undo(self) -> None:
+        with self.lock:
+            rnd = self.app.current_round()
+            if rnd is None:
+                return
+            u = self.app.store.undo_last_verdict(self.reviewer, rnd.id, lease_seconds=self.app.lease_seconds)
+            if u is None:
+                self.client.add_notification("Nothing to undo", "", auto_close_seconds=2)
+                return
+            if self.session.verdict_times:
+                self.session.verdict_times.pop()
+            self._load_next()
+
+    def refresh(self) -> None:
+        with self.lock:
+            self._load_next()
+
+    def redraw(self) -> None:
+        with self.lock:
+            if self.frame is not None:
+                self._show(self.frame, reclaimed=False)
+
+    # -- loading and showing ----------------------------------------------------------------------------------------
+    def _load_next(self) -> None:
+        t0 = time.perf_counter()
+        self.round = rnd = self.app.current_round()
+        if rnd is None:
+            self.frame = None
+            self.header.content = "**No round yet.** Run `mvboot round start` (or `mvboot demo`)."
+            self.grid.content = "<div id='mvb-grid' data-candidate='none'>no round</div>"
+            return
+        cand = self.app.store.next_candidate(rnd.id, self.reviewer, lease_seconds=self.app.lease_seconds)
+        if cand is None or cand.triangulation_id is None:
+            self.frame = None
+            counts = self.app.queue_counts(rnd.id)
+            self.header.content = (f"**Round {rnd.index}: queue done** ({counts['done']} of {counts['total']} "
+                                   "reviewed). Retrain below, or wait for other reviewers.")
+            self.grid.content = "<div id='mvb-grid' data-candidate='none'>queue done</div>"
+            self._progress(rnd)
+            return
+        fr = self.app.frame(cand)
+        t1 = time.perf_counter()
+        self._show(fr, reclaimed=True, t_load=(t1 - t0) * 1e3)
+        self.app.prefetch_after(rnd.id, cand.id)
+
+    def _show(self, fr: FrameData, reclaimed: bool, t_load: float = 0.0) -> None:
+        t0 = time.perf_counter()
+        if self.show_dets.value:
+            fr.detections = self.app.detections(fr, self.round.model_in_id if self.round else None)
+        out = self.app.renderer.render(fr, detections=self.show_dets.value)
+        t1 = time.perf_counter()
+        with self.client.atomic():
+            self._update_scene(fr)
+            self.grid.content = out.html
+            self.header.content = (f"**Round {fr.round_index} · frame {fr.frame_number}** · rank {fr.rank + 1} · "
+                                   f"candidate #{fr.candidate_id}  \nscore {fr.score:.1f} · "
+                                   f"{int(fr.inlier_views.sum())}/{fr.views} inlier views · mean inliers "
+                                   f"{fr.mean_inliers:.1f} · mean error {_fmt(fr.mean_error, 2)} px")
+            failed = [f"{k}: {v.get('reason')}" for k, v in fr.filters.items()
+                      if isinstance(v, dict) and not v.get("ok", True)]
+            self.info_md.content = ("Filters: all passed" if not failed else "Filters failed: " + "; ".join(failed))
+            self._progress(self.round)
+        t2 = time.perf_counter()
+        self.frame = fr
+        if reclaimed:
+            self.session.shown_at = time.time()
+        self.last_ms = {"load_ms": t_load, "render_ms": (t1 - t0) * 1e3, "push_ms": (t2 - t1) * 1e3,
+                        "total_ms": t_load + (t2 - t0) * 1e3, **{f"render.{k}": v for k, v in out.ms.items()}}
+        self.app.timings.append(self.last_ms)
+
+    def _progress(self, rnd) -> None:
+        if rnd is None:
+            return
+        c = self.app.queue_counts(rnd.id)
+        fpm = self.session.frames_per_minute()
+        self.progress_md.content = (f"{c['done']} of {c['total']} reviewed · ✓ {c['accept']} accepted · "
+                                    f"✗ {c['reject']} rejected · {c['skip']} skipped · "
+                                    f"{_fmt(fpm)} frames/min · reviewer `{self.reviewer}`")
+
+    # -- 3D ---------------------------------------------------------------------------------------------------------
+    def _update_scene(self, fr: FrameData) -> None:
+        cap = self.app.capture(fr.capture_id)
+        scene = self.client.scene
+        rig = cap.rig
+        if self._scene_built_for != fr.capture_id:
+            for h in self.frustums:
+                h.remove()
+            self.frustums = []
+            centers = rig.centers
+            spread = float(np.median(np.linalg.norm(centers - centers.mean(0), axis=1))) or 1.0
+            for v, cam in enumerate(rig):
+                fov = 2 * np.arctan2(cam.height / 2, cam.K[1, 1])
+                wxyz = tf.SO3.from_matrix(cam.R.T).wxyz
+                self.frustums.append(scene.add_camera_frustum(
+                    f"{ROOT}/cams/{v:03d}", fov=float(fov), aspect=cam.width / cam.height, scale=0.08 * spread,
+                    thickness=1.5, thickness_units="screen", color=(120, 120, 120), wxyz=wxyz, position=centers[v]))
+            self._scene_built_for = fr.capture_id
+            self._spread = spread
+        inl = fr.inlier_views
+        for v, h in enumerate(self.frustums):
+            h.color = (40, 200, 70) if inl[v] else (150, 150, 150)
+        pts = fr.points
+        ok = np.all(np.isfinite(pts), axis=1)
+        segs = [(a, b) for a, b in BONES if ok[a] and ok[b]]
+        bcol = bone_colors()
+        if segs:
+            seg_pts = np.array([[pts[a], pts[b]] for a, b in segs], dtype=np.float32)
+            seg_col = np.array([[bcol[BONES.index(s)]] * 2 for s in segs], dtype=np.uint8)
+            scene.add_line_segments(f"{ROOT}/bones", seg_pts, seg_col, thickness=3.0,
+                                    thickness_units="screen")
+        if ok.any():
+            scene.add_point_cloud(f"{ROOT}/joints", pts[ok].astype(np.float32), keypoint_colors()[ok],
+                                  point_size=0.01 * self._spread, point_shape="circle")
+        if not self._camera_set and ok.any():
+            c = pts[ok].mean(0)
+            up = -rig.R[:, 1, :].mean(0)
+            up = up / (np.linalg.norm(up) or 1.0)
+            eye = c + 1.6 * (rig.centers[0] - c)
+            self.client.camera.look_at = c
+            self.client.camera.up_direction = up
+            self.client.camera.position = eye
+            self._camera_set = True
+
+    def set_visible(self, visible: bool) -> None:
+        self.scene_root.visible = visible
+        self.panel.visible = visible

@@ -162,11 +162,11 @@ def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progr
     for _ in seq.hands:
         sleeves.append((float(look.uniform(7.0, 20.0)), sc.srgb_to_linear(sc.random_color(look)))
                        if look.random() < 0.7 else None)
-    backgrounds, sensors = [], []
+    looks = []
     for v, cam in enumerate(rig):
         r = np.random.default_rng([seed, 3, v])
-        backgrounds.append(sc.make_background(r, cam.width, cam.height))
-        sensors.append(sc.Sensor.sample(r))
+        bg = sc.make_background(r, cam.width, cam.height)
+        looks.append(sc.CameraLook(bg, sc.Sensor.sample(r)))
     wmax, hmax = int(rig.sizes[:, 0].max()), int(rig.sizes[:, 1].max())
     pool = sc.noise_pool(np.random.default_rng([seed, 4]), wmax, hmax)
     renderer = Renderer(rig)
@@ -200,12 +200,9 @@ def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progr
         frame_rng = np.random.default_rng([seed, 5, f])
         for v in range(V):
             vr, lookup = renderer.render(scene, light, v)
-            img = sc.composite(backgrounds[v], vr.box, vr.color, vr.alpha)
-            img = sc.apply_sensor(img, sensors[v], pool, frame_rng)
+            img = looks[v].finish(vr.box, vr.color, vr.alpha, pool, frame_rng)
             path = out / "hdImgs" / names[v] / f"{names[v]}_{f:08d}.jpg"
-            ok = cv2.imwrite(str(path), img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-            if not ok:
-                raise PermissionError(f"{path}: could not write the image")
+            path.write_bytes(sc.encode_jpeg(img, JPEG_QUALITY))
             for k, tr in enumerate(seq.hands):
                 slot = slots[k]
                 J = tr.joints[f]
@@ -310,10 +307,8 @@ def render_single(rng: np.random.Generator, size: int = 256, occluders: float = 
     rig = Rig([cam])
     light = sc.sample_lighting(rng, up)
     vr, lookup = Renderer(rig).render(scene, light, 0)
-    bg = sc.make_background(rng, size, size)
-    img = sc.composite(bg, vr.box, vr.color, vr.alpha)
-    sensor = sc.Sensor.sample(rng)
-    img = sc.apply_sensor(img, sensor, sc.noise_pool(rng, size, size), rng)
+    look = sc.CameraLook(sc.make_background(rng, size, size), sc.Sensor.sample(rng))
+    img = look.finish(vr.box, vr.color, vr.alpha, sc.noise_pool(rng, size, size), rng)
     p2 = rig.project(J)[0]
     ii = rig.in_image(p2[None])[0]
     visible = joint_visibility(lookup, Xc, shape, ii)
@@ -342,8 +337,7 @@ def write_singles(out: str | Path, count: int = 2000, seed: int = 0, size: int =
     for i in progress(range(int(count)), int(count), "render"):
         img, label = render_single(np.random.default_rng([int(seed), 11, i]), int(size), float(occluders))
         rel = f"images/{i:06d}.jpg"
-        if not cv2.imwrite(str(out / rel), img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
-            raise PermissionError(f"{out / rel}: could not write the image")
+        (out / rel).write_bytes(sc.encode_jpeg(img, JPEG_QUALITY))
         items.append({"image": rel, **label})
     (out / "labels.json").write_text(json.dumps({"version": 1, "items": items}, indent=None) + "\n")
     return out

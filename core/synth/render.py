@@ -138,10 +138,11 @@ def _bbox_of_spheres(c: np.ndarray, r: np.ndarray, K: np.ndarray, w: int, h: int
 class Renderer:
     """Renders `Scene`s through the cameras of a rig; keeps per-camera canvases (distortion maps)."""
 
-    def __init__(self, rig: Rig, supersample: int = 1):
+    def __init__(self, rig: Rig, supersample: int = 1, cull: bool = True):
         self.rig = rig
         self.canvases = [_Canvas(c) for c in rig]
         self.ss = int(supersample)
+        self.cull = bool(cull)  # False: test every primitive on every pixel (the benchmark's baseline)
 
     # -- per view ----------------------------------------------------------------------------------------
     def render(self, scene: Scene, light: Lighting, view: int) -> tuple[ViewRender, _DepthLookup]:
@@ -198,6 +199,8 @@ class Renderer:
         front = np.zeros(n_prim, bool)
         np.logical_or.at(front, owner, ~behind)
         boxes[mixed & front] = (0, 0, W, H)
+        if not self.cull:
+            boxes[front] = (0, 0, W, H)
         nonempty = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
         if not nonempty.any():
             return ViewRender(None, None, None), _DepthLookup(None, cv)
@@ -275,46 +278,50 @@ class Renderer:
 
     def _shade(self, T, hit, NX, NY, NZ, MID, DX, DY, DZ, mats: Materials, scene: Scene, light: Lighting,
                R: np.ndarray) -> np.ndarray:
-        alb = np.array(mats.albedo, np.float32)
-        palb = np.array(mats.palm_albedo, np.float32)
+        f32 = np.float32
+        alb = np.array(mats.albedo, f32)
+        palb = np.array(mats.palm_albedo, f32)
         pax = np.array(mats.palm_axis, np.int64)
-        spec = np.array(mats.spec, np.float32)
-        shin = np.array(mats.shininess, np.float32)
+        spec = np.array(mats.spec, f32)
+        shin = np.array(mats.shininess, f32)
         idx = np.flatnonzero(hit)
-        out = np.zeros(T.shape + (3,), np.float32)
+        out = np.zeros(T.shape + (3,), f32)
         if idx.size == 0:
             return out
         m = MID.ravel()[idx]
-        n = np.stack([NX.ravel()[idx], NY.ravel()[idx], NZ.ravel()[idx]], -1)
-        n /= np.linalg.norm(n, axis=-1, keepdims=True) + 1e-12
-        d = np.stack([DX.ravel()[idx], DY.ravel()[idx], DZ.ravel()[idx]], -1)
+        nx, ny, nz = NX.ravel()[idx], NY.ravel()[idx], NZ.ravel()[idx]
+        dx, dy, dz = DX.ravel()[idx], DY.ravel()[idx], DZ.ravel()[idx]
+        inv = 1.0 / (np.sqrt(nx * nx + ny * ny + nz * nz) + f32(1e-12))
         # Normals face the viewer.
-        flip = np.sum(n * d, -1) > 0
-        n[flip] *= -1
+        inv = np.where(nx * dx + ny * dy + nz * dz > 0, -inv, inv)
+        nx, ny, nz = nx * inv, ny * inv, nz * inv
         base = alb[m]
         if len(scene.palm_axes):
-            axes_cam = np.array(scene.palm_axes) @ R.T                       # (H, 3) in camera frame
             has = pax[m] >= 0
             if has.any():
+                axes_cam = (np.array(scene.palm_axes) @ R.T).astype(f32)   # palm normals in the camera frame
                 pa = axes_cam[np.maximum(pax[m], 0)]
-                wgt = np.clip(np.sum(n * pa, -1) * 1.6 + 0.15, 0.0, 1.0)[:, None] * has[:, None]
-                base = base * (1 - wgt) + palb[m] * wgt
-        Lk = R @ light.key_dir
-        Lf = R @ light.fill_dir
-        w = light.wrap
-        dk = np.clip((n @ Lk + w) / (1 + w), 0, 1)
-        df = np.clip((n @ Lf + w) / (1 + w), 0, 1)
+                wgt = np.clip((nx * pa[:, 0] + ny * pa[:, 1] + nz * pa[:, 2]) * f32(1.6) + f32(0.15), 0, 1) * has
+                base = base + (palb[m] - base) * wgt[:, None]
+        Lk = (R @ light.key_dir).astype(f32)
+        Lf = (R @ light.fill_dir).astype(f32)
+        w = f32(light.wrap)
+        cosk = nx * Lk[0] + ny * Lk[1] + nz * Lk[2]
+        dk = np.clip((cosk + w) / (1 + w), 0, 1)
+        df = np.clip((nx * Lf[0] + ny * Lf[1] + nz * Lf[2] + w) / (1 + w), 0, 1)
         # Screen-space contact shading: darken pixels that lie behind their neighbourhood (creases, gaps).
-        depth = np.where(hit, T * DZ, 0.0).astype(np.float32)
-        wts = cv2.GaussianBlur(hit.astype(np.float32), (0, 0), 2.5)
-        near = cv2.GaussianBlur(depth, (0, 0), 2.5) / np.maximum(wts, 1e-3)
-        occl = np.clip((depth - near).ravel()[idx] / 1.2, 0.0, 1.0)
-        ao = 1.0 - 0.45 * occl
-        diffuse = (light.ambient * ao + light.key * dk * (0.6 + 0.4 * ao) + light.fill * df * ao)[:, None]
-        h = Lk[None] - d
-        h /= np.linalg.norm(h, axis=-1, keepdims=True)
-        sp = (spec[m] * np.clip(np.sum(n * h, -1), 0, 1) ** shin[m] * (dk > 0.05))[:, None]
-        col = base * diffuse * light.color[None].astype(np.float32) + sp * light.key
+        depth = np.where(hit, T * DZ, f32(0.0)).astype(f32)
+        wts = cv2.GaussianBlur(hit.astype(f32), (0, 0), 2.5)
+        near = cv2.GaussianBlur(depth, (0, 0), 2.5) / np.maximum(wts, f32(1e-3))
+        occl = np.clip((depth - near).ravel()[idx] * f32(1 / 1.2), 0, 1)
+        ao = 1 - f32(0.45) * occl
+        diffuse = f32(light.ambient) * ao + f32(light.key) * dk * (f32(0.6) + f32(0.4) * ao) + f32(light.fill) * df * ao
+        # Blinn-Phong highlight: half vector between the light and the viewer (-d).
+        hx, hy, hz = Lk[0] - dx, Lk[1] - dy, Lk[2] - dz
+        hn = np.sqrt(hx * hx + hy * hy + hz * hz) + f32(1e-6)
+        cos_h = np.clip((nx * hx + ny * hy + nz * hz) / hn, 0, 1)
+        sp = spec[m] * np.exp(shin[m] * np.log(np.maximum(cos_h, f32(1e-6)))) * (cosk > 0) * f32(light.key)
+        col = base * (diffuse[:, None] * light.color.astype(f32)[None]) + sp[:, None]
         out.reshape(-1, 3)[idx] = col
         return out
 

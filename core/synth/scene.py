@@ -249,31 +249,46 @@ class Sensor:
                    noise=float(rng.uniform(1.0, 5.0)), blur=float(rng.uniform(0.0, 0.9)))
 
 
-def composite(background: np.ndarray, box, color: np.ndarray | None, alpha: np.ndarray | None) -> np.ndarray:
-    """Paste a rendered region (linear colour, coverage) over a float32 sRGB background; returns a new array."""
-    img = background.astype(np.float32, copy=True)
-    if box is None:
-        return img
-    x0, y0, x1, y1 = box
-    srgb = linear_to_srgb_u8(color)
-    a = alpha[..., None]
-    reg = img[y0:y1, x0:x1]
-    reg += (srgb - reg) * a
-    return img
+class CameraLook:
+    """A camera's static background (gain and white balance applied, pre-blurred) and its sensor; `finish`
+    pastes a rendered hand region, blurs only around it, adds noise and returns the uint8 image."""
+
+    def __init__(self, background: np.ndarray, sensor: Sensor):
+        self.sensor = sensor
+        self.scale = (sensor.gain * sensor.wb).astype(np.float32)
+        self.bg = background.astype(np.float32) * self.scale[None, None]
+        self.margin = int(np.ceil(3 * sensor.blur)) + 1 if sensor.blur > 0.25 else 0
+        self.bg_blur = cv2.GaussianBlur(self.bg, (0, 0), sensor.blur) if self.margin else self.bg
+
+    def finish(self, box, color: np.ndarray | None, alpha: np.ndarray | None, noise_pool: np.ndarray,
+               rng: np.random.Generator) -> np.ndarray:
+        h, w = self.bg.shape[:2]
+        img = self.bg_blur.copy()
+        if box is not None:
+            x0, y0, x1, y1 = box
+            m = self.margin
+            wx0, wy0, wx1, wy1 = max(x0 - 2 * m, 0), max(y0 - 2 * m, 0), min(x1 + 2 * m, w), min(y1 + 2 * m, h)
+            win = self.bg[wy0:wy1, wx0:wx1].copy()
+            reg = win[y0 - wy0:y1 - wy0, x0 - wx0:x1 - wx0]
+            srgb = linear_to_srgb_u8(color) * self.scale[None, None]
+            reg += (srgb - reg) * alpha[..., None]
+            if m:
+                win = cv2.GaussianBlur(win, (0, 0), self.sensor.blur)
+                ix0, iy0, ix1, iy1 = max(x0 - m, 0), max(y0 - m, 0), min(x1 + m, w), min(y1 + m, h)
+                img[iy0:iy1, ix0:ix1] = win[iy0 - wy0:iy1 - wy0, ix0 - wx0:ix1 - wx0]
+            else:
+                img[wy0:wy1, wx0:wx1] = win
+        ph, pw = noise_pool.shape[:2]
+        oy, ox = int(rng.integers(0, ph - h + 1)), int(rng.integers(0, pw - w + 1))
+        noisy = cv2.scaleAdd(np.ascontiguousarray(noise_pool[oy:oy + h, ox:ox + w]), self.sensor.noise, img)
+        return cv2.convertScaleAbs(cv2.max(noisy.reshape(h, -1), 0.0)).reshape(h, w, 3)
 
 
-def apply_sensor(img: np.ndarray, sensor: Sensor, noise_pool: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Gain, white balance, defocus blur and sensor noise (from a pre-drawn pool at a random offset) -> uint8."""
-    h, w = img.shape[:2]
-    img = cv2.multiply(img.reshape(h, w * 3),
-                       np.tile((sensor.gain * sensor.wb).astype(np.float32), w)[None].repeat(h, 0))
-    img = img.reshape(h, w, 3)
-    if sensor.blur > 0.25:
-        img = cv2.GaussianBlur(img, (0, 0), sensor.blur)
-    ph, pw = noise_pool.shape[:2]
-    oy, ox = int(rng.integers(0, ph - h + 1)), int(rng.integers(0, pw - w + 1))
-    noisy = cv2.scaleAdd(np.ascontiguousarray(noise_pool[oy:oy + h, ox:ox + w]), sensor.noise, img)
-    return np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+def encode_jpeg(img_rgb: np.ndarray, quality: int = 92) -> bytes:
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img_rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
 
 
 def noise_pool(rng: np.random.Generator, width: int, height: int) -> np.ndarray:

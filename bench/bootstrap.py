@@ -1,0 +1,141 @@
+"""Shadow-mode measurement of multiview bootstrapping on synthetic dome captures (issue 6).
+
+T0 holds only easy views (palm or back within ±45° of the camera, from the synthetic singles); d0 is trained on it.
+Each round detects every view of a bootstrap capture, triangulates per finger, filters, keeps the N best frames,
+accepts them by the filters alone (`review --auto`), reprojects them into every view as labels T_{i+1} and trains
+d_{i+1} on T0 ∪ T_{i+1}. A held-out capture (other seed, never used for labels) measures PCK on hard and on all
+views after every round; labels are compared with the renderer's ground truth.
+
+    .venv/bin/python bench/bootstrap.py                       # the README table (about 20-30 min on 2 cores)
+    .venv/bin/python bench/bootstrap.py --frames 40 --views 10 --rounds 1 --quick   # a smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from app import pipeline  # noqa: E402
+from core.synth.capture import write_capture, write_singles  # noqa: E402
+from core.train import TrainConfig, load_singles, train  # noqa: E402
+from db.panoptic import import_panoptic  # noqa: E402
+from db.singles import import_singles  # noqa: E402
+from db.store import Store  # noqa: E402
+
+
+def easy_singles(src: Path, dst: Path, limit_deg: float = 45.0) -> int:
+    """Copy the labels of palm- and back-facing singles (|elevation| >= limit) into a T0 folder beside `src`."""
+    doc = json.loads((src / "labels.json").read_text())
+    items = [dict(it, image=str((src / it["image"]).resolve())) for it in doc["items"]
+             if abs(float(it["elevation_deg"])) >= limit_deg]
+    dst.mkdir(parents=True, exist_ok=True)
+    (dst / "labels.json").write_text(json.dumps({**doc, "items": items}))
+    return len(items)
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def fmt(x, pct=False) -> str:
+    if x is None:
+        return "–"
+    return f"{x * 100:.1f}" if pct else f"{x:.2f}"
+
+
+def sci(x) -> str:
+    return "–" if x is None else f"{x:.2e}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", default="/tmp/mvboot-bench-bootstrap")
+    ap.add_argument("--rig", default="dome31")
+    ap.add_argument("--views", type=int, default=None)
+    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--heldout-frames", type=int, default=40)
+    ap.add_argument("--singles", type=int, default=2500)
+    ap.add_argument("--d0", default=None, help="use this checkpoint as d0 instead of training one on easy T0")
+    ap.add_argument("--d0-epochs", type=int, default=12)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--window", type=int, default=5)
+    ap.add_argument("--n-best", type=int, default=30)
+    ap.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
+    args = ap.parse_args()
+    if args.quick:
+        args.singles, args.d0_epochs, args.epochs, args.heldout_frames = 300, 1, 1, 10
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    t_start = time.time()
+
+    log("rendering captures and singles (reused when present)")
+    cap = write_capture(work / "bootstrap_cap", rig=args.rig, frames=args.frames, seed=11, views=args.views,
+                        force=False) if not (work / "bootstrap_cap" / "meta.json").exists() else work / "bootstrap_cap"
+    held = write_capture(work / "heldout_cap", rig=args.rig, frames=args.heldout_frames, seed=12, views=args.views
+                         ) if not (work / "heldout_cap" / "meta.json").exists() else work / "heldout_cap"
+    singles = work / "singles"
+    if not (singles / "labels.json").exists():
+        write_singles(singles, count=args.singles, seed=13)
+    n_easy = easy_singles(singles, work / "t0_easy")
+    log(f"T0: {n_easy} easy singles of {args.singles}")
+
+    d0 = Path(args.d0) if args.d0 else work / "d0.pt"
+    if not d0.exists():
+        log(f"training d0 on easy T0 ({args.d0_epochs} epochs)")
+        train(load_singles(work / "t0_easy"), d0, TrainConfig(epochs=args.d0_epochs, seed=0))
+
+    db = work / "bench.db"
+    for f in work.glob("bench.db*"):
+        f.unlink()
+    store = Store(db)
+    cid = import_panoptic(store, cap).capture_id
+    hid = import_panoptic(store, held).capture_id
+    import_singles(store, work / "t0_easy")
+    model = pipeline.resolve_model(store, str(d0))
+    params = {"window": args.window, "n_best": args.n_best}
+
+    rows = []
+    before = pipeline.evaluate_on_captures(store, model, [hid])
+    rows.append({"round": "d0", "eval": before})
+    for k in range(args.rounds):
+        log(f"round {k}: detect, triangulate, rank")
+        rnd = pipeline.start_round(store, model=model.id if k == 0 else None, capture_ids=[cid], params=params)
+        pipeline.auto_review(store, rnd.index)
+        n_lab = pipeline.build_labels(store, rnd.index)
+        rep = pipeline.shadow_report(store, rnd.index)
+        log(f"round {k}: {n_lab} labels; training d{k + 1}")
+        rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, out_dir=work)
+        after = pipeline.evaluate_on_captures(store, store.get_model(rnd.model_out_id), [hid])
+        accepted = len(store.effective_verdicts(rnd.id, decisions=["accept"]))
+        rows.append({"round": f"d{k + 1}", "eval": after, "report": rep, "accepted": accepted,
+                     "counts": rnd.counts})
+
+    print(f"\nshadow-mode bootstrapping: {args.rig}{'' if not args.views else f' V={args.views}'}, "
+          f"{args.frames} frames (held-out {args.heldout_frames}), T0 = {n_easy} easy singles, "
+          f"W = {args.window}, N = {args.n_best}, {time.time() - t_start:.0f} s in all\n")
+    print("| model | PCK@0.1 hard | PCK@0.2 hard | PCK@0.1 all | PCK@0.2 all | accepted frames | labels | "
+          "label median px | labels > σ | false triangulations | predicted FP_p (§5) |")
+    print("|--|--|--|--|--|--|--|--|--|--|--|")
+    for r in rows:
+        e = r["eval"]
+        rep = r.get("report", {})
+        print(f"| {r['round']} | {fmt(e['hard']['pck@0.1'])} | {fmt(e['hard']['pck@0.2'])} | "
+              f"{fmt(e['all']['pck@0.1'])} | {fmt(e['all']['pck@0.2'])} | {r.get('accepted', '–')} | "
+              f"{rep.get('labels', '–')} | {fmt(rep.get('label_median_px'))} | "
+              f"{fmt(rep.get('label_share_over_sigma'), pct=True)} % | "
+              f"{fmt(rep.get('false_triangulation_rate'), pct=True)} % | "
+              f"{sci(rep.get('predicted_fp_point'))} |")
+    gain = rows[-1]["eval"]["hard"]["pck@0.2"] - rows[0]["eval"]["hard"]["pck@0.2"]
+    print(f"\nPCK@0.2 on hard views: {gain * 100:+.1f} points over {args.rounds} round(s)")
+    (work / "result.json").write_text(json.dumps(rows, indent=1, default=float))
+    store.close()
+
+
+if __name__ == "__main__":
+    main()

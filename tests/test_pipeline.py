@@ -87,3 +87,48 @@ def test_errors_are_clear(tmp_path):
             pipeline.resolve_model(store, str(tmp_path / "nope.pt"))
         with pytest.raises(pipeline.PipelineError, match="no round"):
             pipeline.auto_review(store)
+
+
+class FlakyDetector:
+    """Answers with fixed keypoints; raises on call number `fail_at` (a kill in the middle of detection)."""
+
+    def __init__(self, fail_at=None):
+        self.calls = 0
+        self.fail_at = fail_at
+
+    def detect(self, images, boxes, hands):
+        self.calls += 1
+        if self.calls == self.fail_at:
+            raise KeyboardInterrupt("killed")
+        n = len(images)
+        kp = np.repeat(boxes[:, None, :2], 21, axis=1)
+        return kp, np.full((n, 21), 0.5)
+
+
+def test_detection_resumes_after_a_kill_and_skips_corrupt_images(world, tmp_path, monkeypatch):
+    root, cap, _, d0 = world
+    with Store(tmp_path / "k.db") as store:
+        cid = import_panoptic(store, cap).capture_id
+        model = pipeline.resolve_model(store, str(d0))
+        grid = store.image_grid(cid)
+        broken = grid.paths[5][2]
+        (tmp_path / "keep.jpg").write_bytes(open(broken, "rb").read())
+        try:
+            open(broken, "wb").write(b"\xff\xd8 not really a jpeg")  # corrupt after import
+            flaky = FlakyDetector(fail_at=3)
+            monkeypatch.setattr(pipeline, "load_detector", lambda m, threads=None: flaky)
+            params = pipeline.BootstrapParams()
+            with pytest.raises(KeyboardInterrupt):
+                pipeline.detect_capture(store, model, cid, params)
+            partial = store.detected_image_ids(model.id, cid)
+            assert 0 < len(partial) < grid.image_ids.size
+            again = FlakyDetector()
+            monkeypatch.setattr(pipeline, "load_detector", lambda m, threads=None: again)
+            n = pipeline.detect_capture(store, model, cid, params)
+            done = store.detected_image_ids(model.id, cid)
+            assert len(done) == grid.image_ids.size - 1 and n == len(done) - len(partial)
+            assert int(grid.image_ids[5, 2]) not in done
+            assert store.image_grid(cid).status[5][2] == "corrupt"
+            assert pipeline.detect_capture(store, model, cid, params) == 0  # nothing left to do
+        finally:
+            open(broken, "wb").write((tmp_path / "keep.jpg").read_bytes())

@@ -136,8 +136,8 @@ class AnnotateView:
             aspect = cam.image_width / cam.image_height if cam.image_height else 1.6
             dist = 0.55 * IMAGE_HEIGHT / np.tan(fov / 2) * max(1.0, (W / H) / max(aspect, 0.1))
             cam.up_direction = (0.0, -1.0, 0.0)
+            cam.position = (0.0, 0.0, -dist)  # position first, then look_at (viser moves look_at with position)
             cam.look_at = (0.0, 0.0, 0.0)
-            cam.position = (0.0, 0.0, -dist)
             self._redraw()
 
     # -- clicking ---------------------------------------------------------------------------------------------------

@@ -27,9 +27,11 @@ def make_capture(out: str | Path, *, rig: str = "dome10", frames: int = 12, widt
 
 
 def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: float = 1.5, outlier_rate: float = 0.05,
-                       window: int = 1, n_best: int | None = None, seed: int = 0) -> dict:
+                       window: int = 1, n_best: int | None = None, seed: int = 0,
+                       offset_view: int | None = None, offset_px: float = 15.0) -> dict:
     """Import `capture_dir` into the store at `db` and queue round 0 from noisy ground truth. Idempotent.
 
+    offset_view: shift that view's detections by `offset_px` (a systematic offset, like a calibration fault).
     Returns {"store": Store, "capture_id", "round_id", "model_id", "candidates": [ids]}."""
     from db.panoptic import import_panoptic
 
@@ -51,6 +53,8 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
     noisy = pts + rng.normal(0, noise_px, pts.shape)
     bad = rng.random((F, V, 21)) < outlier_rate
     noisy[bad] += rng.normal(0, 40, (int(bad.sum()), 2))
+    if offset_view is not None:
+        noisy[:, offset_view] += offset_px / np.sqrt(2)
     conf = np.where(np.isfinite(noisy[..., 0]), rng.uniform(0.5, 0.95, (F, V, 21)), 0.0)
     conf = np.where(gt["visible"][:, :, 0], conf, conf * 0.3)
     noisy = np.where(np.isfinite(noisy), noisy, np.nan)

@@ -85,9 +85,13 @@ class App:
         return None if row is None else got[1][row]
 
     def prefetch_after(self, round_id: int, current_id: int | None) -> None:
-        """Decode and crop the next few open candidates nobody holds (what this reviewer will likely get next)."""
+        """Decode and crop the next few open candidates nobody holds (what this reviewer will likely get next),
+        in a background thread."""
         if self.n_prefetch <= 0:
             return
+        threading.Thread(target=self._prefetch, args=(round_id, current_id), daemon=True).start()
+
+    def _prefetch(self, round_id: int, current_id: int | None) -> None:
         try:
             from db.models import utcnow
 
@@ -99,10 +103,19 @@ class App:
             pass
 
     def queue_counts(self, round_id: int) -> dict[str, int]:
-        cands = self.store.candidates(round_id)
-        out = {"total": len(cands), "accept": 0, "reject": 0, "skip": 0, "open": 0}
-        for c in cands:
-            out[c.decision or "open"] = out.get(c.decision or "open", 0) + 1
+        """Active candidates of the round by decision (one grouped query)."""
+        from sqlalchemy import func, select
+
+        from db.models import Candidate
+
+        with self.store.session() as s:
+            rows = s.execute(select(Candidate.decision, func.count()).where(Candidate.round_id == round_id,
+                                                                            Candidate.active.is_(True))
+                             .group_by(Candidate.decision)).all()
+        out = {"accept": 0, "reject": 0, "skip": 0, "open": 0}
+        for d, n in rows:
+            out[d or "open"] = out.get(d or "open", 0) + int(n)
+        out["total"] = sum(out.values())
         out["done"] = out["total"] - out["open"]
         return out
 

@@ -212,9 +212,9 @@ class VerifyView:
             up = -rig.R[:, 1, :].mean(0)
             up = up / (np.linalg.norm(up) or 1.0)
             eye = c + 1.6 * (rig.centers[0] - c)
-            self.client.camera.look_at = c
             self.client.camera.up_direction = up
-            self.client.camera.position = eye
+            self.client.camera.position = eye  # position first: viser moves look_at along with it
+            self.client.camera.look_at = c
             self._camera_set = True
 
     def set_visible(self, visible: bool) -> None:

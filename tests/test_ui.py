@@ -1,0 +1,355 @@
+"""The browser UI in a real browser: Debian chromium driven by Python playwright (headless, software WebGL).
+
+One tiny synthetic capture (dome10, 12 frames, 240×180) is rendered per session; each test gets its own store with
+round 0 queued from noisy ground truth (app/ui/sample.py), so no detector is needed except for the retrain test.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import sqlite3
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("playwright")
+CHROMIUM = "/usr/bin/chromium"
+if not os.path.exists(CHROMIUM):
+    pytest.skip("Debian chromium is not installed (./run.sh test installs it)", allow_module_level=True)
+
+from playwright.sync_api import sync_playwright  # noqa: E402
+
+from app.ui.sample import build_review_store, make_capture  # noqa: E402
+from app.ui.server import UIServer  # noqa: E402
+
+ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync"]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def capture_dir(tmp_path_factory):
+    return make_capture(tmp_path_factory.mktemp("ui_capture") / "cap", rig="dome10", frames=12, width=240,
+                        height=180)
+
+
+@pytest.fixture
+def review(tmp_path, capture_dir):
+    info = build_review_store(tmp_path / "ui.db", capture_dir)
+    info["db"] = tmp_path / "ui.db"
+    yield info
+    info["store"].close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def server(review):
+    ui = UIServer(review["store"], "127.0.0.1", free_port(), prefetch=3).start()
+    yield ui
+    ui.stop()
+
+
+def open_page(browser, url, context=None):
+    ctx = context or browser.new_context(viewport={"width": 1400, "height": 900})
+    page = ctx.new_page()
+    page.goto(url)
+    page.wait_for_selector("#mvb-grid[data-candidate]", timeout=30_000)
+    return ctx, page
+
+
+def candidate(page) -> str:
+    return page.locator("#mvb-grid").get_attribute("data-candidate")
+
+
+def press_and_wait(page, key: str, timeout: float = 10.0) -> tuple[str, float]:
+    """Press a hotkey; wait until the grid shows another candidate. Returns (new candidate, seconds)."""
+    before = candidate(page)
+    t0 = time.perf_counter()
+    page.keyboard.press(key)
+    page.wait_for_function(
+        "b => { const g = document.querySelector('#mvb-grid'); return g && g.dataset.candidate !== b; }",
+        arg=before, timeout=timeout * 1000)
+    return candidate(page), time.perf_counter() - t0
+
+
+def verdicts(db) -> list[tuple]:
+    con = sqlite3.connect(db)
+    try:
+        sql = "SELECT candidate_id, reviewer, decision, rejected_fingers FROM verdict ORDER BY id"
+        return con.execute(sql).fetchall()
+    finally:
+        con.close()
+
+
+# -- review ----------------------------------------------------------------------------------------------------------
+def test_review_five_frames_by_hotkey_then_undo(browser, server, review):
+    ctx, page = open_page(browser, server.url)
+    try:
+        seen = [candidate(page)]
+        latencies = []
+        for i, key in enumerate(["y", "n", "y", "k", "y"]):
+            if i == 2:
+                page.keyboard.press("2")  # reject the index finger of an accepted frame
+                page.wait_for_timeout(300)
+            nxt, dt = press_and_wait(page, key)
+            seen.append(nxt)
+            latencies.append(dt)
+        rows = verdicts(review["db"])
+        assert [r[2] for r in rows] == ["accept", "reject", "accept", "skip", "accept"]
+        assert [str(r[0]) for r in rows] == seen[:5]
+        assert len({r[1] for r in rows}) == 1 and rows[0][1].startswith("reviewer-")
+        assert "index" in rows[2][3]
+        print(f"key -> next frame in the browser: median {statistics.median(latencies):.3f} s, "
+              f"max {max(latencies):.3f} s")
+        assert statistics.median(latencies) < 1.0
+        # undo: the last verdict is withdrawn and its frame comes back to this reviewer
+        back, _ = press_and_wait(page, "u")
+        assert back == seen[4]
+        rows = verdicts(review["db"])
+        assert rows[-1][2] == "undo" and str(rows[-1][0]) == seen[4]
+        assert review["store"].get_candidate(int(seen[4])).decision is None
+        prep = [t["total_ms"] for t in server.app.timings[1:]]
+        print(f"server-side frame preparation (V=10): median {statistics.median(prep):.1f} ms")
+    finally:
+        ctx.close()
+
+
+def test_two_browsers_get_different_frames_and_reload_resumes(browser, server, review):
+    ctx1, p1 = open_page(browser, server.url)
+    ctx2, p2 = open_page(browser, server.url)
+    try:
+        c1, c2 = candidate(p1), candidate(p2)
+        assert c1 != c2
+        leases = {c.id: c.lease_reviewer for c in review["store"].candidates(review["round_id"]) if c.lease_reviewer}
+        assert len(set(leases.values())) == 2
+        p1.reload()
+        p1.wait_for_selector("#mvb-grid[data-candidate]", timeout=30_000)
+        assert candidate(p1) == c1  # same reviewer (localStorage), same claim
+        n1, _ = press_and_wait(p1, "y")
+        assert n1 not in (c1, c2)
+        assert candidate(p2) == c2
+    finally:
+        ctx1.close()
+        ctx2.close()
+
+
+# -- kill -9 ---------------------------------------------------------------------------------------------------------
+def _spawn(db, port):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "app", "serve", "--db", str(db), "--port", str(port)], cwd=ROOT,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 60
+    for line in proc.stdout:
+        if "mvboot UI at" in line:
+            return proc
+        if time.time() > deadline:
+            break
+    proc.kill()
+    raise RuntimeError("server did not start")
+
+
+def test_kill9_mid_review_loses_no_committed_verdict(browser, review):
+    db = review["db"]
+    review["store"].close()
+    port = free_port()
+    proc = _spawn(db, port)
+    ctx = browser.new_context(viewport={"width": 1400, "height": 900})
+    try:
+        _, page = open_page(browser, f"http://127.0.0.1:{port}/", ctx)
+        for key in ("y", "n", "y"):
+            press_and_wait(page, key)
+        current = candidate(page)
+        committed = verdicts(db)
+        assert len(committed) == 3
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        proc = _spawn(db, port)  # same origin: the browser's localStorage keeps its reviewer id
+        assert verdicts(db) == committed
+        page.goto(f"http://127.0.0.1:{port}/")
+        page.wait_for_selector("#mvb-grid[data-candidate]", timeout=30_000)
+        assert candidate(page) == current  # the same browser resumes its claimed frame
+        press_and_wait(page, "y")
+        assert len(verdicts(db)) == 4
+    finally:
+        ctx.close()
+        proc.kill()
+        proc.wait(10)
+
+
+# -- annotate --------------------------------------------------------------------------------------------------------
+def _screen_xy(cam, X, box):
+    import viser.transforms as tf
+
+    R = tf.SO3(np.asarray(cam.wxyz)).as_matrix()
+    Xc = R.T @ (np.asarray(X, float) - np.asarray(cam.position))
+    t = np.tan(cam.fov / 2)
+    aspect = box["width"] / box["height"]
+    sx = (Xc[0] / Xc[2] / (t * aspect) + 1) / 2 * box["width"] + box["x"]
+    sy = (Xc[1] / Xc[2] / t + 1) / 2 * box["height"] + box["y"]
+    return sx, sy
+
+
+def test_annotate_21_clicks_are_stored_within_2px(browser, server, review):
+    from app.ui.annotate import pixel_to_world
+
+    ctx, page = open_page(browser, server.url)
+    try:
+        page.get_by_role("button", name="Annotate").click()
+        page.get_by_text("0 placed").wait_for(timeout=15_000)
+        ui = next(iter(server.clients.values()))
+        ann = ui.annotate
+        H, W = ann.image.shape[:2]
+        cam = ui.client.camera
+        deadline = time.time() + 10
+        while time.time() < deadline and abs(cam.position[2] - ann.client.camera.position[2]) > 1e-3:
+            time.sleep(0.1)
+        time.sleep(0.8)  # the browser reports its camera after applying ours
+        box = page.locator("canvas").first.bounding_box()
+        panel = page.get_by_role("button", name="Save label").bounding_box()
+        rng = np.random.default_rng(0)
+        targets = []
+        while len(targets) < 21:
+            px = np.array([rng.uniform(10, W - 10), rng.uniform(10, H - 10)])
+            sx, sy = _screen_xy(cam, pixel_to_world(px[0], px[1], ann.render_wh, (W, H)), box)
+            if box["x"] + 5 < sx < panel["x"] - 60 and 170 < sy < box["y"] + box["height"] - 5:
+                targets.append((px, (sx, sy)))
+        image_id = ann.image_id
+        for k, (_, (sx, sy)) in enumerate(targets):
+            page.mouse.click(sx, sy)
+            page.get_by_text(f"{k + 1} placed").wait_for(timeout=10_000)
+        page.get_by_role("button", name="Save label").click()
+        page.get_by_text("Saved label").wait_for(timeout=10_000)
+        labels = review["store"].labels_for_image(image_id)
+        assert len(labels) == 1 and labels[0].source == "manual"
+        got = np.asarray(labels[0].keypoints)
+        want = np.array([t[0] for t in targets])
+        err = np.linalg.norm(got - want, axis=1)
+        print(f"annotation click error: median {np.median(err):.2f} px, max {err.max():.2f} px")
+        assert err.max() < 2.0
+        assert labels[0].created_by.startswith("reviewer-")
+    finally:
+        ctx.close()
+
+
+# -- retrain ---------------------------------------------------------------------------------------------------------
+def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
+    from app import pipeline
+    from core.detector.toydata import make_stick_singles
+    from core.train import TrainConfig, load_singles, train
+
+    store = review["store"]
+    cfg = TrainConfig(epochs=1, batch_size=8, threads=1, warmup_steps=2,
+                      model={"input_size": 32, "widths": (8, 16, 16), "feature_channels": 32, "stage_channels": 16})
+    singles = make_stick_singles(tmp_path / "singles", 16, seed=3, size=64)
+    train(load_singles(singles), tmp_path / "d0.pt", cfg)
+    d0 = store.add_model("tiny-d0", path=str(tmp_path / "d0.pt"), architecture="cpu")
+    rnd = store.get_round(0)
+    store.update_round(rnd.id, model_in_id=d0.id)
+    for c in store.candidates(rnd.id)[:4]:
+        store.add_verdict(c.id, "t", "accept")
+    cfg2 = TrainConfig(**{**cfg.__dict__, "epochs": 2})
+    ui = UIServer(store, "127.0.0.1", free_port(), finish_kwargs={"config": cfg2, "max_samples": 24,
+                                                                  "out_dir": str(tmp_path / "models"),
+                                                                  "eval_capture_ids": [review["capture_id"]]},
+                  prefetch=0).start()
+    ctx, page = open_page(browser, ui.url)
+    try:
+        page.get_by_role("button", name="Retrain: finish round, train next detector").click()
+        bar = page.locator("[role=progressbar]").first
+        values = set()
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            values.add(float(bar.get_attribute("aria-valuenow") or 0))
+            if page.get_by_text("retrain done").count():
+                break
+            time.sleep(0.1)
+        page.get_by_text("PCK@0.2 before").wait_for(timeout=10_000)
+        assert float(bar.get_attribute("aria-valuenow")) == 100.0
+        assert any(0 < v < 100 for v in values) or len(values) > 1
+        r = store.get_round(0)
+        assert r.status == "finished" and r.model_out_id is not None
+        assert "pck_after" in r.metrics
+        # the next round's queue is offered
+        next_btn = page.get_by_role("button", name="Start next round (new queue)")
+        assert next_btn.is_enabled()
+        _ = pipeline
+    finally:
+        ctx.close()
+        ui.stop()
+
+
+# -- no browser ------------------------------------------------------------------------------------------------------
+def test_failed_job_reports_error_and_keeps_state(review):
+    from app.ui.retrain import JobRunner
+
+    def boom(store, round_index, progress=None, **kw):
+        progress("train", 1, 4)
+        raise RuntimeError("disk full")
+
+    jobs = JobRunner(review["store"], finish_fn=boom)
+    seen = []
+    jobs.listeners.append(lambda st: seen.append((st.running, st.error)))
+    assert jobs.start("retrain", 0)
+    jobs.join(10)
+    assert jobs.state.error == "RuntimeError: disk full" and not jobs.state.running
+    assert "failed" in jobs.state.summary() and "previous model" in jobs.state.summary()
+    assert review["store"].get_round(0).status == "reviewing"
+    assert jobs.start("retrain", 0)  # the lock was released
+    jobs.join(10)
+
+
+def test_ray_to_pixel_round_trip():
+    import viser.transforms as tf
+
+    from app.ui.annotate import ray_to_pixel
+
+    rw, W, H = (160.0, 100.0), 480, 300
+    wxyz = tf.SO3.from_x_radians(0.3).wxyz
+    pos = np.array([10.0, 0.0, 0.0])
+    R = tf.SO3(wxyz).as_matrix()
+    for px, py in [(0, 0), (240.5, 120.25), (479, 299)]:
+        local = np.array([((px + 0.5) / W - 0.5) * rw[0], ((py + 0.5) / H - 0.5) * rw[1], 0.0])
+        X = R @ local + pos
+        o = X + R @ np.array([0.3, -0.2, -50.0])
+        got = ray_to_pixel(o, X - o, wxyz, pos, rw, (W, H))
+        assert np.allclose(got, (px, py), atol=1e-6)
+
+
+def test_public_host_warns(review, capsys):
+    from app.ui.server import is_loopback
+
+    assert is_loopback("127.0.0.1") and is_loopback("localhost") and not is_loopback("0.0.0.0")
+    UIServer(review["store"], "0.0.0.0", free_port())  # not started
+    assert "warning" in capsys.readouterr().err
+
+
+def test_dashboard_flags_offset_camera(tmp_path, capture_dir):
+    from app.ui.dashboard import camera_residuals, dashboard_html
+    from app.ui.state import App
+
+    info = build_review_store(tmp_path / "off.db", capture_dir, offset_view=3, offset_px=20.0)
+    cr = camera_residuals(info["store"], info["round_id"], info["capture_id"])
+    assert cr["flagged"] == [cr["names"][3]]
+    html = dashboard_html(App(info["store"]))
+    assert "likely calibration fault" in html and "Section 5 prediction" in html
+    info["store"].close()

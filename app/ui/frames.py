@@ -244,6 +244,7 @@ class FrameRenderer:
         self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mvboot-prefetch")
         self._pending: set[int] = set()
+        self._rendered: OrderedDict[tuple[int, bool], RenderedFrame] = OrderedDict()
 
     def raw_crops(self, fr: FrameData) -> list[np.ndarray | None]:
         """Undrawn tiles (V,) of a frame, cached by triangulation id."""
@@ -269,16 +270,17 @@ class FrameRenderer:
         return out
 
     def prefetch(self, frames: list[FrameData]) -> None:
-        """Decode and crop these frames in the background (the next candidates of the queue)."""
+        """Decode, crop, draw and encode these frames in the background (the next candidates of the queue), so the
+        keypress only claims and sends."""
         for fr in frames:
             with self._lock:
-                if fr.triangulation_id in self._crops or fr.triangulation_id in self._pending:
+                if (fr.triangulation_id, False) in self._rendered or fr.triangulation_id in self._pending:
                     continue
                 self._pending.add(fr.triangulation_id)
 
             def job(fr=fr):
                 try:
-                    self.raw_crops(fr)
+                    self.render(fr)
                 finally:
                     with self._lock:
                         self._pending.discard(fr.triangulation_id)
@@ -286,6 +288,21 @@ class FrameRenderer:
             self._pool.submit(job)
 
     def render(self, fr: FrameData, *, detections: bool = False, columns: int | None = None) -> RenderedFrame:
+        """The frame's tiles and HTML grid; cached by (triangulation, detections shown)."""
+        key = (fr.triangulation_id, bool(detections and fr.detections is not None))
+        with self._lock:
+            got = self._rendered.get(key)
+            if got is not None:
+                self._rendered.move_to_end(key)
+                return RenderedFrame(got.html, got.tiles, {"cached": 1.0, "total_ms": 0.0})
+        out = self._render(fr, detections=key[1], columns=columns)
+        with self._lock:
+            self._rendered[key] = out
+            while len(self._rendered) > self._max_crops:
+                self._rendered.popitem(last=False)
+        return out
+
+    def _render(self, fr: FrameData, *, detections: bool = False, columns: int | None = None) -> RenderedFrame:
         t0 = perf_counter()
         crops = self.raw_crops(fr)
         t1 = perf_counter()

@@ -198,6 +198,18 @@ def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progr
                     sc.add_occluder(scene, occ, tr.R[f], tr.wrist[f])
             pts3[f, slot] = tr.joints[f]
         frame_rng = np.random.default_rng([seed, 5, f])
+        # Ground truth that does not need the renders: projections, in-image flags, view angles, hand size.
+        cam_pts = []
+        for k, tr in enumerate(seq.hands):
+            slot, J = slots[k], tr.joints[f]
+            p2 = rig.project(J)                                           # (V, 21, 2)
+            pts2[f, :, slot] = p2
+            inim[f, :, slot] = rig.in_image(p2)
+            a, e = view_angles(tr.R[f], tr.wrist[f], rig.centers)
+            az[f, :, slot], el[f, :, slot] = a, e
+            Xc = rig.to_camera(J)                                         # (V, 21, 3)
+            cam_pts.append(Xc)
+            hsize[f, :, slot] = rig.K[:, 0, 0] * tr.shape.straight_length() / np.maximum(Xc[..., 2].mean(1), 1e-6)
         for v in range(V):
             vr, lookup = renderer.render(scene, light, v)
             img = looks[v].finish(vr.box, vr.color, vr.alpha, pool, frame_rng)
@@ -205,18 +217,7 @@ def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progr
             path.write_bytes(sc.encode_jpeg(img, JPEG_QUALITY))
             for k, tr in enumerate(seq.hands):
                 slot = slots[k]
-                J = tr.joints[f]
-                p2 = rig.project(J)[v]
-                ii = rig.in_image(p2[None])[0]
-                Xc = J @ rig.R[v].T + rig.t[v]
-                visible = joint_visibility(lookup, Xc, tr.shape, ii)
-                pts2[f, v, slot] = p2
-                inim[f, v, slot] = ii
-                vis[f, v, slot] = visible
-                a, e = view_angles(tr.R[f], tr.wrist[f], rig.centers[v:v + 1])
-                az[f, v, slot], el[f, v, slot] = a[0], e[0]
-                zc = float(np.mean(Xc[:, 2]))
-                hsize[f, v, slot] = rig.K[v, 0, 0] * tr.shape.straight_length() / max(zc, 1e-6)
+                vis[f, v, slot] = joint_visibility(lookup, cam_pts[k][v], tr.shape, inim[f, v, slot])
         _write_frame_json(out, f, seq, slots, vis[f])
     np.savez_compressed(out / "gt" / "hands2d.npz", points2d=pts2, visible=vis, in_image=inim,
                         azimuth_deg=az, elevation_deg=el, hand_size_px=hsize,

@@ -22,10 +22,10 @@ HAND_LENGTH_RANGE_CM = (16.0, 21.0)
 
 # MCP positions in units of hand length (right hand); the middle MCP defines the x axis.
 _MCP = np.array([
-    [0.360, -0.125, 0.006],   # index
-    [0.373, 0.000, 0.000],    # middle
-    [0.345, 0.108, -0.004],   # ring
-    [0.300, 0.205, 0.004],    # little
+    [0.435, -0.125, 0.006],   # index
+    [0.450, 0.000, 0.000],    # middle
+    [0.420, 0.108, -0.004],   # ring
+    [0.372, 0.200, 0.004],    # little
 ])
 # Thumb CMC position and rest direction of the thumb metacarpal (right hand).
 _CMC = np.array([0.095, -0.105, 0.035])
@@ -35,7 +35,8 @@ _THUMB_CURL_DIR = np.array([0.05, 0.55, 0.83])
 # Fan angle (degrees, about +z) of each finger at rest, index..little.
 _FAN_DEG = np.array([-7.0, 0.0, 7.0, 14.0])
 # Phalanx lengths in units of hand length: (proximal, middle, distal-to-tip) index..little; thumb (metacarpal,
-# proximal, distal-to-tip). Normalised afterwards so the straight middle finger ends at 0.985 hand lengths.
+# proximal, distal-to-tip), after Buchholz et al. (1992). The wrist keypoint is the wrist joint centre, so
+# wrist -> MCP includes the carpals. Normalised so the straight middle finger ends at 0.985 hand lengths.
 _PHALANX = np.array([
     [0.230, 0.165, 0.140],    # thumb: CMC->MCP, MCP->IP, IP->tip
     [0.260, 0.155, 0.135],
@@ -71,11 +72,11 @@ ANGLE_HI = np.array([
 # Anthropometric ranges of each bone as a fraction of hand length, in core.skeleton.BONES order
 # (per finger: wrist->base, base->j2, j2->j3, j3->tip). Used by tests and as a sanity check of sampled hands.
 BONE_FRACTION_RANGE = np.array([
-    [0.10, 0.20], [0.19, 0.28], [0.14, 0.20], [0.12, 0.17],      # thumb
-    [0.33, 0.43], [0.23, 0.30], [0.13, 0.18], [0.12, 0.16],      # index
-    [0.33, 0.43], [0.25, 0.32], [0.16, 0.21], [0.13, 0.17],      # middle
-    [0.30, 0.40], [0.23, 0.30], [0.15, 0.20], [0.12, 0.16],      # ring
-    [0.28, 0.39], [0.18, 0.24], [0.11, 0.15], [0.10, 0.14],      # little
+    [0.12, 0.18], [0.16, 0.25], [0.12, 0.18], [0.10, 0.15],      # thumb
+    [0.41, 0.50], [0.19, 0.27], [0.11, 0.16], [0.10, 0.14],      # index
+    [0.42, 0.48], [0.21, 0.29], [0.13, 0.19], [0.11, 0.15],      # middle
+    [0.40, 0.48], [0.19, 0.27], [0.12, 0.18], [0.10, 0.145],     # ring
+    [0.36, 0.47], [0.15, 0.21], [0.09, 0.13], [0.085, 0.125],    # little
 ])
 
 

@@ -143,6 +143,7 @@ class Renderer:
         self.canvases = [_Canvas(c) for c in rig]
         self.ss = int(supersample)
         self.cull = bool(cull)  # False: test every primitive on every pixel (the benchmark's baseline)
+        self.normal_blur = 1.2  # pixels
 
     # -- per view ----------------------------------------------------------------------------------------
     def render(self, scene: Scene, light: Lighting, view: int) -> tuple[ViewRender, _DepthLookup]:
@@ -289,7 +290,15 @@ class Renderer:
         if idx.size == 0:
             return out
         m = MID.ravel()[idx]
-        nx, ny, nz = NX.ravel()[idx], NY.ravel()[idx], NZ.ravel()[idx]
+        # Normals: unit length, then smoothed across the screen so that the seams where primitives meet
+        # blend (skin has no creases there); the blur is weighted by coverage so silhouettes keep their shape.
+        inv0 = 1.0 / (np.sqrt(NX * NX + NY * NY + NZ * NZ) + f32(1e-12))
+        cover = hit.astype(f32)
+        sig = self.normal_blur
+        wsum = cv2.GaussianBlur(cover, (0, 0), sig) + f32(1e-6)
+        nx = (cv2.GaussianBlur(NX * inv0, (0, 0), sig) / wsum).ravel()[idx]
+        ny = (cv2.GaussianBlur(NY * inv0, (0, 0), sig) / wsum).ravel()[idx]
+        nz = (cv2.GaussianBlur(NZ * inv0, (0, 0), sig) / wsum).ravel()[idx]
         dx, dy, dz = DX.ravel()[idx], DY.ravel()[idx], DZ.ravel()[idx]
         inv = 1.0 / (np.sqrt(nx * nx + ny * ny + nz * nz) + f32(1e-12))
         # Normals face the viewer.
@@ -313,8 +322,8 @@ class Renderer:
         depth = np.where(hit, T * DZ, f32(0.0)).astype(f32)
         wts = cv2.GaussianBlur(hit.astype(f32), (0, 0), 2.5)
         near = cv2.GaussianBlur(depth, (0, 0), 2.5) / np.maximum(wts, f32(1e-3))
-        occl = np.clip((depth - near).ravel()[idx] * f32(1 / 1.2), 0, 1)
-        ao = 1 - f32(0.45) * occl
+        occl = np.clip(((depth - near).ravel()[idx] - f32(0.3)) * f32(1 / 2.0), 0, 1)
+        ao = 1 - f32(0.35) * occl
         diffuse = f32(light.ambient) * ao + f32(light.key) * dk * (f32(0.6) + f32(0.4) * ao) + f32(light.fill) * df * ao
         # Blinn-Phong highlight: half vector between the light and the viewer (-d).
         hx, hy, hz = Lk[0] - dx, Lk[1] - dy, Lk[2] - dz

@@ -76,14 +76,15 @@ def hand_local_surface(shape: HandShape, joints: np.ndarray) -> tuple[list, list
                 n = np.linalg.norm(d)
                 b = b - d / max(n, 1e-9) * rb * 0.6
             cones.append((a, b, ra, rb))
-    # Palm: metacarpal cones from the wrist row to each MCP, a filler slab, the thenar and hypothenar pads.
-    base_y = np.array([-0.085, -0.03, 0.03, 0.085]) * L
+    # Palm: a flattened slab, metacarpal cones that surface as knuckles near the MCPs, the hypothenar pad.
+    P = float(np.linalg.norm(shape.mcp[1]))  # wrist -> middle MCP
+    base_y = np.array([-0.075, -0.025, 0.03, 0.08]) * L
     for f in range(1, 5):
-        base = np.array([0.06 * L, base_y[f - 1], 0.0])
+        base = np.array([0.2 * P, base_y[f - 1], 0.0])
         mcp = joints[1 + 4 * f]
-        cones.append((base, mcp, th, r[f, 0] * 1.08))
-    ells.append((np.array([0.21 * L, 0.03 * L, 0.004 * L]), np.diag([0.16 * L, 0.15 * L, th * 0.92])))
-    ells.append((np.array([0.16 * L, 0.135 * L, 0.012 * L]), np.diag([0.14 * L, 0.06 * L, th * 0.95])))
+        cones.append((base, mcp, th * 0.8, r[f, 0] * 1.06))
+    ells.append((np.array([0.5 * P, 0.035 * L, 0.0]), np.diag([0.56 * P, 0.205 * L, th])))
+    ells.append((np.array([0.42 * P, 0.13 * L, 0.012 * L]), np.diag([0.37 * P, 0.075 * L, th * 0.98])))
     # Thenar eminence along the thumb metacarpal, pushed towards the palm centre and the palm side.
     cmc, tmcp = joints[1], joints[2]
     d1 = tmcp - cmc
@@ -96,7 +97,7 @@ def hand_local_surface(shape: HandShape, joints: np.ndarray) -> tuple[list, list
     centre = cmc + d1 * ln * 0.35 + inward * 0.04 * L + n * 0.01 * L
     ells.append((centre, np.stack([d1 * ln * 0.62, inward * 0.075 * L, n * th * 1.05], 1)))
     # Wrist: a slightly flattened bulge joining the palm to the forearm.
-    ells.append((np.array([0.02 * L, 0.0, 0.0]), np.diag([0.07 * L, 0.14 * L, th * 1.05])))
+    ells.append((np.array([0.04 * L, 0.0, 0.0]), np.diag([0.1 * L, 0.14 * L, th * 1.05])))
     return cones, ells
 
 
@@ -107,7 +108,7 @@ def add_hand(scene: Scene, shape: HandShape, joints_local: np.ndarray, R: np.nda
     M = R @ _MIRROR if left else R
     scene.palm_axes.append(R[:, 2].copy())
     ax = len(scene.palm_axes) - 1
-    mat = scene.materials.add(skin.dorsal, skin.palm, ax, spec=0.12, shininess=14.0)
+    mat = scene.materials.add(skin.dorsal, skin.palm, ax, spec=0.07, shininess=9.0)
     cones, ells = hand_local_surface(shape, joints_local)
     for a, b, ra, rb in cones:
         scene.cone(W + M @ a, W + M @ b, ra, rb, mat)
@@ -122,17 +123,19 @@ def add_hand(scene: Scene, shape: HandShape, joints_local: np.ndarray, R: np.nda
     lat = R[:, 1] - u * np.dot(R[:, 1], u)
     lat /= np.linalg.norm(lat)
     arm = scene.materials.add(skin.dorsal, skin.dorsal, -1, spec=0.1, shininess=12.0)
-    rw, re = 0.082 * L, 0.115 * L
+    rw, re = 0.1 * L, 0.125 * L
     # Under a sleeve the skin stops a little after the sleeve starts; long cones are split in pieces so
     # their screen boxes stay tight.
     skin_end = length if sleeve is None else min(length, sleeve[0] + 1.5)
     pieces = max(1, int(np.ceil(skin_end / 9.0)))
-    for s in (-1.0, 1.0):
-        p0 = W - u * 0.03 * L + lat * s * 0.045 * L
-        p1 = elbow + lat * s * 0.05 * L
+    # An oval forearm: a central cone and two thinner ones to the sides (radius and ulna).
+    for off, scale in ((0.0, 1.0), (-0.055, 0.75), (0.055, 0.75)):
+        p0 = W - u * 0.06 * L + lat * off * L
+        p1 = elbow + lat * off * L * 1.2
         for k in range(pieces):
             f0, f1 = k / pieces * skin_end / length, (k + 1) / pieces * skin_end / length
-            scene.cone(p0 + (p1 - p0) * f0, p0 + (p1 - p0) * f1, rw + (re - rw) * f0, rw + (re - rw) * f1, arm)
+            scene.cone(p0 + (p1 - p0) * f0, p0 + (p1 - p0) * f1, (rw + (re - rw) * f0) * scale,
+                       (rw + (re - rw) * f1) * scale, arm)
     if sleeve is not None and sleeve[0] < length:
         start, col = sleeve
         smat = scene.materials.add(col, col, -1, spec=0.04, shininess=6.0)

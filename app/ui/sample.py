@@ -45,6 +45,28 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
     if existing:
         return {"store": store, "capture_id": cid, "round_id": rnd.id, "model_id": model.id,
                 "candidates": [c.id for c in existing]}
+    fake_detections(store, cid, model.id, noise_px=noise_px, outlier_rate=outlier_rate, seed=seed,
+                    offset_view=offset_view, offset_px=offset_px)
+    det = store.get_detections(cid, model.id)
+    F = len(det.frame_ids)
+    cap = store.get_capture(cid)
+    params = BootstrapParams(window=window, n_best=n_best if n_best is not None else F, min_avg_inliers=3.0)
+    res = triangulate_and_rank(np.where(det.found[..., None, None], det.keypoints, np.nan),
+                               det.confidence, store.rig(cid), det.frame_numbers, params, cap.unit_m)
+    tri = res.tri
+    ids = store.add_triangulations(rnd.id, det.frame_ids, tri.points3d, tri.inliers, tri.reproj_error, res.scores,
+                                   res.filters.passed, res.filters.as_records(), residuals=tri.residuals)
+    q = res.queue
+    cands = store.set_candidates(rnd.id, det.frame_ids[q], triangulation_ids=[ids[i] for i in q])
+    store.update_round(rnd.id, status="reviewing", params=params.to_dict(),
+                       counts={"frames": int(F), "passed": int(res.filters.passed.sum()), "queue": len(q)})
+    return {"store": store, "capture_id": cid, "round_id": rnd.id, "model_id": model.id, "candidates": cands}
+
+
+def fake_detections(store: Store, cid: int, model_id: int, *, noise_px: float = 1.5, outlier_rate: float = 0.05,
+                    seed: int = 0, offset_view: int | None = None, offset_px: float = 15.0) -> int:
+    """Store 'detections' for `model_id` on capture `cid`: the right hand's 2D ground truth + Gaussian noise, a share
+    of gross outliers, lower confidence on hidden joints. Returns the number of detections stored."""
     gt = store.get_gt_hands2d(cid)
     grid = store.image_grid(cid)
     rng = np.random.default_rng(seed)
@@ -61,17 +83,5 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
     have = (grid.image_ids >= 0) & np.isfinite(noisy[..., 0, 0])
     fi, vi = np.nonzero(have)
     kp = np.nan_to_num(noisy[fi, vi], nan=-1.0).astype(np.float32)
-    store.bulk_add_detections(model.id, grid.image_ids[fi, vi], kp, conf[fi, vi].astype(np.float32))
-    det = store.get_detections(cid, model.id)
-    cap = store.get_capture(cid)
-    params = BootstrapParams(window=window, n_best=n_best if n_best is not None else F, min_avg_inliers=3.0)
-    res = triangulate_and_rank(np.where(det.found[..., None, None], det.keypoints, np.nan),
-                               det.confidence, store.rig(cid), det.frame_numbers, params, cap.unit_m)
-    tri = res.tri
-    ids = store.add_triangulations(rnd.id, det.frame_ids, tri.points3d, tri.inliers, tri.reproj_error, res.scores,
-                                   res.filters.passed, res.filters.as_records(), residuals=tri.residuals)
-    q = res.queue
-    cands = store.set_candidates(rnd.id, det.frame_ids[q], triangulation_ids=[ids[i] for i in q])
-    store.update_round(rnd.id, status="reviewing", params=params.to_dict(),
-                       counts={"frames": int(F), "passed": int(res.filters.passed.sum()), "queue": len(q)})
-    return {"store": store, "capture_id": cid, "round_id": rnd.id, "model_id": model.id, "candidates": cands}
+    store.bulk_add_detections(model_id, grid.image_ids[fi, vi], kp, conf[fi, vi].astype(np.float32))
+    return len(fi)

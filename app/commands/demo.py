@@ -1,0 +1,175 @@
+"""`mvboot demo`: the main job on a fresh machine, idempotent (a rerun reuses what exists).
+
+1. render a small synthetic capture (default dome10, 60 frames, 320×240) into DIR/capture;
+2. import it into the store DIR/mvboot.db, with a small T0 set of synthetic singles (manual labels);
+3. take d0: --model, else static/d0.pt (reproduced by bench/train_d0.sh), else a quick d0 trained here on T0
+   (weak: a stand-in so the demo runs anywhere; the queue is short with it);
+4. start round 0 with d0 (detect on every view, triangulate, filter, score; window 2 so the queue has 20-40
+   frames);
+5. serve the UI with the queue ready (--no-serve stops after step 4, for tests and CI).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+STATIC_D0 = ROOT / "static" / "d0.pt"
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("demo", help="synthetic capture, d0, one bootstrapping round, then the review UI")
+    p.add_argument("--dir", default="demo", help="working folder (default ./demo): capture, store, models")
+    p.add_argument("--rig", default="dome10", help="synthetic rig preset (dome10, dome31, ring8)")
+    p.add_argument("--views", type=int, default=None, help="number of cameras (default: the preset's)")
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--resolution", default="320x240", help="WIDTHxHEIGHT of each view (default 320x240)")
+    p.add_argument("--window", type=int, default=2, help="W: best frame per window of W frames (default 2)")
+    p.add_argument("--n-best", type=int, default=40, help="N: queue length at most (default 40)")
+    p.add_argument("--model", default=None, help="d0 checkpoint (default static/d0.pt, else a quick one)")
+    p.add_argument("--t0", type=int, default=150, help="synthetic singles imported as T0 (default 150)")
+    p.add_argument("--quick-epochs", type=int, default=2, help="epochs of the quick d0 when no checkpoint exists")
+    p.add_argument("--epochs", type=int, default=2, help="epochs of the UI's Retrain button (default 2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--simulate", action="store_true",
+                   help="detections = ground truth + noise (a stand-in for a good d0, clearly labelled in the store)")
+    p.add_argument("--no-serve", action="store_true", help="stop once the queue is ready (tests, CI)")
+    p.set_defaults(func=cmd_demo)
+
+
+class Bars:
+    """progress(stage, done, total) → one tqdm bar per stage on stderr."""
+
+    def __init__(self):
+        from tqdm import tqdm
+
+        self._tqdm = tqdm
+        self.bars: dict[str, object] = {}
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        bar = self.bars.get(stage)
+        if bar is None:
+            bar = self.bars[stage] = self._tqdm(total=total, desc=f"  {stage}", unit="it", dynamic_ncols=True,
+                                                leave=True)
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+        if done >= total:
+            bar.close()
+            self.bars.pop(stage, None)
+
+    def iterate(self, it, total, desc):
+        return self._tqdm(it, total=total, desc=f"  {desc}", dynamic_ncols=True, leave=True)
+
+
+def step(i: int, text: str, t0: float) -> None:
+    print(f"[{i}/5 {time.time() - t0:5.1f} s] {text}", flush=True)
+
+
+def run_demo(args) -> dict:
+    from app import pipeline
+    from core.synth.capture import write_capture, write_singles
+    from db.panoptic import import_panoptic
+    from db.singles import import_singles
+    from db.store import Store
+
+    t0 = time.time()
+    work = Path(args.dir).expanduser().resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    w, h = (int(x) for x in str(args.resolution).lower().split("x"))
+    bars = Bars()
+
+    cap_dir = work / "capture"
+    if (cap_dir / "meta.json").exists() and (cap_dir / "gt" / "hands2d.npz").exists():
+        step(1, f"capture: reusing {cap_dir}", t0)
+    else:
+        step(1, f"capture: rendering {args.rig} × {args.frames} frames at {w}x{h} into {cap_dir}", t0)
+        write_capture(cap_dir, rig=args.rig, frames=args.frames, seed=args.seed, width=w, height=h, views=args.views,
+                      force=True, progress=bars.iterate)
+    t0_dir = work / "t0_singles"
+    if args.t0 > 0 and not (t0_dir / "labels.json").exists():
+        write_singles(t0_dir, count=args.t0, seed=args.seed + 100, size=128, force=True, progress=bars.iterate)
+
+    step(2, f"store: {work / 'mvboot.db'}", t0)
+    store = Store.open(work / "mvboot.db")
+    rep = import_panoptic(store, cap_dir)
+    print("  " + rep.summary(), flush=True)
+    if args.t0 > 0:
+        import_singles(store, t0_dir, created_by="demo")
+
+    if args.model:
+        d0 = Path(args.model)
+        step(3, f"d0: {d0}", t0)
+    elif STATIC_D0.exists():
+        d0 = STATIC_D0
+        step(3, f"d0: {d0} (shipped; reproduce with bench/train_d0.sh)", t0)
+    else:
+        d0 = work / "d0_quick.pt"
+        if d0.exists():
+            step(3, f"d0: reusing quick {d0}", t0)
+        else:
+            from core.train import TrainConfig, load_singles, train
+
+            step(3, f"d0: no static/d0.pt; training a quick stand-in on T0 ({args.quick_epochs} epochs; "
+                    "bench/train_d0.sh makes the real one)", t0)
+            singles = load_singles(t0_dir)
+
+            def on_train(info):
+                if info.get("kind") == "step":
+                    bars("train d0", (info.get("epoch", 1) - 1) * info.get("steps", 1) + info.get("step", 0),
+                         info.get("steps", 1) * info.get("epochs", 1))
+
+            train(singles, d0, TrainConfig(epochs=args.quick_epochs, seed=0, warmup_steps=10), progress=on_train,
+                  overwrite=True)
+
+    latest = store.get_round()
+    if latest is not None and latest.status == "finished":
+        step(4, f"round {latest.index} is finished: the UI offers the next round", t0)
+        rnd = latest
+    else:
+        model = None
+        if latest is None:
+            model = pipeline.resolve_model(store, str(d0)).id
+            if args.simulate:
+                from app.ui.sample import fake_detections
+
+                model = store.add_model("simulated-d0", path=str(Path(d0).resolve()), architecture="simulated",
+                                        training_set={"note": "--simulate: detections are ground truth + noise"}).id
+                n = fake_detections(store, rep.capture_id, model, seed=args.seed)
+                print(f"  --simulate: {n} detections from ground truth + 1.5 px noise + 5 % outliers", flush=True)
+        step(4, "round 0: detect on every view, triangulate per finger, filter, score, queue", t0)
+        rnd = pipeline.start_round(store, model=model,
+                                   params={"window": args.window, "n_best": args.n_best}, progress=bars)
+    cands = store.candidates(rnd.id)
+    open_n = sum(c.decision is None for c in cands)
+    print(f"  round {rnd.index}: {len(cands)} frames in the queue ({open_n} to review); "
+          f"counts {dict(rnd.counts or {})}", flush=True)
+    if not cands and not STATIC_D0.exists() and not args.model:
+        print("  the quick stand-in d0 is too weak to triangulate: make the real one with bench/train_d0.sh "
+              "(static/d0.pt), or rerun with --simulate in a new --dir", flush=True)
+    out = {"store": store, "round": rnd, "queue": len(cands), "open": open_n, "seconds": time.time() - t0,
+           "dir": work, "d0": d0}
+    return out
+
+
+def cmd_demo(args) -> int:
+    out = run_demo(args)
+    t0 = time.time() - out["seconds"]
+    if args.no_serve:
+        step(5, f"ready in {out['seconds']:.1f} s (--no-serve): `mvboot serve --db {out['dir'] / 'mvboot.db'}`", t0)
+        out["store"].close()
+        return 0
+    from app.commands.serve import serve
+
+    step(5, f"serving the UI (queue ready in {out['seconds']:.1f} s)", t0)
+    serve(out["store"], args.host, args.port, epochs=args.epochs)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(cmd_demo(argparse.Namespace()))

@@ -190,9 +190,9 @@ def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progr
         for k, tr in enumerate(seq.hands):
             slot = HAND_SIDES.index(tr.side)
             slots.append(slot)
-            local = forward_kinematics(tr.shape, tr.angles[f]).joints
-            sc.add_hand(scene, tr.shape, local, tr.R[f], tr.wrist[f], tr.side == "left", skins[k],
-                        elbow=tr.elbow[f], sleeve=sleeves[k])
+            kin = forward_kinematics(tr.shape, tr.angles[f])
+            sc.add_hand(scene, tr.shape, kin.joints, tr.R[f], tr.wrist[f], tr.side == "left", skins[k],
+                        elbow=tr.elbow[f], sleeve=sleeves[k], palmar=kin.palmar)
             for f0, f1, occ in tr.occluders:
                 if occ is not None and f0 <= f < f1:
                     sc.add_occluder(scene, occ, tr.R[f], tr.wrist[f])
@@ -286,7 +286,7 @@ def render_single(rng: np.random.Generator, size: int = 256, occluders: float = 
     skin = sc.Skin.sample(rng)
     scene = Scene()
     sleeve = (float(rng.uniform(6.0, 20.0)), sc.srgb_to_linear(sc.random_color(rng))) if rng.random() < 0.6 else None
-    sc.add_hand(scene, shape, kin.joints, R, W, left, skin, elbow=elbow, sleeve=sleeve)
+    sc.add_hand(scene, shape, kin.joints, R, W, left, skin, elbow=elbow, sleeve=sleeve, palmar=kin.palmar)
     if rng.random() < occluders:
         sc.add_occluder(scene, sc.sample_occluder(rng, shape.length), R, W)
     centre = J.mean(0)

@@ -101,7 +101,7 @@ def make_sequence(rng: np.random.Generator, frames: int, hands: int = 1, center:
         shape = shape_r if not left else HandShape.sample(rng, shape_r.length * (1 + rng.normal(0, 0.01)))
         S = neck + right * sgn * 17.0 * s + down * 4.0 * s
         shoulders[side] = S
-        c = center + (right * sgn * 9.0 * s if hands == 2 else 0.0)
+        c = center + (right * sgn * 12.0 * s if hands == 2 else 0.0)
         # Keyframes: poses, wrist offsets, elbow swivel, pronation (alternating extremes), flexion, deviation.
         names = [POSE_NAMES[int(k)] for k in rng.integers(len(POSE_NAMES), size=nkey)]
         pose_keys = np.stack([sample_pose(rng, nm) for nm in names])

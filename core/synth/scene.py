@@ -101,10 +101,30 @@ def hand_local_surface(shape: HandShape, joints: np.ndarray) -> tuple[list, list
     return cones, ells
 
 
+def fingernails(shape: HandShape, joints: np.ndarray, palmar: np.ndarray) -> list:
+    """Thin ellipsoids (centre, axes) on the back of each distal phalanx, in the local frame."""
+    out = []
+    for f in range(5):
+        dip, tip = joints[3 + 4 * f], joints[4 + 4 * f]
+        d = tip - dip
+        ln = float(np.linalg.norm(d))
+        d = d / max(ln, 1e-9)
+        back = -palmar[4 + 4 * f]
+        back = back - d * np.dot(back, d)
+        back = back / max(float(np.linalg.norm(back)), 1e-9)
+        side = np.cross(d, back)
+        r = shape.radii[f, 3]
+        centre = dip + d * ln * 0.62 + back * r * 0.72
+        out.append((centre, np.stack([d * ln * 0.36, side * r * 0.78, back * r * 0.38], 1)))
+    return out
+
+
 def add_hand(scene: Scene, shape: HandShape, joints_local: np.ndarray, R: np.ndarray, W: np.ndarray,
-             left: bool, skin: Skin, elbow: np.ndarray | None = None, sleeve: tuple | None = None) -> None:
+             left: bool, skin: Skin, elbow: np.ndarray | None = None, sleeve: tuple | None = None,
+             palmar: np.ndarray | None = None) -> None:
     """Add one hand (plus forearm) to the scene. `joints_local` is the right-hand local keypoints (21, 3);
-    R (3, 3) and W (3,) place the hand frame in the world; left hands are mirrored through y."""
+    R (3, 3) and W (3,) place the hand frame in the world; left hands are mirrored through y.
+    `palmar` (21, 3), from forward_kinematics, orients the fingernails (none without it)."""
     M = R @ _MIRROR if left else R
     scene.palm_axes.append(R[:, 2].copy())
     ax = len(scene.palm_axes) - 1
@@ -114,6 +134,10 @@ def add_hand(scene: Scene, shape: HandShape, joints_local: np.ndarray, R: np.nda
         scene.cone(W + M @ a, W + M @ b, ra, rb, mat)
     for c, axes in ells:
         scene.ellipsoid(W + M @ c, M @ axes, mat)
+    if palmar is not None:
+        nail = scene.materials.add(skin.nail, skin.nail, -1, spec=0.3, shininess=30.0)
+        for c, axes in fingernails(shape, joints_local, palmar):
+            scene.ellipsoid(W + M @ c, M @ axes, nail)
     if elbow is None:
         return
     L = shape.length

@@ -1,6 +1,7 @@
 """Server-side preparation of the next Verify frame for V = 31 views (target ≤ 50 ms), against a naive baseline.
 
-    .venv/bin/python bench/ui_frame.py [--views 31] [--frames 8] [--dir /tmp/mvboot-bench-ui]
+    .venv/bin/python bench/ui_frame.py [--views 31] [--frames 8] [--dir /tmp/mvboot-bench-ui] [--browser]
+        [--screenshot docs/img/ui_verify.png]
 
 Measured per frame, same process, same candidates:
 - naive: decode every full image, draw the skeleton on it, cut and resize the crop, encode PNG (what a first version
@@ -10,6 +11,8 @@ Measured per frame, same process, same candidates:
 - claim+prepare: what a keypress costs on the server: claim (store.next_candidate), load the triangulation,
   render (the background prefetch has drawn and encoded it while the reviewer looked at the previous frame) and
   count the queue.
+With --browser: the same store served to headless Debian chromium; key press (Y) → next frame's grid in the DOM,
+median over the frames (software WebGL on this machine, so an upper bound); --screenshot saves the Verify view.
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=480)
     ap.add_argument("--height", type=int, default=360)
     ap.add_argument("--dir", default="/tmp/mvboot-bench-ui")
+    ap.add_argument("--browser", action="store_true", help="also measure key -> frame in headless chromium")
+    ap.add_argument("--screenshot", default=None, help="PNG of the Verify view (implies --browser)")
     a = ap.parse_args()
     root = Path(a.dir) / f"dome{a.views}_{a.frames}_{a.width}x{a.height}"
     t0 = time.time()
@@ -85,8 +90,58 @@ def main() -> int:
     print(f"  warm  (cached crops, redraw)          {med(warm):7.1f} ms   ratio naive/warm {nb / med(warm):5.1f}x")
     print(f"  claim + load + render + counts (warm)  {med(claim):7.1f} ms   target <= 50 ms: "
           f"{'OK' if med(claim) <= 50 else 'MISSED'}")
+    if a.browser or a.screenshot:
+        browser_bench(db, cap, a.screenshot, len(frames))
     store.close()
     return 0
+
+
+def browser_bench(db: Path, cap: Path, screenshot: str | None, n: int) -> None:
+    import socket
+
+    from playwright.sync_api import sync_playwright
+
+    from app.ui.server import UIServer
+
+    for p in db.parent.glob("bench.db*"):
+        p.unlink()
+    info = build_review_store(db, cap, outlier_rate=0.12, offset_view=5)  # some outlier views, one offset camera
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ui = UIServer(info["store"], "127.0.0.1", port).start()
+    args = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+            "--disable-component-update", "--disable-sync"]
+    try:
+        with sync_playwright() as pw:
+            b = pw.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=args)
+            page = b.new_page(viewport={"width": 1600, "height": 1000})
+            page.goto(ui.url)
+            page.wait_for_selector("#mvb-grid[data-candidate]", timeout=60_000)
+            page.wait_for_timeout(1500)
+            lat = []
+            for _ in range(max(1, n - 2)):
+                before = page.locator("#mvb-grid").get_attribute("data-candidate")
+                t = time.perf_counter()
+                page.keyboard.press("y")
+                page.wait_for_function("b => document.querySelector('#mvb-grid').dataset.candidate !== b",
+                                       arg=before, timeout=20_000)
+                page.locator("#mvb-grid img").last.wait_for(state="visible")
+                lat.append(time.perf_counter() - t)
+                page.wait_for_timeout(300)
+            srv = [t["total_ms"] for t in ui.app.timings[1:]]
+            print(f"  browser: key -> next frame (V grid in the DOM), headless chromium, software WebGL: median "
+                  f"{med(lat):.3f} s, max {max(lat):.3f} s over {len(lat)} presses (target <= 1 s)")
+            print(f"  server, per keypress in the running UI (claim, load, prefetched render, push): median "
+                  f"{med(srv):.1f} ms")
+            if screenshot:
+                page.evaluate("document.querySelectorAll('[class*=Notification]').forEach(e => e.remove())")
+                page.wait_for_timeout(2500)
+                page.screenshot(path=screenshot)
+                print(f"  screenshot: {screenshot}")
+            b.close()
+    finally:
+        ui.stop()
 
 
 if __name__ == "__main__":

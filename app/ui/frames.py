@@ -193,11 +193,11 @@ class FrameData:
 
     @property
     def view_residual(self) -> np.ndarray:
-        """(V,) mean residual (px) over the view's triangulated keypoints with a detection; NaN where none."""
+        """(V,) median residual (px) over the view's triangulated keypoints with a detection; NaN where none."""
         r = np.where(np.isfinite(self.residuals), self.residuals, np.nan)
         with np.errstate(invalid="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            return np.nanmean(r, axis=1)
+            return np.nanmedian(r, axis=1)
 
     @property
     def mean_error(self) -> float:
@@ -331,6 +331,10 @@ class FrameRenderer:
         t2 = perf_counter()
         cols = columns or (4 if fr.views <= 12 else 5 if fr.views <= 20 else 6)
         cells = []
+
+        def inl_txt(v: int) -> str:
+            return f" · {int(n_inl[v])} inl" if cols <= 4 else ""
+
         for v in range(fr.views):
             name = html.escape(fr.names[v])
             r = "–" if not np.isfinite(res[v]) else f"{res[v]:.1f} px"
@@ -342,11 +346,12 @@ class FrameRenderer:
                 b64 = base64.b64encode(tiles[v]).decode("ascii")
                 img = f'<img src="data:image/jpeg;base64,{b64}" style="width:100%;display:block" alt="{name}">'
             cells.append(f'<div class="mvb-tile" data-view="{v}" data-inlier="{int(inl[v])}" '
-                         f'style="border-bottom:3px solid {border}">{img}'
+                         f'style="min-width:0;border-bottom:3px solid {border}" '
+                         f'title="{name}: residual {r}, {int(n_inl[v])} inlier keypoints">{img}'
                          f'<div style="font:10px monospace;color:#ddd;background:#111;padding:1px 3px;'
-                         f'white-space:nowrap;overflow:hidden">{name} · {r} · {int(n_inl[v])} inl</div></div>')
+                         f'white-space:nowrap;overflow:hidden">{name} · {r}{inl_txt(v)}</div></div>')
         body = (f'<div id="mvb-grid" data-candidate="{fr.candidate_id}" style="display:grid;'
-                f'grid-template-columns:repeat({cols},1fr);gap:3px;background:#111;padding:3px">'
+                f'grid-template-columns:repeat({cols},minmax(0,1fr));gap:3px;background:#111;padding:3px">'
                 + "".join(cells) + "</div>")
         t3 = perf_counter()
         return RenderedFrame(body, tiles, {"crop_ms": (t1 - t0) * 1e3, "draw_encode_ms": (t2 - t1) * 1e3,

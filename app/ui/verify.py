@@ -188,7 +188,7 @@ class VerifyView:
                 fov = 2 * np.arctan2(cam.height / 2, cam.K[1, 1])
                 wxyz = tf.SO3.from_matrix(cam.R.T).wxyz
                 self.frustums.append(scene.add_camera_frustum(
-                    f"{ROOT}/cams/{v:03d}", fov=float(fov), aspect=cam.width / cam.height, scale=0.08 * spread,
+                    f"{ROOT}/cams/{v:03d}", fov=float(fov), aspect=cam.width / cam.height, scale=0.05 * spread,
                     thickness=1.5, thickness_units="screen", color=(120, 120, 120), wxyz=wxyz, position=centers[v]))
             self._scene_built_for = fr.capture_id
             self._spread = spread
@@ -206,12 +206,12 @@ class VerifyView:
                                     thickness_units="screen")
         if ok.any():
             scene.add_point_cloud(f"{ROOT}/joints", pts[ok].astype(np.float32), keypoint_colors()[ok],
-                                  point_size=0.01 * self._spread, point_shape="circle")
+                                  point_size=0.005 * self._spread, point_shape="circle")
         if not self._camera_set and ok.any():
             c = pts[ok].mean(0)
             up = -rig.R[:, 1, :].mean(0)
             up = up / (np.linalg.norm(up) or 1.0)
-            eye = c + 1.6 * (rig.centers[0] - c)
+            eye = c + 0.8 * (rig.centers[0] - c)
             self.client.camera.up_direction = up
             self.client.camera.position = eye  # position first: viser moves look_at along with it
             self.client.camera.look_at = c

@@ -289,9 +289,18 @@ def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
         r = store.get_round(0)
         assert r.status == "finished" and r.model_out_id is not None
         assert "pck_after" in r.metrics
-        # the next round's queue is offered
+        # the dashboard plots PCK per round
+        page.get_by_role("button", name="Dashboard").click()
+        page.locator("#mvb-pck-plot").wait_for(timeout=20_000)
+        assert page.get_by_text("Section 5 prediction").count() == 1
+        # the next round's queue is offered, and starting it runs in the background too
+        page.get_by_role("button", name="Verify").click()
         next_btn = page.get_by_role("button", name="Start next round (new queue)")
         assert next_btn.is_enabled()
+        next_btn.click()
+        page.get_by_text("next_round done").wait_for(timeout=60_000)
+        r1 = store.get_round(1)
+        assert r1 is not None and r1.model_in_id == r.model_out_id and r1.status == "review"
         _ = pipeline
     finally:
         ctx.close()

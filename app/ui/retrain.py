@@ -113,7 +113,9 @@ class JobRunner:
                 rnd = fn(self.store, round_index, progress=self._progress, **self.finish_kwargs)
             elif kind == "next_round":
                 fn = self._start_fn or pipeline.start_round
-                rnd = fn(self.store, progress=self._progress, **self.start_kwargs)
+                prev = self.store.get_round()
+                kw = {"params": dict(prev.params or {})} if prev is not None else {}  # same W, N, thresholds
+                rnd = fn(self.store, progress=self._progress, **{**kw, **self.start_kwargs})
             else:  # pragma: no cover
                 raise ValueError(kind)
             st.result = {"round_index": rnd.index, "status": rnd.status, "metrics": dict(rnd.metrics or {}),

@@ -151,8 +151,8 @@ class ClientUI:
         self.b_next_round.disabled = st.running or rnd is None or rnd.status != "finished"
 
     def on_job_done(self, st: JobState) -> None:
-        if st.kind == "next_round" and not st.error:
-            self.verify.refresh()
+        if not st.error or st.kind == "retrain":
+            self._safe(self.verify.refresh)
         if self.mode == "Dashboard":
             self.refresh_dashboard()
 

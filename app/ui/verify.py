@@ -125,6 +125,14 @@ class VerifyView:
             self.header.content = "**No round yet.** Run `mvboot round start` (or `mvboot demo`)."
             self.grid.content = "<div id='mvb-grid' data-candidate='none'>no round</div>"
             return
+        if rnd.status in ("finished", "training"):
+            self.frame = None
+            what = "is training d_{i+1}" if rnd.status == "training" else "is finished"
+            self.header.content = (f"**Round {rnd.index} {what}**: new verdicts would not change its labels. "
+                                   "Start the next round below.")
+            self.grid.content = f"<div id='mvb-grid' data-candidate='none'>round {rnd.status}</div>"
+            self._progress(rnd)
+            return
         cand = self.app.store.next_candidate(rnd.id, self.reviewer, lease_seconds=self.app.lease_seconds)
         if cand is None or cand.triangulation_id is None:
             self.frame = None

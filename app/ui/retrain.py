@@ -43,7 +43,8 @@ class JobState:
         if self.running:
             eta = self.eta_s
             eta_txt = f", about {eta:.0f} s left" if eta is not None else ""
-            return (f"**{self.kind}** running: {self.stage} {self.done}/{self.total} "
+            step = f"{self.done}/{self.total} " if self.total else ""
+            return (f"**{self.kind}** running: {self.stage} {step}"
                     f"({100 * self.fraction:.0f} %{eta_txt}; {time.time() - self.started:.0f} s elapsed)")
         if self.error:
             return f"**{self.kind} failed** (the previous model stays active): `{self.error}`"
@@ -101,7 +102,15 @@ class JobRunner:
         self._thread = threading.Thread(target=self._run, args=(kind, round_index), daemon=True,
                                         name=f"mvboot-{kind}")
         self._thread.start()
+        threading.Thread(target=self._tick, args=(self.state,), daemon=True, name="mvboot-job-tick").start()
         return True
+
+    def _tick(self, st: JobState) -> None:
+        """Refresh elapsed time and ETA every second, also through stages that report no progress."""
+        while st.running:
+            time.sleep(1.0)
+            if st.running:
+                self._push(force=True)
 
     def _run(self, kind: str, round_index: int | None) -> None:
         from app import pipeline

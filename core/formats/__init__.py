@@ -1,0 +1,8 @@
+"""Readers and writers for outside formats (pure: arrays and files in, arrays and files out).
+
+- `glb`: animated hand skeletons as binary glTF through trimesh (animations added to trimesh's export tree).
+- `panoptic`: Panoptic-style `hdHand3d/handRecon3D_hd{frame:08d}.json` per frame.
+- `tracks`: compact NPZ and CSV of 3D hand tracks.
+- `openpose`: OpenPose hand JSON (`people[].hand_right_keypoints_2d` ...).
+- `coco`: COCO keypoints JSON with the hand skeleton.
+"""

@@ -63,15 +63,18 @@ def pipeline_rate(width: int, height: int, frames: int, views: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--views", type=int, default=10)
     args = ap.parse_args()
     for w, h in ((320, 240), (DEFAULT_WIDTH, DEFAULT_HEIGHT)):
-        base = render_rate(w, h, max(2, args.frames // 5), args.views, cull=False)
-        fast = render_rate(w, h, args.frames, args.views)
+        base = render_rate(w, h, 2, args.views, cull=False)
+        fast = render_rate(w, h, max(args.frames // 3, 2), args.views)
+        t0 = time.perf_counter()
         full = pipeline_rate(w, h, args.frames, args.views)
+        wall = time.perf_counter() - t0
         print(f"{w}x{h}: ray caster {fast:6.1f} images/s (baseline without culling {base:5.1f}, "
-              f"x{fast / base:.1f}); full capture pipeline incl. JPEG + ground truth {full:6.1f} images/s")
+              f"x{fast / base:.1f}); full capture pipeline (dome10, {args.frames} frames, setup, render, ground truth,"
+              f" JPEG, files) {full:6.1f} images/s = {wall:.1f} s")
 
 
 if __name__ == "__main__":

@@ -161,7 +161,7 @@ def test_self_occlusion_from_the_back_of_a_fist():
 
 
 def test_distortion_rendered_consistently(tmp_path):
-    """The rendered hand's centroid matches the centroid of the projected (distorted) keypoints."""
+    """Captures with and without lens distortion store GT 2D = Rig.project of GT 3D."""
     for dist in ("none", "-0.25,0.05"):
         out = tmp_path / dist
         write_capture(out, rig="stereo2", frames=1, width=240, height=180, distortion=dist, seed=1)
@@ -354,3 +354,24 @@ def test_cli(tmp_path, capsys):
     assert main(["synth", "capture", "--rig", "dome10", "--frames", "1", "--focal", "0",
                  "--out", str(tmp_path / "z")]) == 1
     assert "focal" in capsys.readouterr().err
+
+
+def test_distorted_render_matches_projection():
+    """A small ball rendered through a strongly distorted lens appears where Rig.project puts its centre."""
+    eye = np.array([0.0, 0.0, -80.0])
+    R, t = look_at(eye, np.zeros(3), (0, -1, 0))
+    K = intrinsics(300, 320, 240)
+    dist = np.array([-0.5, 0.08, 0.002, -0.001, 0.0])
+    rig = Rig([Camera(K, R, t, dist, 320, 240, "00_00")])
+    ball = np.array([32.0, 22.0, 0.0])  # far off-axis, where the distortion is strong
+    scene = Scene()
+    scene.ellipsoid(ball, np.eye(3) * 1.0, scene.materials.add([0.8, 0.6, 0.5]))
+    vr, _ = Renderer(rig).render(scene, sc.sample_lighting(np.random.default_rng(0), np.array([0, -1.0, 0])), 0)
+    x0, y0, _, _ = vr.box
+    ys, xs = np.mgrid[0:vr.alpha.shape[0], 0:vr.alpha.shape[1]]
+    w = vr.alpha / vr.alpha.sum()
+    centroid = np.array([(xs * w).sum() + x0, (ys * w).sum() + y0])
+    expected = rig.project(ball[None])[0, 0]
+    undistorted = Rig([Camera(K, R, t, np.zeros(5), 320, 240)]).project(ball[None])[0, 0]
+    assert np.linalg.norm(expected - undistorted) > 10  # the lens moves it a lot
+    assert np.linalg.norm(centroid - expected) < 0.6

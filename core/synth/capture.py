@@ -167,8 +167,9 @@ def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progr
         r = np.random.default_rng([seed, 3, v])
         bg = sc.make_background(r, cam.width, cam.height)
         looks.append(sc.CameraLook(bg, sc.Sensor.sample(r)))
-    wmax, hmax = int(rig.sizes[:, 0].max()), int(rig.sizes[:, 1].max())
-    pool = sc.noise_pool(np.random.default_rng([seed, 4]), wmax, hmax)
+    pools = {}
+    for w, h in sorted({(int(w), int(h)) for w, h in rig.sizes}):
+        pools[(w, h)] = sc.noise_pool(np.random.default_rng([seed, 4, w, h]), w, h, rows=max(64, h // 2))
     renderer = Renderer(rig)
     names = rig.names
     for name in names:
@@ -212,7 +213,7 @@ def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progr
             hsize[f, :, slot] = rig.K[:, 0, 0] * tr.shape.straight_length() / np.maximum(Xc[..., 2].mean(1), 1e-6)
         for v in range(V):
             vr, lookup = renderer.render(scene, light, v)
-            img = looks[v].finish(vr.box, vr.color, vr.alpha, pool, frame_rng)
+            img = looks[v].finish(vr.box, vr.color, vr.alpha, pools[tuple(int(x) for x in rig.sizes[v])], frame_rng)
             path = out / "hdImgs" / names[v] / f"{names[v]}_{f:08d}.jpg"
             path.write_bytes(sc.encode_jpeg(img, JPEG_QUALITY))
             for k, tr in enumerate(seq.hands):

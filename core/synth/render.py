@@ -98,7 +98,12 @@ class _Canvas:
         rig = Rig([cam])
         ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
         pix = np.stack([xs, ys], -1).reshape(1, -1, 2)
-        ideal = rig.undistort_pixels(pix)[0].reshape(h, w, 2)
+        ideal = rig.undistort_pixels(pix)[0]
+        # Beyond the lens model's monotonic range the inversion fails: such pixels see no ray (background).
+        back = rig.distort_pixels(ideal[None])[0]
+        bad = ~np.all(np.isfinite(ideal), -1) | (np.linalg.norm(back - pix[0], axis=-1) > 0.05)
+        ideal[bad] = np.nan
+        ideal = ideal.reshape(h, w, 2)
         lo = np.floor(np.nanmin(ideal.reshape(-1, 2), axis=0)) - 2
         hi = np.ceil(np.nanmax(ideal.reshape(-1, 2), axis=0)) + 2
         # Keep the canvas at most 2x the image (strong distortion at the corners is cropped).
@@ -109,7 +114,7 @@ class _Canvas:
         self.K = cam.K.copy()
         self.K[0, 2] -= lo[0]
         self.K[1, 2] -= lo[1]
-        self.map = (ideal - lo).astype(np.float32)  # (h, w, 2) canvas coords for each image pixel
+        self.map = np.nan_to_num(ideal - lo, nan=-1e6).astype(np.float32)  # (h, w, 2) canvas coords per pixel
 
 
 def _bbox_of_spheres(c: np.ndarray, r: np.ndarray, K: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -221,20 +226,20 @@ class Renderer:
         T = np.full(rh * rw, np.inf, np.float32)
         results = []
         if nc:
-            prim, pix = _pairs(rel[:nc], rw)
+            prim, pix, cnt = _pairs(rel[:nc], rw)
             if pix.size:
-                tc, aux = _cones_t(PA, PB, RA, RB, prim, dx[pix], dy[pix], dz[pix])
+                tc, aux = _cones_t(PA, PB, RA, RB, cnt, dx[pix], dy[pix], dz[pix])
                 np.minimum.at(T, pix, tc)
                 results.append(("c", prim, pix, tc, aux))
         if ne:
-            prim, pix = _pairs(rel[nc:nc + ne], rw)
+            prim, pix, cnt = _pairs(rel[nc:nc + ne], rw)
             if pix.size:
                 Minv = np.linalg.inv(EA)
-                te, aux = _ellipsoids_t(EC, Minv, prim, dx[pix], dy[pix], dz[pix])
+                te, aux = _ellipsoids_t(EC, Minv, cnt, dx[pix], dy[pix], dz[pix])
                 np.minimum.at(T, pix, te)
                 results.append(("e", prim, pix, te, aux))
         for k, (c, Rb, half, m) in enumerate(scene.boxes):
-            prim, pix = _pairs(rel[nc + ne + k:nc + ne + k + 1], rw)
+            prim, pix, _ = _pairs(rel[nc + ne + k:nc + ne + k + 1], rw)
             if pix.size:
                 tb_, nrm = _box(R @ c + t, R @ Rb, half, dx[pix], dy[pix], dz[pix])
                 np.minimum.at(T, pix, tb_)
@@ -292,13 +297,16 @@ class Renderer:
         m = MID.ravel()[idx]
         # Normals: unit length, then smoothed across the screen so that the seams where primitives meet
         # blend (skin has no creases there); the blur is weighted by coverage so silhouettes keep their shape.
+        # One 4-channel blur for normals and coverage; one 2-channel blur for the contact shading's depth.
         inv0 = 1.0 / (np.sqrt(NX * NX + NY * NY + NZ * NZ) + f32(1e-12))
         cover = hit.astype(f32)
-        sig = self.normal_blur
-        wsum = cv2.GaussianBlur(cover, (0, 0), sig) + f32(1e-6)
-        nx = (cv2.GaussianBlur(NX * inv0, (0, 0), sig) / wsum).ravel()[idx]
-        ny = (cv2.GaussianBlur(NY * inv0, (0, 0), sig) / wsum).ravel()[idx]
-        nz = (cv2.GaussianBlur(NZ * inv0, (0, 0), sig) / wsum).ravel()[idx]
+        depth = np.where(hit, T * DZ, f32(0.0)).astype(f32)
+        stack = cv2.merge([NX * inv0, NY * inv0, NZ * inv0, cover])
+        blur = cv2.GaussianBlur(stack, (0, 0), self.normal_blur).reshape(-1, 4)[idx]
+        wsum = blur[:, 3] + f32(1e-6)
+        nx, ny, nz = blur[:, 0] / wsum, blur[:, 1] / wsum, blur[:, 2] / wsum
+        dblur = cv2.GaussianBlur(cv2.merge([depth, cover]), (0, 0), 2.5).reshape(-1, 2)[idx]
+        near = dblur[:, 0] / np.maximum(dblur[:, 1], f32(1e-3))
         dx, dy, dz = DX.ravel()[idx], DY.ravel()[idx], DZ.ravel()[idx]
         inv = 1.0 / (np.sqrt(nx * nx + ny * ny + nz * nz) + f32(1e-12))
         # Normals face the viewer.
@@ -310,25 +318,22 @@ class Renderer:
             if has.any():
                 axes_cam = (np.array(scene.palm_axes) @ R.T).astype(f32)   # palm normals in the camera frame
                 pa = axes_cam[np.maximum(pax[m], 0)]
-                wgt = np.clip((nx * pa[:, 0] + ny * pa[:, 1] + nz * pa[:, 2]) * f32(1.6) + f32(0.15), 0, 1) * has
+                wgt = _clip01((nx * pa[:, 0] + ny * pa[:, 1] + nz * pa[:, 2]) * f32(1.6) + f32(0.15)) * has
                 base = base + (palb[m] - base) * wgt[:, None]
         Lk = (R @ light.key_dir).astype(f32)
         Lf = (R @ light.fill_dir).astype(f32)
         w = f32(light.wrap)
         cosk = nx * Lk[0] + ny * Lk[1] + nz * Lk[2]
-        dk = np.clip((cosk + w) / (1 + w), 0, 1)
-        df = np.clip((nx * Lf[0] + ny * Lf[1] + nz * Lf[2] + w) / (1 + w), 0, 1)
+        dk = _clip01((cosk + w) / (1 + w))
+        df = _clip01((nx * Lf[0] + ny * Lf[1] + nz * Lf[2] + w) / (1 + w))
         # Screen-space contact shading: darken pixels that lie behind their neighbourhood (creases, gaps).
-        depth = np.where(hit, T * DZ, f32(0.0)).astype(f32)
-        wts = cv2.GaussianBlur(hit.astype(f32), (0, 0), 2.5)
-        near = cv2.GaussianBlur(depth, (0, 0), 2.5) / np.maximum(wts, f32(1e-3))
-        occl = np.clip(((depth - near).ravel()[idx] - f32(0.3)) * f32(1 / 2.0), 0, 1)
+        occl = _clip01((depth.ravel()[idx] - near - f32(0.3)) * f32(1 / 2.0))
         ao = 1 - f32(0.35) * occl
         diffuse = f32(light.ambient) * ao + f32(light.key) * dk * (f32(0.6) + f32(0.4) * ao) + f32(light.fill) * df * ao
         # Blinn-Phong highlight: half vector between the light and the viewer (-d).
         hx, hy, hz = Lk[0] - dx, Lk[1] - dy, Lk[2] - dz
         hn = np.sqrt(hx * hx + hy * hy + hz * hz) + f32(1e-6)
-        cos_h = np.clip((nx * hx + ny * hy + nz * hz) / hn, 0, 1)
+        cos_h = _clip01((nx * hx + ny * hy + nz * hz) / hn)
         sp = spec[m] * np.exp(shin[m] * np.log(np.maximum(cos_h, f32(1e-6)))) * (cosk > 0) * f32(light.key)
         col = base * (diffuse[:, None] * light.color.astype(f32)[None]) + sp[:, None]
         out.reshape(-1, 3)[idx] = col
@@ -388,6 +393,10 @@ class _DepthLookup:
         return out
 
 
+def _clip01(x: np.ndarray) -> np.ndarray:
+    return np.minimum(np.maximum(x, 0.0, out=x), 1.0, out=x)
+
+
 def _soft_edges(alpha: np.ndarray) -> np.ndarray:
     if alpha.size == 0:
         return alpha
@@ -395,24 +404,25 @@ def _soft_edges(alpha: np.ndarray) -> np.ndarray:
 
 
 # -- ray / primitive intersections (camera frame, rays from the origin, unit directions) ----------------
-def _pairs(rel: np.ndarray, rw: int) -> tuple[np.ndarray, np.ndarray]:
-    """(primitive index, flat region pixel) for every pixel of every primitive's box (N, 4) x0 y0 x1 y1."""
+def _pairs(rel: np.ndarray, rw: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(primitive index, flat region pixel) for every pixel of every primitive's box (N, 4) x0 y0 x1 y1, and
+    the pixel count per primitive (the pairs come sorted by primitive, so gathers can be np.repeat)."""
     w = np.maximum(rel[:, 2] - rel[:, 0], 0)
     h = np.maximum(rel[:, 3] - rel[:, 1], 0)
     n = w * h
     total = int(n.sum())
     prim = np.repeat(np.arange(len(rel)), n)
     if total == 0:
-        return prim, prim
+        return prim, prim, n
     start = np.cumsum(n) - n
     local = np.arange(total) - np.repeat(start, n)
     wr = np.repeat(w, n)
     ly, lx = np.divmod(local, wr)
     pix = (rel[prim, 1] + ly) * rw + rel[prim, 0] + lx
-    return prim, pix
+    return prim, pix, n
 
 
-def _cones_t(PA, PB, RA, RB, prim, dx, dy, dz):
+def _cones_t(PA, PB, RA, RB, counts, dx, dy, dz):
     """Ray hits with round cones (two spheres joined by their tangent cone), after I. Quilez, for pairs of
     (cone index, ray). Returns t (inf = miss) and what the normal needs."""
     ba = PB - PA
@@ -425,21 +435,22 @@ def _cones_t(PA, PB, RA, RB, prim, dx, dy, dz):
     d2 = m0 - rr * rr
     k0s = d2 * m5 - m1 * m1 + m1 * rr * RA * 2.0 - m0 * RA * RA
     f32 = np.float32
-    g = lambda a: a.astype(f32)[prim]  # noqa: E731
-    bax, bay, baz = g(ba[:, 0]), g(ba[:, 1]), g(ba[:, 2])
+    # One gather of all per-cone constants: rows (P, 13) -> columns.
+    table = np.stack([ba[:, 0], ba[:, 1], ba[:, 2], PA[:, 0], PA[:, 1], PA[:, 2], d2, m1, rr, RA, RB, k0s,
+                      m5 - RA * RA, m7 - RB * RB], 0).astype(f32)
+    bax, bay, baz, pax, pay, paz, d2p, m1p, rrp, rap, rbp, k0p, c1, c2 = np.repeat(table, counts, axis=1)
     m2 = bax * dx + bay * dy + baz * dz
-    m3 = -(g(PA[:, 0]) * dx + g(PA[:, 1]) * dy + g(PA[:, 2]) * dz)
-    d2p, m1p, rrp, rap, rbp = g(d2), g(m1), g(rr), g(RA), g(RB)
+    m3 = -(pax * dx + pay * dy + paz * dz)
     k2 = d2p - m2 * m2
     k1 = d2p * m3 - m1p * m2 + m2 * rrp * rap
-    h = k1 * k1 - g(k0s) * k2
+    h = k1 * k1 - k0p * k2
     with np.errstate(invalid="ignore", divide="ignore"):
         tb = (-np.sqrt(h) - k1) / k2
         y = m1p - rap * rrp + tb * m2
         body = (h >= 0) & (y > 0) & (y < d2p) & (tb > 0)
         m6 = m3 - m2
-        h1 = m3 * m3 - g(m5) + rap * rap
-        h2 = m6 * m6 - g(m7) + rbp * rbp
+        h1 = m3 * m3 - c1
+        h2 = m6 * m6 - c2
         t1 = -m3 - np.sqrt(h1)
         t2 = -m6 - np.sqrt(h2)
     inf = f32(np.inf)
@@ -466,16 +477,15 @@ def _cones_normal(PA, PB, RA, RB, prim, t, dx, dy, dz, aux):
     return nx, ny, nz
 
 
-def _ellipsoids_t(EC, Minv, prim, dx, dy, dz):
+def _ellipsoids_t(EC, Minv, counts, dx, dy, dz):
     o = -np.einsum("nij,nj->ni", Minv, EC)
-    Mi = Minv.astype(np.float32)[prim]                    # (P, 3, 3)
-    op = o.astype(np.float32)[prim]
-    ddx = Mi[:, 0, 0] * dx + Mi[:, 0, 1] * dy + Mi[:, 0, 2] * dz
-    ddy = Mi[:, 1, 0] * dx + Mi[:, 1, 1] * dy + Mi[:, 1, 2] * dz
-    ddz = Mi[:, 2, 0] * dx + Mi[:, 2, 1] * dy + Mi[:, 2, 2] * dz
+    table = np.concatenate([Minv.reshape(-1, 9), o, (np.sum(o * o, 1) - 1.0)[:, None]], 1).T.astype(np.float32)
+    m00, m01, m02, m10, m11, m12, m20, m21, m22, o0, o1, o2, cc = np.repeat(table, counts, axis=1)
+    ddx = m00 * dx + m01 * dy + m02 * dz
+    ddy = m10 * dx + m11 * dy + m12 * dz
+    ddz = m20 * dx + m21 * dy + m22 * dz
     a = ddx * ddx + ddy * ddy + ddz * ddz
-    b = op[:, 0] * ddx + op[:, 1] * ddy + op[:, 2] * ddz
-    cc = (np.sum(o * o, 1) - 1.0).astype(np.float32)[prim]
+    b = o0 * ddx + o1 * ddy + o2 * ddz
     h = b * b - a * cc
     with np.errstate(invalid="ignore"):
         t = (-b - np.sqrt(h)) / a

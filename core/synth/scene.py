@@ -307,7 +307,10 @@ class CameraLook:
                 img[wy0:wy1, wx0:wx1] = win
         ph, pw = noise_pool.shape[:2]
         oy, ox = int(rng.integers(0, ph - h + 1)), int(rng.integers(0, pw - w + 1))
-        noisy = cv2.scaleAdd(np.ascontiguousarray(noise_pool[oy:oy + h, ox:ox + w]), self.sensor.noise, img)
+        noise = noise_pool[oy:oy + h, ox:ox + w]
+        if not noise.flags.c_contiguous:
+            noise = np.ascontiguousarray(noise)
+        noisy = cv2.scaleAdd(noise, self.sensor.noise, img)
         return cv2.convertScaleAbs(cv2.max(noisy.reshape(h, -1), 0.0)).reshape(h, w, 3)
 
 
@@ -318,5 +321,6 @@ def encode_jpeg(img_rgb: np.ndarray, quality: int = 92) -> bytes:
     return buf.tobytes()
 
 
-def noise_pool(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
-    return rng.normal(0, 1, (height + 32, width + 32, 3)).astype(np.float32)
+def noise_pool(rng: np.random.Generator, width: int, height: int, rows: int = 32) -> np.ndarray:
+    """Unit Gaussian noise (height + rows, width, 3): frames take it at random row offsets (no copy needed)."""
+    return rng.normal(0, 1, (height + rows, width, 3)).astype(np.float32)

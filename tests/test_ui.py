@@ -122,6 +122,11 @@ def test_review_five_frames_by_hotkey_then_undo(browser, server, review):
         print(f"key -> next frame in the browser: median {statistics.median(latencies):.3f} s, "
               f"max {max(latencies):.3f} s")
         assert statistics.median(latencies) < 1.0
+        # R toggles the raw detections on the same frame
+        html0 = page.locator("#mvb-grid").inner_html()
+        page.keyboard.press("r")
+        page.wait_for_function("h => document.querySelector('#mvb-grid').innerHTML !== h", arg=html0, timeout=10_000)
+        assert candidate(page) == seen[5]
         # undo: the last verdict is withdrawn and its frame comes back to this reviewer
         back, _ = press_and_wait(page, "u")
         assert back == seen[4]
@@ -151,6 +156,20 @@ def test_two_browsers_get_different_frames_and_reload_resumes(browser, server, r
     finally:
         ctx1.close()
         ctx2.close()
+
+
+def test_empty_store_says_what_to_do(browser, tmp_path):
+    from db.store import Store
+
+    with Store(tmp_path / "empty.db") as store:
+        ui = UIServer(store, "127.0.0.1", free_port()).start()
+        ctx, page = open_page(browser, ui.url)
+        try:
+            page.get_by_text("No round yet").wait_for(timeout=10_000)
+            assert candidate(page) == "none"
+        finally:
+            ctx.close()
+            ui.stop()
 
 
 # -- kill -9 ---------------------------------------------------------------------------------------------------------

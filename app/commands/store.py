@@ -41,6 +41,10 @@ def register(subparsers) -> None:
     q.add_argument("--created-by", default="import", help="recorded as the labels' creator")
     add_db_argument(q)
     q.set_defaults(func=cmd_import_singles)
+    from app.commands import export, video  # `import videos` and `import coco` live with their features
+
+    video.register_import(sub)
+    export.register_import(sub)
 
     p = subparsers.add_parser("status", help="counts per capture, model, round and label source")
     p.add_argument("--json", action="store_true", help="print JSON instead of tables")

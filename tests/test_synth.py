@@ -250,6 +250,9 @@ def test_determinism(tmp_path, capture):
     again = tmp_path / "again"
     write_capture(again, occluders=0.5, hands=2, **SMALL)
     assert _digest(again) == _digest(capture)
+    forked = tmp_path / "forked"
+    write_capture(forked, occluders=0.5, hands=2, workers=2, **SMALL)
+    assert _digest(forked) == _digest(capture)
     s1, s2 = tmp_path / "s1", tmp_path / "s2"
     write_singles(s1, count=4, seed=9)
     write_singles(s2, count=4, seed=9)

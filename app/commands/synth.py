@@ -49,6 +49,9 @@ def register(subparsers) -> None:
     c.add_argument("--occluders", type=_rate, default=0.0, metavar="RATE",
                    help="fraction of 2-s segments with a held or floating ball/cylinder/box (0..1)")
     c.add_argument("--hands", type=int, choices=(1, 2), default=1, help="1 = right hand; 2 = both hands")
+    c.add_argument("--workers", type=int, default=1,
+                   help="processes rendering frames (default 1; on a loaded 2-core machine more is slower); "
+                        "the output bytes do not depend on it")
     c.add_argument("--force", action="store_true", help="overwrite a different capture in --out")
     c.set_defaults(func=_capture)
 
@@ -81,7 +84,8 @@ def _capture(args) -> int:
     t0 = time.perf_counter()
     out = write_capture(args.out, rig=args.rig, frames=args.frames, seed=args.seed, width=w, height=h,
                         focal=args.focal, views=args.views, distortion=args.distortion, occluders=args.occluders,
-                        hands=args.hands, distance=args.distance, force=args.force, progress=_progress)
+                        hands=args.hands, distance=args.distance, force=args.force, progress=_progress,
+                        workers=args.workers)
     print(f"wrote {out} ({args.frames} frames) in {time.perf_counter() - t0:.1f} s")
     return 0
 

@@ -127,8 +127,9 @@ def write_capture(out: str | Path, rig: str = "dome31", frames: int = 300, seed:
                   height: int = 360, focal: float | None = None, views: int | None = None,
                   distortion: str = "mild", occluders: float = 0.0, hands: int = 1,
                   distance: float = DEFAULT_DISTANCE, motion_radius: float = 6.0, force: bool = False,
-                  progress: Progress = _no_progress) -> Path:
-    """Render and write a capture; returns the output folder. See the module docstring."""
+                  progress: Progress = _no_progress, workers: int = 1) -> Path:
+    """Render and write a capture; returns the output folder. See the module docstring. `workers` > 1 renders
+    frames in that many forked processes (same bytes as one process)."""
     if int(frames) < 1:
         raise ValueError(f"frames {frames}: need at least one frame")
     if not 0.0 <= float(occluders) <= 1.0:
@@ -145,11 +146,12 @@ def write_capture(out: str | Path, rig: str = "dome31", frames: int = 300, seed:
     out = prepare_output(out, capture_meta(params, seed), force)
     seq_name = f"synth_{rig}_{int(seed)}"
     write_panoptic(out / f"calibration_{seq_name}.json", the_rig, source=seq_name)
-    render_capture(out, the_rig, params, int(seed), progress)
+    render_capture(out, the_rig, params, int(seed), progress, workers)
     return out
 
 
-def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progress = _no_progress) -> None:
+def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progress = _no_progress,
+                   workers: int = 1) -> None:
     F, V = params["frames"], len(rig)
     rng = np.random.default_rng([seed, 1])
     seq = make_sequence(rng, F, params["hands"], CENTER, params["motion_radius"], params["occluders"],
@@ -177,6 +179,7 @@ def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progr
     (out / "hdHand3d").mkdir(exist_ok=True)
     (out / "hdPose3d_stage1_coco19").mkdir(exist_ok=True)
     (out / "gt").mkdir(exist_ok=True)
+    state = _FrameRenderer(out, rig, seq, seed, light, skins, sleeves, looks, pools, renderer)
 
     pts3 = np.full((F, 2, 21, 3), np.nan)
     pts2 = np.full((F, V, 2, 21, 2), np.nan, np.float32)
@@ -185,45 +188,88 @@ def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progr
     az = np.full((F, V, 2), np.nan, np.float32)
     el = np.full((F, V, 2), np.nan, np.float32)
     hsize = np.full((F, V, 2), np.nan, np.float32)
-    for f in progress(range(F), F, "render"):
-        scene = Scene()
-        slots = []
-        for k, tr in enumerate(seq.hands):
-            slot = HAND_SIDES.index(tr.side)
-            slots.append(slot)
-            kin = forward_kinematics(tr.shape, tr.angles[f])
-            sc.add_hand(scene, tr.shape, kin.joints, tr.R[f], tr.wrist[f], tr.side == "left", skins[k],
-                        elbow=tr.elbow[f], sleeve=sleeves[k], palmar=kin.palmar)
-            for f0, f1, occ in tr.occluders:
-                if occ is not None and f0 <= f < f1:
-                    sc.add_occluder(scene, occ, tr.R[f], tr.wrist[f])
-            pts3[f, slot] = tr.joints[f]
-        frame_rng = np.random.default_rng([seed, 5, f])
-        # Ground truth that does not need the renders: projections, in-image flags, view angles, hand size.
-        cam_pts = []
-        for k, tr in enumerate(seq.hands):
-            slot, J = slots[k], tr.joints[f]
-            p2 = rig.project(J)                                           # (V, 21, 2)
-            pts2[f, :, slot] = p2
-            inim[f, :, slot] = rig.in_image(p2)
-            a, e = view_angles(tr.R[f], tr.wrist[f], rig.centers)
-            az[f, :, slot], el[f, :, slot] = a, e
-            Xc = rig.to_camera(J)                                         # (V, 21, 3)
-            cam_pts.append(Xc)
-            hsize[f, :, slot] = rig.K[:, 0, 0] * tr.shape.straight_length() / np.maximum(Xc[..., 2].mean(1), 1e-6)
-        for v in range(V):
-            vr, lookup = renderer.render(scene, light, v)
-            img = looks[v].finish(vr.box, vr.color, vr.alpha, pools[tuple(int(x) for x in rig.sizes[v])], frame_rng)
-            path = out / "hdImgs" / names[v] / f"{names[v]}_{f:08d}.jpg"
-            path.write_bytes(sc.encode_jpeg(img, JPEG_QUALITY))
-            for k, tr in enumerate(seq.hands):
-                slot = slots[k]
-                vis[f, v, slot] = joint_visibility(lookup, cam_pts[k][v], tr.shape, inim[f, v, slot])
-        _write_frame_json(out, f, seq, slots, vis[f])
+    workers = max(1, min(int(workers), F))
+    if workers > 1:
+        import multiprocessing as mproc
+
+        global _WORKER_STATE
+        _WORKER_STATE = state  # inherited by the forked workers
+        pool = mproc.get_context("fork").Pool(workers)
+        results = pool.imap(_render_frame_in_worker, range(F))
+    else:
+        pool = None
+        results = map(state, range(F))
+    try:
+        for f, res in progress(zip(range(F), results, strict=True), F, "render"):
+            for slot, r in res.items():
+                pts3[f, slot], pts2[f, :, slot], inim[f, :, slot], vis[f, :, slot] = r[:4]
+                az[f, :, slot], el[f, :, slot], hsize[f, :, slot] = r[4:]
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+            _WORKER_STATE = None
     np.savez_compressed(out / "gt" / "hands2d.npz", points2d=pts2, visible=vis, in_image=inim,
                         azimuth_deg=az, elevation_deg=el, hand_size_px=hsize,
                         frames=np.arange(F, dtype=np.int64), camera_names=np.array(names))
     np.savez_compressed(out / "gt" / "hands3d.npz", points3d=pts3, frames=np.arange(F, dtype=np.int64))
+
+
+_WORKER_STATE = None
+
+
+def _render_frame_in_worker(f: int):
+    return _WORKER_STATE(f)
+
+
+class _FrameRenderer:
+    """Renders and writes one frame (images and the frame's JSON files); returns its ground truth per hand slot.
+    Each frame's randomness is seeded by (seed, frame), so frames can be rendered in any order or process."""
+
+    def __init__(self, out, rig, seq, seed, light, skins, sleeves, looks, pools, renderer):
+        self.out, self.rig, self.seq, self.seed, self.light = out, rig, seq, seed, light
+        self.skins, self.sleeves, self.looks, self.pools, self.renderer = skins, sleeves, looks, pools, renderer
+
+    def __call__(self, f: int) -> dict:
+        rig, seq, out = self.rig, self.seq, self.out
+        names = rig.names
+        V = len(rig)
+        scene = Scene()
+        slots = []
+        for k, tr in enumerate(seq.hands):
+            slots.append(HAND_SIDES.index(tr.side))
+            kin = forward_kinematics(tr.shape, tr.angles[f])
+            sc.add_hand(scene, tr.shape, kin.joints, tr.R[f], tr.wrist[f], tr.side == "left", self.skins[k],
+                        elbow=tr.elbow[f], sleeve=self.sleeves[k], palmar=kin.palmar)
+            for f0, f1, occ in tr.occluders:
+                if occ is not None and f0 <= f < f1:
+                    sc.add_occluder(scene, occ, tr.R[f], tr.wrist[f])
+        frame_rng = np.random.default_rng([self.seed, 5, f])
+        # Ground truth that does not need the renders: projections, in-image flags, view angles, hand size.
+        res = {}
+        cam_pts = []
+        for k, tr in enumerate(seq.hands):
+            J = tr.joints[f]
+            p2 = rig.project(J)                                           # (V, 21, 2)
+            a, e = view_angles(tr.R[f], tr.wrist[f], rig.centers)
+            Xc = rig.to_camera(J)                                         # (V, 21, 3)
+            cam_pts.append(Xc)
+            size = rig.K[:, 0, 0] * tr.shape.straight_length() / np.maximum(Xc[..., 2].mean(1), 1e-6)
+            res[slots[k]] = [J, p2, rig.in_image(p2), np.zeros((V, 21), bool), a, e, size]
+        for v in range(V):
+            vr, lookup = self.renderer.render(scene, self.light, v)
+            pool = self.pools[tuple(int(x) for x in rig.sizes[v])]
+            img = self.looks[v].finish(vr.box, vr.color, vr.alpha, pool, frame_rng)
+            path = out / "hdImgs" / names[v] / f"{names[v]}_{f:08d}.jpg"
+            path.write_bytes(sc.encode_jpeg(img, JPEG_QUALITY))
+            for k, tr in enumerate(seq.hands):
+                r = res[slots[k]]
+                r[3][v] = joint_visibility(lookup, cam_pts[k][v], tr.shape, r[2][v])
+        vis = np.zeros((V, 2, 21), bool)
+        for slot, r in res.items():
+            vis[:, slot] = r[3]
+        _write_frame_json(out, f, seq, slots, vis)
+        return res
 
 
 def joint_visibility(lookup, points_cam: np.ndarray, shape: HandShape, in_image: np.ndarray) -> np.ndarray:

@@ -356,7 +356,7 @@ def render_single(rng: np.random.Generator, size: int = 256, occluders: float = 
     light = sc.sample_lighting(rng, up)
     vr, lookup = Renderer(rig).render(scene, light, 0)
     look = sc.CameraLook(sc.make_background(rng, size, size), sc.Sensor.sample(rng))
-    img = look.finish(vr.box, vr.color, vr.alpha, sc.noise_pool(rng, size, size), rng)
+    img = look.finish(vr.box, vr.color, vr.alpha, sc.noise_pool(rng, size, size, rows=1), rng)
     p2 = rig.project(J)[0]
     ii = rig.in_image(p2[None])[0]
     visible = joint_visibility(lookup, Xc, shape, ii)

@@ -230,13 +230,15 @@ def make_background(rng: np.random.Generator, width: int, height: int) -> np.nda
     w, h = int(width), int(height)
     c0, c1 = random_color(rng, 10, 240), random_color(rng, 10, 240)
     ang = rng.uniform(0, 2 * np.pi)
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    g = (np.cos(ang) * xs / max(w, 1) + np.sin(ang) * ys / max(h, 1))
+    gx = (np.float32(np.cos(ang) / max(w, 1)) * np.arange(w, dtype=np.float32))[None, :]
+    gy = (np.float32(np.sin(ang) / max(h, 1)) * np.arange(h, dtype=np.float32))[:, None]
+    g = gx + gy
     g = (g - g.min()) / max(float(g.max() - g.min()), 1e-6)
-    img = c0[None, None] * (1 - g[..., None]) + c1[None, None] * g[..., None]
-    low = rng.normal(0, 1, (h // 24 + 2, w // 24 + 2, 3)).astype(np.float32)
+    c0, c1 = c0.astype(np.float32), c1.astype(np.float32)
+    img = c0[None, None] + (c1 - c0)[None, None] * g[..., None]
+    low = rng.standard_normal((h // 24 + 2, w // 24 + 2, 3), dtype=np.float32)
     img += cv2.resize(low, (w, h), interpolation=cv2.INTER_CUBIC) * rng.uniform(3, 15)
-    hi = rng.normal(0, 1, (h // 2 + 1, w // 2 + 1, 1)).astype(np.float32)
+    hi = rng.standard_normal((h // 2 + 1, w // 2 + 1, 1), dtype=np.float32)
     img += cv2.resize(hi, (w, h), interpolation=cv2.INTER_LINEAR)[..., None] * rng.uniform(0, 6)
     img = np.clip(img, 0, 255).astype(np.uint8)
     n = int(rng.integers(3, 14))
@@ -323,4 +325,4 @@ def encode_jpeg(img_rgb: np.ndarray, quality: int = 92) -> bytes:
 
 def noise_pool(rng: np.random.Generator, width: int, height: int, rows: int = 32) -> np.ndarray:
     """Unit Gaussian noise (height + rows, width, 3): frames take it at random row offsets (no copy needed)."""
-    return rng.normal(0, 1, (height + rows, width, 3)).astype(np.float32)
+    return rng.standard_normal((height + rows, width, 3), dtype=np.float32)

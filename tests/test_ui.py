@@ -84,6 +84,7 @@ def candidate(page) -> str:
 def press_and_wait(page, key: str, timeout: float = 10.0) -> tuple[str, float]:
     """Press a hotkey; wait until the grid shows another candidate. Returns (new candidate, seconds)."""
     before = candidate(page)
+    page.wait_for_timeout(200)  # a person looks at the frame first (faster keys are ignored as repeats)
     t0 = time.perf_counter()
     page.keyboard.press(key)
     page.wait_for_function(
@@ -133,6 +134,15 @@ def test_review_five_frames_by_hotkey_then_undo(browser, server, review):
         rows = verdicts(review["db"])
         assert rows[-1][2] == "undo" and str(rows[-1][0]) == seen[4]
         assert review["store"].get_candidate(int(seen[4])).decision is None
+        # a double press (or key repeat) does not judge a frame the browser has not shown yet
+        n = len(verdicts(review["db"]))
+        before = candidate(page)
+        page.wait_for_timeout(300)
+        page.keyboard.press("y")
+        page.keyboard.press("y")
+        page.wait_for_function("b => document.querySelector('#mvb-grid').dataset.candidate !== b", arg=before)
+        page.wait_for_timeout(800)
+        assert len(verdicts(review["db"])) == n + 1
         prep = [t["total_ms"] for t in server.app.timings[1:]]
         print(f"server-side frame preparation (V=10): median {statistics.median(prep):.1f} ms")
     finally:
@@ -178,13 +188,15 @@ def _spawn(db, port):
     proc = subprocess.Popen([sys.executable, "-m", "app", "serve", "--db", str(db), "--port", str(port)], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.time() + 60
+    seen = []
     for line in proc.stdout:
+        seen.append(line)
         if "mvboot UI at" in line:
             return proc
         if time.time() > deadline:
             break
     proc.kill()
-    raise RuntimeError("server did not start")
+    raise RuntimeError("server did not start:\n" + "".join(seen[-30:]))
 
 
 def test_kill9_mid_review_loses_no_committed_verdict(browser, review):
@@ -202,7 +214,14 @@ def test_kill9_mid_review_loses_no_committed_verdict(browser, review):
         assert len(committed) == 3
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
-        proc = _spawn(db, port)  # same origin: the browser's localStorage keeps its reviewer id
+        for attempt in range(3):  # same origin: the browser's localStorage keeps its reviewer id
+            try:
+                proc = _spawn(db, port)
+                break
+            except RuntimeError:  # the killed server's port not free yet
+                if attempt == 2:
+                    raise
+                time.sleep(2)
         assert verdicts(db) == committed
         page.goto(f"http://127.0.0.1:{port}/")
         page.wait_for_selector("#mvb-grid[data-candidate]", timeout=30_000)

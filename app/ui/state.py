@@ -34,8 +34,9 @@ class ReviewerSession:
 
 class App:
     def __init__(self, store, *, lease_seconds: float = 900.0, prefetch: int = 3, finish_kwargs: dict | None = None,
-                 start_kwargs: dict | None = None, image_cache_bytes: int = 512 << 20):
+                 start_kwargs: dict | None = None, image_cache_bytes: int = 512 << 20, min_dwell_s: float = 0.15):
         self.store = store
+        self.min_dwell_s = float(min_dwell_s)  # verdicts sooner than this after a frame was sent are ignored
         self.lease_seconds = float(lease_seconds)
         self.n_prefetch = int(prefetch)
         self.images = ImageCache(image_cache_bytes)

@@ -36,6 +36,7 @@ class VerifyView:
         self._camera_set = False
         self._scene_built_for: int | None = None
         self.last_ms: dict[str, float] = {}
+        self._pushed_at = 0.0
         gui = client.gui
         self.header = gui.add_markdown("Loading…")
         self.progress_md = gui.add_markdown("")
@@ -74,6 +75,11 @@ class VerifyView:
         with self.lock:
             fr = self.frame
             if fr is None:
+                return
+            if time.time() - self._pushed_at < self.app.min_dwell_s:
+                # a key repeat or a double press: the browser cannot have shown this frame yet
+                self.client.add_notification("Ignored", "that key came before the frame was on screen",
+                                             color="yellow", auto_close_seconds=2)
                 return
             rejected = {FINGER_NAMES[i]: self.reason.value for i, cb in enumerate(self.fingers) if cb.value}
             if decision == "reject" and rejected:
@@ -165,6 +171,7 @@ class VerifyView:
             self.info_md.content = ("Filters: all passed" if not failed else "Filters failed: " + "; ".join(failed))
             self._progress(self.round)
         t2 = time.perf_counter()
+        self._pushed_at = time.time()
         self.frame = fr
         if reclaimed:
             self.session.shown_at = time.time()

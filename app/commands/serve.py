@@ -15,6 +15,8 @@ def register(subparsers) -> None:
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--epochs", type=int, default=4, help="training epochs of the Retrain button (default 4)")
     p.add_argument("--lease", type=float, default=900.0, help="seconds a reviewer keeps a claimed frame (default 900)")
+    p.add_argument("--min-dwell", type=float, default=0.15,
+                   help="ignore a verdict key sooner than this many seconds after a frame was sent (key repeat)")
     p.set_defaults(func=cmd_serve)
 
 
@@ -46,5 +48,5 @@ def cmd_serve(args) -> int:
     from app.commands.store import open_store
 
     store = open_store(args, create=False)
-    serve(store, args.host, args.port, epochs=args.epochs, lease=args.lease)
+    serve(store, args.host, args.port, epochs=args.epochs, lease=args.lease, min_dwell_s=args.min_dwell)
     return 0

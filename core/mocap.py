@@ -18,6 +18,7 @@ Everything is vectorised over frames; loops run over kernel offsets or iteration
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,7 +115,8 @@ def smooth_tracks(points: np.ndarray, sigma: float = 2.0, *, frame_numbers: np.n
             break
         r = np.linalg.norm(np.where(valid[..., None], Xf - fit, 0.0), axis=-1)  # (F, N)
         r = np.where(valid & np.isfinite(r), r, np.nan)
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # joints never seen: all-NaN columns
             mad = np.nanmedian(r, axis=0)  # (N,) per joint over the sequence
         scale = outlier_scale * np.maximum(np.nan_to_num(mad, nan=0.0), 1e-9)
         u = np.nan_to_num(r / scale, nan=2.0)
@@ -129,12 +131,9 @@ def median_bone_lengths(points: np.ndarray) -> np.ndarray:
     """Per-bone median length `(..., 20)` over frames (axis 0) of `(F, ..., 21, 3)`; NaN for a bone never seen."""
     X = np.asarray(points, dtype=np.float64)
     L = np.linalg.norm(X[..., _B[:, 1], :] - X[..., _B[:, 0], :], axis=-1)  # (F, ..., 20)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            return np.nanmedian(L, axis=0)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(L, axis=0)
 
 
 def enforce_bone_lengths(points: np.ndarray, lengths: np.ndarray | None = None, *, iterations: int = 12,

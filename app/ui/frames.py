@@ -31,11 +31,24 @@ OUTLIER_RGB = (90, 90, 90)
 BACKGROUND = (32, 32, 32)
 
 
-def read_rgb(path: str | None) -> np.ndarray | None:
+_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def read_rgb(path: str | None, reduce: int = 1) -> np.ndarray | None:
+    """RGB uint8 image, optionally decoded at 1/reduce scale (JPEG DCT scaling: much faster for HD images)."""
     if not path:
         return None
-    im = cv2.imread(path, cv2.IMREAD_COLOR)
+    im = cv2.imread(path, _REDUCED[int(reduce)])
     return None if im is None else cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
+
+
+def reduce_factor(side: float, tile: int) -> int:
+    """The largest decode reduction (1, 2, 4, 8) that keeps a crop of `side` pixels at least `tile` pixels wide."""
+    f = 1
+    while f < 8 and side / (2 * f) >= tile:
+        f *= 2
+    return f
 
 
 class ImageCache:
@@ -48,22 +61,23 @@ class ImageCache:
         self._lock = threading.Lock()
         self.hits = self.misses = 0
 
-    def get(self, path: str | None) -> np.ndarray | None:
+    def get(self, path: str | None, reduce: int = 1) -> np.ndarray | None:
         if not path:
             return None
+        key = path if reduce == 1 else f"{path}|{reduce}"
         with self._lock:
-            im = self._d.get(path)
+            im = self._d.get(key)
             if im is not None:
-                self._d.move_to_end(path)
+                self._d.move_to_end(key)
                 self.hits += 1
                 return im
         self.misses += 1
-        im = read_rgb(path)
+        im = read_rgb(path, reduce)
         if im is None:
             return None
         with self._lock:
-            if path not in self._d:
-                self._d[path] = im
+            if key not in self._d:
+                self._d[key] = im
                 self._bytes += im.nbytes
                 while self._bytes > self.max_bytes and len(self._d) > 1:
                     _, old = self._d.popitem(last=False)
@@ -255,14 +269,21 @@ class FrameRenderer:
                 return got
         out: list[np.ndarray | None] = []
         for v in range(fr.views):
-            im = self.images.get(fr.paths[v]) if np.isfinite(fr.boxes[v, 0]) else None
+            if not np.isfinite(fr.boxes[v, 0]):
+                out.append(None)
+                continue
+            f = reduce_factor(fr.boxes[v, 2], self.tile)
+            im = self.images.get(fr.paths[v], f)
             if im is None:
                 out.append(None)
                 continue
-            M = tile_affine(fr.boxes[v], self.tile)
-            out.append(cv2.warpAffine(im, M, (self.tile, self.tile), flags=cv2.INTER_AREA if fr.boxes[v, 2] >
-                                      2 * self.tile else cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                      borderValue=BACKGROUND))
+            box = fr.boxes[v].copy()
+            if f > 1:  # box in the reduced image's pixels (pixel-centre convention)
+                box[:2] = (box[:2] + 0.5) / f - 0.5
+                box[2] /= f
+            M = tile_affine(box, self.tile)
+            out.append(cv2.warpAffine(im, M, (self.tile, self.tile), flags=cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_CONSTANT, borderValue=BACKGROUND))
         with self._lock:
             self._crops[fr.triangulation_id] = out
             while len(self._crops) > self._max_crops:

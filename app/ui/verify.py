@@ -178,6 +178,7 @@ class VerifyView:
         self.last_ms = {"load_ms": t_load, "render_ms": (t1 - t0) * 1e3, "push_ms": (t2 - t1) * 1e3,
                         "total_ms": t_load + (t2 - t0) * 1e3, **{f"render.{k}": v for k, v in out.ms.items()}}
         self.app.timings.append(self.last_ms)
+        del self.app.timings[:-1000]
 
     def _progress(self, rnd) -> None:
         if rnd is None:

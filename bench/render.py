@@ -42,23 +42,27 @@ def scenes(frames: int, seed: int = 0) -> list[Scene]:
     return out
 
 
-def render_rate(width: int, height: int, frames: int, views: int, cull: bool = True) -> float:
+def render_rate(width: int, height: int, frames: int, views: int, cull: bool = True) -> tuple[float, float]:
+    """(images per wall-clock second, images per CPU second of this process)."""
     rig = make_rig("dome10", views=views, width=width, height=height, distortion="none")
     ren = Renderer(rig, cull=cull)
     light = sc.sample_lighting(np.random.default_rng(1), UP)
     ss = scenes(frames)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for s in ss:
         for v in range(len(rig)):
             ren.render(s, light, v)
-    return frames * len(rig) / (time.perf_counter() - t0)
+    n = frames * len(rig)
+    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
-def pipeline_rate(width: int, height: int, frames: int, views: int) -> float:
+def pipeline_rate(width: int, height: int, frames: int, views: int) -> tuple[float, float, float]:
+    """(images per wall-clock second, images per CPU second, wall seconds) of a whole `write_capture`."""
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         write_capture(Path(tmp) / "c", rig="dome10", views=views, frames=frames, width=width, height=height)
-        return frames * views / (time.perf_counter() - t0)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        return frames * views / wall, frames * views / cpu, wall
 
 
 def main() -> None:
@@ -67,14 +71,13 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=10)
     args = ap.parse_args()
     for w, h in ((320, 240), (DEFAULT_WIDTH, DEFAULT_HEIGHT)):
-        base = render_rate(w, h, 2, args.views, cull=False)
-        fast = render_rate(w, h, max(args.frames // 3, 2), args.views)
-        t0 = time.perf_counter()
-        full = pipeline_rate(w, h, args.frames, args.views)
-        wall = time.perf_counter() - t0
-        print(f"{w}x{h}: ray caster {fast:6.1f} images/s (baseline without culling {base:5.1f}, "
-              f"x{fast / base:.1f}); full capture pipeline (dome10, {args.frames} frames, setup, render, ground truth,"
-              f" JPEG, files) {full:6.1f} images/s = {wall:.1f} s")
+        base, base_cpu = render_rate(w, h, 2, args.views, cull=False)
+        fast, fast_cpu = render_rate(w, h, max(args.frames // 3, 2), args.views)
+        full, full_cpu, wall = pipeline_rate(w, h, args.frames, args.views)
+        print(f"{w}x{h}: ray caster {fast:6.1f} images/s wall ({fast_cpu:6.1f} per CPU-s); baseline without culling "
+              f"{base:5.1f} ({base_cpu:5.1f}); speed-up x{fast_cpu / base_cpu:.0f}")
+        print(f"{w}x{h}: full capture (dome10, {args.frames} frames: setup, render, ground truth, JPEG, files) "
+              f"{full:6.1f} images/s wall ({full_cpu:6.1f} per CPU-s), {wall:.1f} s")
 
 
 if __name__ == "__main__":

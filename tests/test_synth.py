@@ -298,6 +298,10 @@ def test_bad_rigs_raise_clear_errors(tmp_path):
         make_rig("dome7")
     with pytest.raises(ValueError, match="distortion"):
         make_rig("ring8", distortion="1,2,3,4,5,6")
+    with pytest.raises(ValueError, match="distortion"):
+        make_rig("ring8", distortion="fisheye")
+    with pytest.raises(ValueError, match="views"):
+        make_rig("ring8", views=0)
     assert not (tmp_path / "a").exists()  # nothing written for an impossible rig
     assert np.linalg.norm(make_rig("ring8").centers - CENTER, axis=1).min() > 90
 

@@ -132,6 +132,8 @@ def write_capture(out: str | Path, rig: str = "dome31", frames: int = 300, seed:
     frames in that many forked processes (same bytes as one process)."""
     if int(frames) < 1:
         raise ValueError(f"frames {frames}: need at least one frame")
+    if int(seed) < 0:
+        raise ValueError(f"seed {seed}: must be a non-negative integer")
     if not 0.0 <= float(occluders) <= 1.0:
         raise ValueError(f"occluder rate {occluders}: must be within 0..1")
     if int(hands) not in (1, 2):
@@ -374,6 +376,8 @@ def write_singles(out: str | Path, count: int = 2000, seed: int = 0, size: int =
     """Write `count` labelled crops to out/images/{i:06d}.jpg and out/labels.json (docs/conventions.md)."""
     if int(count) < 1:
         raise ValueError(f"count {count}: need at least one image")
+    if int(seed) < 0:
+        raise ValueError(f"seed {seed}: must be a non-negative integer")
     if int(size) < 32 or int(size) > 2048:
         raise ValueError(f"size {size}: crops must be 32..2048 pixels")
     if not 0.0 <= float(occluders) <= 1.0:

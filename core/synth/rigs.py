@@ -32,7 +32,10 @@ def parse_distortion(spec) -> np.ndarray | str:
         return np.zeros(5)
     if isinstance(spec, str) and spec == "mild":
         return "mild"
-    vals = np.asarray([float(v) for v in str(spec).split(",")] if isinstance(spec, str) else spec, np.float64)
+    try:
+        vals = np.asarray([float(v) for v in str(spec).split(",")] if isinstance(spec, str) else spec, np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"distortion {spec!r}: give up to 5 numbers k1,k2,p1,p2,k3, 'none' or 'mild'") from None
     if vals.size > 5 or not np.all(np.isfinite(vals)):
         raise ValueError(f"distortion {spec!r}: give up to 5 finite numbers k1,k2,p1,p2,k3, 'none' or 'mild'")
     return np.pad(vals, (0, 5 - vals.size))

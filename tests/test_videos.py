@@ -211,3 +211,30 @@ def test_detect_video_cli_with_a_checkpoint(tmp_path, capsys):
     assert len(seq["frames"]) == 4 and seq["hands"] == ["right", "left"]
     assert main(["detect-video", str(tmp_path / "nope.avi"), "--model", str(tmp_path / "d.pt"), "--json",
                  str(tmp_path / "x.json")]) == 1
+
+
+# -- MediaPipe as an optional d0 (separate environment) -------------------------------------------------------------
+def test_mediapipe_adapter_errors_are_clear(tmp_path):
+    from core.mediapipe import MediaPipeDetector, MediaPipeError
+
+    with pytest.raises(ValueError, match="expected mediapipe"):
+        MediaPipeDetector.from_spec("mediapip:/x")
+    det = MediaPipeDetector(tmp_path / "no-python")
+    with pytest.raises(MediaPipeError, match="no such interpreter.*pip install mediapipe==0.10.21"):
+        det.detect(np.zeros((64, 64, 3), np.uint8), np.array([[32, 32, 64]]))
+
+
+@pytest.mark.skipif(not __import__("pathlib").Path("/work/mpenv/bin/python").exists(),
+                    reason="no mediapipe environment at /work/mpenv")
+def test_mediapipe_detector_signature_and_presence():
+    from core.mediapipe import MediaPipeDetector
+
+    det = MediaPipeDetector.from_spec("mediapipe:/work/mpenv/bin/python")
+    try:
+        black = np.zeros((120, 160, 3), np.uint8)
+        kp, cf = det.detect([black, black], np.array([[80, 60, 100], [40, 40, 60]]), ["right", "left"])
+        assert kp.shape == (2, 21, 2) and cf.shape == (2, 21)
+        assert np.all(cf == cf[:, :1]) and (cf < 0.2).all()  # one presence score per hand, low on nothing
+        assert np.isfinite(kp).all()
+    finally:
+        det.close()

@@ -63,6 +63,10 @@ def register_import(sub) -> None:
                    help="camera CAM's frame K is frame 0 of the others (repeat)")
     q.add_argument("--quality", type=int, default=92, help="JPEG quality")
     q.add_argument("--allow-fps-mismatch", action="store_true")
+    q.add_argument("--unit", choices=("cm", "mm", "m"), default=None,
+                   help="world unit of the calibration (default: guessed from the camera spacing)")
+    q.add_argument("--bodies", default=None, metavar="DIR",
+                   help="optional Panoptic coco19 body files body3DScene_{frame:08d}.json (hand boxes from the arm)")
     add_db_argument(q)
     q.set_defaults(func=cmd_import_videos)
 
@@ -71,7 +75,7 @@ def register_import(sub) -> None:
 def load_any_detector(spec: str, args: argparse.Namespace | None = None):
     """A detector with `detect(images, boxes, hands)`: `mediapipe:PYTHON`, a checkpoint file, or a store model."""
     if spec.startswith("mediapipe"):
-        from core.detector.mediapipe import MediaPipeDetector
+        from core.mediapipe import MediaPipeDetector
 
         return MediaPipeDetector.from_spec(spec)
     path = Path(spec).expanduser()
@@ -85,6 +89,27 @@ def load_any_detector(spec: str, args: argparse.Namespace | None = None):
     if store is None:
         raise ValueError(f"{spec}: not a checkpoint file")
     return pipeline.load_detector(pipeline.resolve_model(store, spec))
+
+
+def use_mediapipe_model(store, spec: str):
+    """Register `spec` ('mediapipe[:PYTHON]') as a model whose path is that interpreter, and put its detector in the
+    pipeline's detector cache, so `app.pipeline.detect_capture` (mocap, rounds run in this process) can use MediaPipe
+    as d0. Returns the model row."""
+    from app import pipeline
+    from core.mediapipe import MediaPipeDetector
+
+    det = MediaPipeDetector.from_spec(spec)
+    path = Path(det.python)
+    if not path.exists():
+        raise ValueError(f"{path}: no such interpreter for {spec!r}")
+    name = "mediapipe" if det.variant == "full" else "mediapipe-lite"
+    row = store.get_model(name) or store.add_model(name, path=str(path), architecture="mediapipe",
+                                                   training_set={"source": "MediaPipe hand_landmark "
+                                                                           f"{det.variant} (0.10.21)"})
+    key = (str(Path(row.path).resolve()), Path(row.path).stat().st_mtime)
+    with pipeline._DETECTOR_LOCK:
+        pipeline._DETECTORS[key] = det
+    return row
 
 
 # -- tracking -------------------------------------------------------------------------------------------------------
@@ -248,7 +273,7 @@ def cmd_import_videos(args: argparse.Namespace) -> int:
     report = import_videos(store, args.calib, args.inputs, out_dir=args.out, name=args.name,
                            frame_step=args.frame_step, start=args.start, end=args.end,
                            offsets=_parse_offsets(args.offset), quality=args.quality,
-                           allow_fps_mismatch=args.allow_fps_mismatch,
+                           allow_fps_mismatch=args.allow_fps_mismatch, unit=args.unit, bodies_dir=args.bodies,
                            warn=lambda m: print(f"warning: {m}", file=sys.stderr))
     print(report.summary())
     return 0

@@ -249,7 +249,7 @@ class FrameRenderer:
     """Crops, draws and encodes the tiles of a frame; caches decoded images and raw crops; prefetches."""
 
     def __init__(self, image_cache: ImageCache | None = None, tile: int = TILE, quality: int = 80,
-                 max_crops: int = 64):
+                 max_crops: int = 64, decode_threads: int = 2):
         self.images = image_cache or ImageCache()
         self.tile = int(tile)
         self.quality = int(quality)
@@ -257,6 +257,7 @@ class FrameRenderer:
         self._max_crops = int(max_crops)
         self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mvboot-prefetch")
+        self._decode_pool = ThreadPoolExecutor(max_workers=decode_threads, thread_name_prefix="mvboot-decode")
         self._pending: set[int] = set()
         self._rendered: OrderedDict[tuple[int, bool], RenderedFrame] = OrderedDict()
 
@@ -267,23 +268,21 @@ class FrameRenderer:
             if got is not None:
                 self._crops.move_to_end(fr.triangulation_id)
                 return got
-        out: list[np.ndarray | None] = []
-        for v in range(fr.views):
+        def one(v: int) -> np.ndarray | None:
             if not np.isfinite(fr.boxes[v, 0]):
-                out.append(None)
-                continue
+                return None
             f = reduce_factor(fr.boxes[v, 2], self.tile)
             im = self.images.get(fr.paths[v], f)
             if im is None:
-                out.append(None)
-                continue
+                return None
             box = fr.boxes[v].copy()
             if f > 1:  # box in the reduced image's pixels (pixel-centre convention)
                 box[:2] = (box[:2] + 0.5) / f - 0.5
                 box[2] /= f
-            M = tile_affine(box, self.tile)
-            out.append(cv2.warpAffine(im, M, (self.tile, self.tile), flags=cv2.INTER_LINEAR,
-                                      borderMode=cv2.BORDER_CONSTANT, borderValue=BACKGROUND))
+            return cv2.warpAffine(im, tile_affine(box, self.tile), (self.tile, self.tile), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=BACKGROUND)
+
+        out = list(self._decode_pool.map(one, range(fr.views)))  # cv2 releases the GIL while decoding
         with self._lock:
             self._crops[fr.triangulation_id] = out
             while len(self._crops) > self._max_crops:

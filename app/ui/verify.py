@@ -81,6 +81,10 @@ class VerifyView:
                 self.client.add_notification("Ignored", "that key came before the frame was on screen",
                                              color="yellow", auto_close_seconds=2)
                 return
+            rnd = self.app.current_round()
+            if rnd is None or rnd.id != fr.round_id or rnd.status in ("training", "finished"):
+                self._load_next()  # the round moved on (retrain in another browser): show where it stands
+                return
             rejected = {FINGER_NAMES[i]: self.reason.value for i, cb in enumerate(self.fingers) if cb.value}
             if decision == "reject" and rejected:
                 rejected = {}  # the whole hand is rejected anyway
@@ -104,6 +108,10 @@ class VerifyView:
         with self.lock:
             rnd = self.app.current_round()
             if rnd is None:
+                return
+            if rnd.status in ("training", "finished"):
+                self.client.add_notification("Round closed", f"round {rnd.index} is {rnd.status}: its labels are "
+                                             "built, so its verdicts stay", auto_close_seconds=4)
                 return
             u = self.app.store.undo_last_verdict(self.reviewer, rnd.id, lease_seconds=self.app.lease_seconds)
             if u is None:

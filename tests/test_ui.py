@@ -249,6 +249,7 @@ def _screen_xy(cam, X, box):
 
 def test_annotate_21_clicks_are_stored_within_2px(browser, server, review):
     from app.ui.annotate import pixel_to_world
+    from core.skeleton import KEYPOINT_NAMES
 
     ctx, page = open_page(browser, server.url)
     try:
@@ -275,15 +276,39 @@ def test_annotate_21_clicks_are_stored_within_2px(browser, server, review):
         for k, (_, (sx, sy)) in enumerate(targets):
             page.mouse.click(sx, sy)
             page.get_by_text(f"{k + 1} placed").wait_for(timeout=10_000)
+        # undo the last click, then place it again
+        page.keyboard.press("u")
+        page.get_by_text("20 placed").wait_for(timeout=10_000)
+        page.mouse.click(*targets[20][1])
+        page.get_by_text("21 placed").wait_for(timeout=10_000)
+        # move the wrist: pick it, click elsewhere (where joint 1 is)
+        ann.joint_dd.value = "wrist"
+        page.wait_for_timeout(300)
+        page.mouse.click(*targets[1][1])
+        page.wait_for_timeout(500)
+        # joint 19 occluded (re-placed with O), joint 20 absent (X)
+        ann.joint_dd.value = KEYPOINT_NAMES[19]
+        page.wait_for_timeout(300)
+        page.keyboard.press("o")
+        page.get_by_text("(occluded)").wait_for(timeout=10_000)
+        page.mouse.click(*targets[19][1])
+        page.wait_for_timeout(500)
+        ann.joint_dd.value = KEYPOINT_NAMES[20]
+        page.wait_for_timeout(300)
+        page.keyboard.press("x")
+        page.get_by_text("20 placed, 1 absent").wait_for(timeout=10_000)
         page.get_by_role("button", name="Save label").click()
         page.get_by_text("Saved label").wait_for(timeout=10_000)
         labels = review["store"].labels_for_image(image_id)
         assert len(labels) == 1 and labels[0].source == "manual"
         got = np.asarray(labels[0].keypoints)
         want = np.array([t[0] for t in targets])
-        err = np.linalg.norm(got - want, axis=1)
+        want[0] = targets[1][0]
+        err = np.linalg.norm(got[:20] - want[:20], axis=1)
         print(f"annotation click error: median {np.median(err):.2f} px, max {err.max():.2f} px")
         assert err.max() < 2.0
+        assert np.isnan(got[20]).all() and labels[0].weight[20] == 0 and labels[0].weight[:20].min() == 1
+        assert not labels[0].visible[19] and labels[0].visible[:19].all()
         assert labels[0].created_by.startswith("reviewer-")
     finally:
         ctx.close()

@@ -382,3 +382,13 @@ def test_distorted_render_matches_projection():
     undistorted = Rig([Camera(K, R, t, np.zeros(5), 320, 240)]).project(ball[None])[0, 0]
     assert np.linalg.norm(expected - undistorted) > 10  # the lens moves it a lot
     assert np.linalg.norm(centroid - expected) < 0.6
+
+
+def test_contact_poses_touch_thumb_to_index():
+    rng = np.random.default_rng(8)
+    shape = HandShape.sample(rng, 19.0)
+    for name in ("pinch", "ok"):
+        a = sample_pose(rng, name, jitter_deg=0, shape=shape)
+        assert np.all(a >= ANGLE_LO) and np.all(a <= ANGLE_HI)
+        j = forward_kinematics(shape, a).joints
+        assert np.linalg.norm(j[4] - j[8]) < 2.0  # thumb and index pads meet

@@ -323,7 +323,7 @@ def render_single(rng: np.random.Generator, size: int = 256, occluders: float = 
     """One labelled crop: a random hand, pose, camera, scene. Returns (RGB uint8 image, label dict)."""
     shape = HandShape.sample(rng)
     left = bool(rng.random() < 0.5)
-    angles = sample_pose(rng)
+    angles = sample_pose(rng, shape=shape)
     kin = forward_kinematics(shape, angles)
     R = _random_rotation(rng)
     W = np.zeros(3)

@@ -129,6 +129,38 @@ class HandKinematics:
     palmar: np.ndarray       # (21, 3) per keypoint, the direction its segment curls towards (palm side)
 
 
+_E1 = _unit(_THUMB_REST_DIR)
+_E3 = _unit(_THUMB_CURL_DIR - np.dot(_THUMB_CURL_DIR, _E1) * _E1)
+_ZP = _unit(np.array([0.0, 0.0, 1.0]) - _E1[2] * _E1)
+_ABD_AXIS = _unit(np.cross(_E1, _ZP))
+
+
+def _thumb_chain(shape: HandShape, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Thumb keypoints 1..4 (4, 3) and their palmar directions for thumb angles a (4,) degrees.
+
+    The CMC joint is fixed to the palm; its two angles orient the metacarpal: abduction out of the palm plane
+    (towards +z), then flexion across the palm (towards +y); MCP and IP flex in the thumb's curl plane."""
+    Ra = _rot(_ABD_AXIS, a[0])
+    da = Ra @ _E1
+    yp = _unit(np.array([0.0, 1.0, 0.0]) - da[1] * da)
+    R = _rot(_unit(np.cross(da, yp)), a[1]) @ Ra
+    d1 = R @ _E1
+    curl = R @ _E3
+    curl = _unit(curl - np.dot(curl, d1) * d1)
+    J = np.zeros((4, 3))
+    N = np.zeros((4, 3))
+    J[0] = shape.cmc
+    N[0] = curl
+    pos, theta = shape.cmc.copy(), 0.0
+    for k, bend in enumerate((0.0, a[2], a[3])):
+        theta += np.radians(bend)
+        d = np.cos(theta) * d1 + np.sin(theta) * curl
+        pos = pos + shape.phalanx[0, k] * d
+        J[1 + k] = pos
+        N[1 + k] = -np.sin(theta) * d1 + np.cos(theta) * curl
+    return J, N
+
+
 def forward_kinematics(shape: HandShape, angles: np.ndarray) -> HandKinematics:
     """Keypoints (21, 3) of a right hand in its local frame for pose `angles` (5, 4) degrees."""
     a = np.clip(np.asarray(angles, dtype=np.float64), ANGLE_LO, ANGLE_HI)
@@ -136,28 +168,7 @@ def forward_kinematics(shape: HandShape, angles: np.ndarray) -> HandKinematics:
     N = np.zeros((21, 3))
     N[0] = (0.0, 0.0, 1.0)
     z = np.array([0.0, 0.0, 1.0])
-    # Thumb: the CMC joint is fixed to the palm; its two angles orient the metacarpal.
-    e1 = _unit(_THUMB_REST_DIR)
-    e3 = _unit(_THUMB_CURL_DIR - np.dot(_THUMB_CURL_DIR, e1) * e1)
-    zp = _unit(z - np.dot(z, e1) * e1)
-    Ra = _rot(_unit(np.cross(e1, zp)), a[0, 0])            # abduction: out of the palm plane (towards +z)
-    da = Ra @ e1
-    y = np.array([0.0, 1.0, 0.0])
-    yp = _unit(y - np.dot(y, da) * da)
-    Rf = _rot(_unit(np.cross(da, yp)), a[0, 1])           # flexion: across the palm (towards +y)
-    R = Rf @ Ra
-    d1 = R @ e1
-    curl = R @ e3
-    curl = _unit(curl - np.dot(curl, d1) * d1)
-    J[1] = shape.cmc
-    N[1] = curl
-    pos, theta = shape.cmc.copy(), 0.0
-    for k, bend in enumerate((0.0, a[0, 2], a[0, 3])):
-        theta += np.radians(bend)
-        d = np.cos(theta) * d1 + np.sin(theta) * curl
-        pos = pos + shape.phalanx[0, k] * d
-        J[2 + k] = pos
-        N[2 + k] = -np.sin(theta) * d1 + np.cos(theta) * curl
+    J[1:5], N[1:5] = _thumb_chain(shape, a[0])
     for f in range(1, 5):
         mcp = shape.mcp[f - 1]
         base = 1 + 4 * f
@@ -199,8 +210,15 @@ POSE_TEMPLATES: dict[str, np.ndarray] = {
 POSE_NAMES: tuple[str, ...] = tuple(POSE_TEMPLATES)
 
 
-def sample_pose(rng: np.random.Generator, name: str | None = None, jitter_deg: float = 8.0) -> np.ndarray:
-    """A plausible pose (5, 4): a template (random when `name` is None) plus noise, within the joint limits."""
+# Poses whose thumb tip touches a fingertip: (template, finger index 1..4).
+CONTACT_POSES = {"pinch": 1, "ok": 1}
+
+
+def sample_pose(rng: np.random.Generator, name: str | None = None, jitter_deg: float = 8.0,
+                shape: HandShape | None = None) -> np.ndarray:
+    """A plausible pose (5, 4): a template (random when `name` is None) plus noise, within the joint limits.
+
+    With `shape`, contact poses (pinch, ok) get their thumb solved so that its tip touches the fingertip."""
     if name is None:
         name = POSE_NAMES[int(rng.integers(len(POSE_NAMES)))]
     base = POSE_TEMPLATES[name]
@@ -208,7 +226,38 @@ def sample_pose(rng: np.random.Generator, name: str | None = None, jitter_deg: f
     noise[1:, 0] *= 0.5  # abduction varies less
     # DIP follows PIP (tendon coupling): correlate their noise.
     noise[1:, 3] = 0.5 * noise[1:, 3] + 0.4 * noise[1:, 2]
-    return np.clip(base + noise, ANGLE_LO, ANGLE_HI)
+    pose = np.clip(base + noise, ANGLE_LO, ANGLE_HI)
+    if shape is not None and name in CONTACT_POSES:
+        pose = touch_thumb(shape, pose, CONTACT_POSES[name])
+    return pose
+
+
+def touch_thumb(shape: HandShape, angles: np.ndarray, finger: int, steps: int = 10) -> np.ndarray:
+    """Thumb angles (within limits) that bring the thumb tip to `finger`'s tip (pads touching); the other
+    fingers keep their angles. Damped Gauss-Newton on the four thumb angles with a numerical Jacobian."""
+    tip_f = forward_kinematics(shape, angles).joints[4 * finger + 4]
+    gap = 0.8 * (shape.radii[0, 3] + shape.radii[finger, 3])
+    th = np.clip(np.asarray(angles[0], np.float64), ANGLE_LO[0], ANGLE_HI[0])
+    lo, hi = ANGLE_LO[0], ANGLE_HI[0]
+    for _ in range(steps):
+        tip = _thumb_chain(shape, th)[0][3]
+        d = tip_f - tip
+        dist = float(np.linalg.norm(d))
+        if abs(dist - gap) < 0.05:
+            break
+        goal = tip_f - d / max(dist, 1e-9) * gap            # the point one pad-gap short of the fingertip
+        r = goal - tip
+        Jm = np.zeros((3, 4))
+        for k in range(4):
+            e = np.zeros(4)
+            e[k] = 0.5
+            Jm[:, k] = (_thumb_chain(shape, th + e)[0][3] - tip) / 0.5
+        JtJ = Jm.T @ Jm
+        step = np.linalg.solve(JtJ + 0.1 * np.trace(JtJ) / 4 * np.eye(4), Jm.T @ r)
+        th = np.clip(th + np.clip(step, -20, 20), lo, hi)
+    out = np.array(angles, np.float64, copy=True)
+    out[0] = th
+    return out
 
 
 def hand_frame_axes(R: np.ndarray) -> np.ndarray:

@@ -104,7 +104,7 @@ def make_sequence(rng: np.random.Generator, frames: int, hands: int = 1, center:
         c = center + (right * sgn * 12.0 * s if hands == 2 else 0.0)
         # Keyframes: poses, wrist offsets, elbow swivel, pronation (alternating extremes), flexion, deviation.
         names = [POSE_NAMES[int(k)] for k in rng.integers(len(POSE_NAMES), size=nkey)]
-        pose_keys = np.stack([sample_pose(rng, nm) for nm in names])
+        pose_keys = np.stack([sample_pose(rng, nm, shape=shape) for nm in names])
         off_keys = rng.uniform(-1, 1, (nkey, 3)) * motion_radius
         swivel = np.radians(rng.uniform(-10, 70, nkey))
         lohi = np.where(np.arange(nkey) % 2 == (rng.integers(2)), 1.0, 0.0)

@@ -342,8 +342,8 @@ class FrameRenderer:
                 d = to_tile(fr.detections[v].astype(np.float64), M)
                 for k in np.flatnonzero(np.all(np.isfinite(d), axis=1)):
                     x, y = (int(round(c)) for c in d[k])
-                    cv2.drawMarker(tile, (x, y), (255, 255, 255), cv2.MARKER_TILTED_CROSS, 7, 2)
-                    cv2.drawMarker(tile, (x, y), tuple(int(c) for c in kcols[k]), cv2.MARKER_TILTED_CROSS, 7, 1)
+                    cv2.drawMarker(tile, (x, y), (0, 0, 0), cv2.MARKER_TILTED_CROSS, 6, 2)
+                    cv2.drawMarker(tile, (x, y), tuple(int(c) for c in kcols[k]), cv2.MARKER_TILTED_CROSS, 5, 1)
             draw_skeleton(tile, to_tile(fr.proj[v], M))
             col = INLIER_RGB if inl[v] else OUTLIER_RGB
             cv2.rectangle(tile, (1, 1), (self.tile - 2, self.tile - 2), col, 3)

@@ -18,8 +18,11 @@ def _ckpt(path, model):
 def test_forward_shapes_cpu_and_paper():
     torch.manual_seed(0)
     cpu = CPM(make_config("cpu"))
-    outs = cpu(torch.zeros(2, 3, 128, 128))
-    assert len(outs) == cpu.config.stages and all(o.shape == (2, 22, 16, 16) for o in outs)
+    assert cpu.config.input_size == 96
+    outs = cpu(torch.zeros(2, 3, 96, 96))
+    assert len(outs) == cpu.config.stages and all(o.shape == (2, 22, 12, 12) for o in outs)
+    outs = CPM(make_config("cpu", input_size=128))(torch.zeros(1, 3, 128, 128))
+    assert outs[-1].shape == (1, 22, 16, 16)
     paper = CPM(make_config("paper", input_size=64))
     outs = paper(torch.zeros(1, 3, 64, 64))
     assert len(outs) == 6 and all(o.shape == (1, 22, 8, 8) for o in outs)
@@ -55,6 +58,9 @@ def test_loss_ignores_zero_weight_keypoints():
         p[:, [2, 7]] += 100.0
     assert float(cpm_loss(changed, t, mw)[0]) == pytest.approx(float(loss.detach()))
     assert float(cpm_loss([t[:, :21]], t, mw)[0]) == 0.0
+    fg, _ = cpm_loss(pred, t, mw, foreground_weight=5.0)
+    assert float(fg.detach()) > float(loss.detach())
+    assert float(cpm_loss(changed, t, mw, foreground_weight=5.0)[0]) == pytest.approx(float(fg.detach()))
 
 
 def test_windowed_decoder_equals_full_bicubic_upsampling():
@@ -89,7 +95,7 @@ class _Oracle(nn.Module):
 
 
 def test_detect_maps_keypoints_back_to_the_image_for_right_and_left_hands():
-    cfg = make_config("cpu")
+    cfg = make_config("cpu", input_size=128)
     kp_crop = np.random.default_rng(2).uniform(30, 98, (21, 2))
     det = Detector(_Oracle(cfg, kp_crop))
     img = np.zeros((300, 400, 3), np.uint8)

@@ -16,7 +16,8 @@ def test_train_eval_detect(tmp_path, data, capsys):
     rc = main(["train", "--data", str(data), "--epochs", "1", "--out", str(model), "--input-size", "32",
                "--batch-size", "4", "--threads", "1", "--quiet", "--export", str(tmp_path / "small.pt")])
     assert rc == 0 and model.is_file() and (tmp_path / "small.pt").is_file()
-    assert json.loads(capsys.readouterr().out)["epochs_done"] == 1
+    out = capsys.readouterr().out
+    assert out.startswith("epoch 1: loss") and json.loads(out[out.index("{"):])["epochs_done"] == 1
     rc = main(["eval", "--model", str(tmp_path / "small.pt"), "--data", str(data), "--plot", str(tmp_path / "p.png"),
                "--json", str(tmp_path / "e.json"), "--threads", "1"])
     assert rc == 0

@@ -24,8 +24,10 @@ def register(subparsers) -> None:
     p.add_argument("--arch", choices=("cpu", "paper"), default=None, help="network (default cpu, or that of --init)")
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--out", required=True, help="checkpoint to write (after every epoch)")
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--foreground-weight", type=float, default=10.0,
+                   help="extra L2 weight k·target on keypoint-map pixels (0 = the paper's loss; default 10)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--val-fraction", type=float, default=0.1, help="held-out fraction for validation (default 0.1)")
     p.add_argument("--val-data", action="append", metavar="DIR", help="separate validation singles folder(s)")
@@ -88,6 +90,7 @@ def run_train(args: argparse.Namespace) -> int:
     model = {"input_size": args.input_size} if args.input_size else {}
     cfg = TrainConfig(arch=args.arch, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                       val_fraction=args.val_fraction, patience=args.patience, threads=args.threads,
+                      foreground_weight=args.foreground_weight,
                       time_limit_s=args.max_minutes * 60 if args.max_minutes else None,
                       augment=NO_AUGMENT if args.no_augment else Augment(), model=model)
     if args.vgg19:
@@ -101,9 +104,7 @@ def run_train(args: argparse.Namespace) -> int:
         bar = tqdm(total=0, unit="batch", dynamic_ncols=True)
 
     def progress(info: dict) -> None:
-        if bar is None:
-            return
-        if info["kind"] == "step":
+        if info["kind"] == "step" and bar is not None:
             if info["step"] == 1:
                 bar.reset(total=info["steps"])
                 bar.set_description(f"epoch {info['epoch']}/{info['epochs']}")
@@ -113,10 +114,10 @@ def run_train(args: argparse.Namespace) -> int:
             m = info["metrics"]
             val_txt = (f" val PCK@0.2 {m['val_pck@0.2']:.3f} @0.1 {m['val_pck@0.1']:.3f}"
                        if "val_pck@0.2" in m else "")
-            bar.write(f"epoch {m['epoch']}: loss {m['train_loss']:.2f}{val_txt} "
-                      f"({m['train_samples_per_s']:.0f} samples/s, {m['epoch_s']:.0f} s)"
-                      + (" *best*" if info["best"] else "") + (f" stopped ({info['stopped']})"
-                                                               if info["stopped"] else ""))
+            say = bar.write if bar is not None else print
+            say(f"epoch {m['epoch']}: loss {m['train_loss']:.2f}{val_txt} "
+                f"({m['train_samples_per_s']:.0f} samples/s, {m['epoch_s']:.0f} s)"
+                + (" *best*" if info["best"] else "") + (f" stopped ({info['stopped']})" if info["stopped"] else ""))
 
     t0 = time.perf_counter()
     result = train(samples, args.out, cfg, val_samples=val, progress=progress, resume=args.resume,

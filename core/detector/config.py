@@ -12,7 +12,7 @@ class DetectorConfig:
     """Everything that fixes a network's shape and its input/output conventions (stored in checkpoints)."""
 
     arch: str = "cpu"  # "cpu" | "paper"
-    input_size: int = 128  # square crop side in pixels
+    input_size: int = 96  # square crop side in pixels (cpu: 96, at most 128; paper: 368)
     num_keypoints: int = NUM_KEYPOINTS
     stages: int = 3  # T: stage 1 plus T-1 refinement stages
     background: bool = True  # predict a background map as map P

@@ -41,14 +41,21 @@ def make_targets(keypoints: torch.Tensor, weights: torch.Tensor, map_size: int, 
     return t, w
 
 
-def cpm_loss(outputs: list[torch.Tensor], targets: torch.Tensor, map_weights: torch.Tensor
-             ) -> tuple[torch.Tensor, list[float]]:
+def cpm_loss(outputs: list[torch.Tensor], targets: torch.Tensor, map_weights: torch.Tensor,
+             foreground_weight: float = 0.0, num_keypoints: int | None = None) -> tuple[torch.Tensor, list[float]]:
     """Weighted L2 summed over maps and pixels, averaged over the batch, summed over stages (every stage supervised).
 
-    Maps with weight 0 (missing keypoints) contribute nothing. Returns the total and the per-stage values.
+    Maps with weight 0 (missing keypoints) contribute nothing. `foreground_weight` k > 0 additionally weights the
+    pixels of the first `num_keypoints` maps (all if None) by 1 + k·target; the paper's loss is k = 0.
+    Returns the total and the per-stage values.
     """
     n = targets.shape[0]
     wm = map_weights[..., None, None]
+    if foreground_weight:
+        P = targets.shape[1] if num_keypoints is None else num_keypoints
+        boost = torch.ones_like(targets)
+        boost[:, :P] += foreground_weight * targets[:, :P]
+        wm = wm * boost
     per_stage = [0.5 * (wm * (o - targets) ** 2).sum() / n for o in outputs]
     return torch.stack(per_stage).sum(), [float(v.detach()) for v in per_stage]
 

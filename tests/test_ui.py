@@ -192,6 +192,9 @@ def _spawn(db, port):
     for line in proc.stdout:
         seen.append(line)
         if "mvboot UI at" in line:
+            if f":{port}/" not in line:  # viser moved to the next free port
+                proc.kill()
+                raise RuntimeError(f"port {port} busy: {line}")
             return proc
         if time.time() > deadline:
             break

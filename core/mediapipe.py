@@ -5,13 +5,17 @@ environment. `MediaPipeDetector(python)` starts `bench/mediapipe_detect.py --ser
 /work/mpenv/bin/python) on first use and talks JSON lines to it; crops are passed as one `.npy` file per call.
 
 `detect(images, boxes, hands)` has the `core.detector.Detector` signature. Per box:
-1. crops of the box at 0°, 90°, 180° and 270° (the landmark model expects the fingers up: MediaPipe's own ROI is
-   rotated by the palm detector, which we do not run); the rotation with the highest hand presence wins;
-2. optionally (`refine=True`) a second pass re-centred on those landmarks and rotated so wrist → middle MCP points
-   up (as MediaPipe's tracking ROI does), kept when its presence is not lower. Measured on synthetic views it did
-   not help (PCK@0.2 0.55 → 0.49), so it is off by default; the four rotations alone lift PCK@0.2 from 0.37 to 0.55.
+1. crops of `scales` × the box (default 0.5: our boxes are 2.2 × the hand size, MediaPipe's landmark ROI is about
+   1.1 × — the palm box scaled 2.6) at 0°, 90°, 180° and 270° (the landmark model expects the fingers up; MediaPipe's
+   own ROI is rotated by the palm detector, which we do not run); the crop with the highest hand presence wins;
+2. (`refine`, default on) a second pass re-centred on those landmarks and rotated so wrist → middle MCP points up
+   (as MediaPipe's tracking ROI does), kept when its presence is not lower.
 Keypoints are mapped back with the exact crop maps of `core.crop`. MediaPipe gives no per-keypoint confidence: every
 keypoint gets the hand presence score. Left hands are not mirrored (the model handles both sides).
+
+Measured on 136 ground-truth views of a synthetic dome10 capture (test boxes 2.2 × hand length, centred), PCK@0.2
+easy / hard: upright crop of the whole box 0.34 / 0.37; 4 rotations 0.60 / 0.54; scale 0.5 + 4 rotations
+0.94 / 0.81; + refine 0.93 / 0.82 (boxes shifted by 0.25 hand length: 0.60 / 0.53 without refine, 0.69 / 0.62 with).
 """
 
 from __future__ import annotations
@@ -41,12 +45,13 @@ class MediaPipeDetector:
     num_keypoints = 21
     input_size = SIZE
 
-    def __init__(self, python: str | Path = DEFAULT_PYTHON, *, variant: str = "full", refine: bool = False,
-                 rotations: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)):
+    def __init__(self, python: str | Path = DEFAULT_PYTHON, *, variant: str = "full", refine: bool = True,
+                 rotations: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0), scales: tuple[float, ...] = (0.5,)):
         self.python = str(python)
         self.variant = variant
         self.refine = refine
         self.rotations = tuple(rotations)
+        self.scales = tuple(scales)
         self.source = f"mediapipe:{self.python}"
         self._proc: subprocess.Popen | None = None
         self._lock = threading.Lock()
@@ -119,9 +124,11 @@ class MediaPipeDetector:
         if n == 0:
             return np.zeros((0, 21, 2)), np.zeros((0, 21))
         check_boxes(b, [(im.shape[1], im.shape[0]) for im in imgs])
-        R = len(self.rotations)
+        rs = [(r, k) for k in self.scales for r in self.rotations]
+        R = len(rs)
         bb = np.repeat(b, R, axis=0)
-        ang = np.tile(np.asarray(self.rotations, float), n)
+        bb[:, 2] *= np.tile([k for _, k in rs], n)
+        ang = np.tile(np.asarray([r for r, _ in rs], float), n)
         M = crop_matrices(bb, SIZE, angle_deg=ang)
         crops = crop_images([im for im in imgs for _ in range(R)], M, SIZE)
         lm, pres, _ = self.run_crops(crops)
@@ -130,11 +137,12 @@ class MediaPipeDetector:
         best = np.argmax(pres, axis=1)
         kp = kp_all[np.arange(n), best]
         p = pres[np.arange(n), best]
+        side = bb[:, 2].reshape(n, R)[np.arange(n), best]
         if self.refine:
             d = kp[:, 9] - kp[:, 0]
             a2 = np.degrees(np.arctan2(d[:, 0], -d[:, 1]))  # rotation that puts wrist → middle MCP up
             lo, hi = kp.min(axis=1), kp.max(axis=1)
-            b2 = np.concatenate([(lo + hi) / 2, b[:, 2:3]], axis=1)
+            b2 = np.concatenate([(lo + hi) / 2, side[:, None]], axis=1)
             ok = np.all(np.isfinite(b2), axis=1)
             if ok.any():
                 M2 = crop_matrices(b2[ok], SIZE, angle_deg=a2[ok])

@@ -350,16 +350,27 @@ class Renderer:
             c = color[y0 - ry0:y1 - ry0, x0 - rx0:x1 - rx0]
             a = alpha[y0 - ry0:y1 - ry0, x0 - rx0:x1 - rx0]
             return ViewRender((x0, y0, x1, y1), c, a)
-        # Image pixels whose canvas position falls in the region: bounding box of the map inside the region.
-        mx, my = cv.map[..., 0], cv.map[..., 1]
+        # Image pixels whose canvas position falls in the region: first on an 8-px subsample of the map with a
+        # generous margin (the map is smooth), then exactly inside the window that found.
+        st, pad = 8, 24.0
+        cm = cv.map[::st, ::st]
+        cx, cy = cm[..., 0], cm[..., 1]
+        near = (cx >= rx0 - pad) & (cx <= rx0 + w + pad) & (cy >= ry0 - pad) & (cy <= ry0 + h + pad)
+        rows, cols = np.flatnonzero(near.any(1)), np.flatnonzero(near.any(0))
+        if rows.size == 0:
+            return ViewRender(None, None, None)
+        wy0, wy1 = max(rows[0] * st - st, 0), min(rows[-1] * st + 2 * st, H)
+        wx0, wx1 = max(cols[0] * st - st, 0), min(cols[-1] * st + 2 * st, W)
+        win = cv.map[wy0:wy1, wx0:wx1]
+        mx, my = win[..., 0], win[..., 1]
         inside = (mx >= rx0 - 1) & (mx <= rx0 + w) & (my >= ry0 - 1) & (my <= ry0 + h)
         rows, cols = np.flatnonzero(inside.any(1)), np.flatnonzero(inside.any(0))
         if rows.size == 0:
             return ViewRender(None, None, None)
-        y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        y0, y1, x0, x1 = wy0 + rows[0], wy0 + rows[-1] + 1, wx0 + cols[0], wx0 + cols[-1] + 1
         sub = cv.map[y0:y1, x0:x1]
-        sx = np.ascontiguousarray(sub[..., 0] - np.float32(rx0))
-        sy = np.ascontiguousarray(sub[..., 1] - np.float32(ry0))
+        sx = sub[..., 0] - np.float32(rx0)
+        sy = sub[..., 1] - np.float32(ry0)
         rgba = np.concatenate([color, alpha[..., None]], -1)
         out = cv2.remap(rgba, sx, sy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return ViewRender((int(x0), int(y0), int(x1), int(y1)), out[..., :3], out[..., 3])

@@ -206,7 +206,7 @@ def import_videos(store: Store, calib: str | Path, inputs: Sequence[str | Path],
     if unit not in UNITS:
         raise VideoImportError(f"unit {unit!r}: expected one of {', '.join(UNITS)}")
 
-    name = name or calib.parent.resolve().name or "videos"
+    name = name or (Path(out_dir).expanduser().resolve().name if out_dir else calib.parent.resolve().name) or "videos"
     _safe_name(name)
     out = Path(out_dir).expanduser().resolve() if out_dir else (Path.cwd() / name).resolve()
     if out.exists() and (not out.is_dir() or any(out.iterdir())):

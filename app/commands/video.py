@@ -55,7 +55,7 @@ def register_import(sub) -> None:
     q.add_argument("--calib", required=True, help="Panoptic JSON, anipose TOML or OpenCV JSON/YAML calibration")
     q.add_argument("--out", default=None, metavar="DIR",
                    help="capture folder to write (Panoptic layout; default ./<name>)")
-    q.add_argument("--name", default=None, help="capture name (default: the calibration's folder name)")
+    q.add_argument("--name", default=None, help="capture name (default: the --out folder's name)")
     q.add_argument("--frame-step", type=int, default=1)
     q.add_argument("--start", type=int, default=0, help="first frame (after offsets)")
     q.add_argument("--end", type=int, default=None, help="stop before this frame")

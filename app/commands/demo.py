@@ -29,6 +29,9 @@ def register(subparsers) -> None:
     p.add_argument("--resolution", default="320x240", help="WIDTHxHEIGHT of each view (default 320x240)")
     p.add_argument("--window", type=int, default=2, help="W: best frame per window of W frames (default 2)")
     p.add_argument("--n-best", type=int, default=40, help="N: queue length at most (default 40)")
+    p.add_argument("--sigma", type=float, default=4.0, help="RANSAC inlier threshold in px (paper: 4)")
+    p.add_argument("--min-avg-inliers", type=float, default=5.0,
+                   help="drop frames with fewer average inlier views per keypoint (paper: 5)")
     p.add_argument("--model", default=None, help="d0 checkpoint (default static/d0.pt, else a quick one)")
     p.add_argument("--t0", type=int, default=150, help="synthetic singles imported as T0 (default 150)")
     p.add_argument("--quick-epochs", type=int, default=2, help="epochs of the quick d0 when no checkpoint exists")
@@ -144,14 +147,18 @@ def run_demo(args) -> dict:
                 print(f"  --simulate: {n} detections from ground truth + 1.5 px noise + 5 % outliers", flush=True)
         step(4, "round 0: detect on every view, triangulate per finger, filter, score, queue", t0)
         rnd = pipeline.start_round(store, model=model,
-                                   params={"window": args.window, "n_best": args.n_best}, progress=bars)
+                                   params={"window": args.window, "n_best": args.n_best, "sigma": args.sigma,
+                                           "min_avg_inliers": args.min_avg_inliers}, progress=bars)
     cands = store.candidates(rnd.id)
     open_n = sum(c.decision is None for c in cands)
     print(f"  round {rnd.index}: {len(cands)} frames in the queue ({open_n} to review); "
           f"counts {dict(rnd.counts or {})}", flush=True)
-    if not cands and not STATIC_D0.exists() and not args.model:
-        print("  the quick stand-in d0 is too weak to triangulate: make the real one with bench/train_d0.sh "
-              "(static/d0.pt), or rerun with --simulate in a new --dir", flush=True)
+    if not cands:
+        weak = "the quick stand-in d0" if d0 == work / "d0_quick.pt" else f"d0 ({d0})"
+        print(f"  the queue is empty: {weak} does not triangulate within σ = {args.sigma:g} px in enough views "
+              f"(rejected by filter: {dict((rnd.counts or {}).get('rejected_by', {}))}). Try a better d0 "
+              "(bench/train_d0.sh), or see the UI with `mvboot demo --dir demo-sim --simulate` "
+              "(detections = ground truth + noise)", flush=True)
     out = {"store": store, "round": rnd, "queue": len(cands), "open": open_n, "seconds": time.time() - t0,
            "dir": work, "d0": d0}
     return out

@@ -21,9 +21,14 @@ def register(subparsers) -> None:
 
 
 def finish_kwargs_for(store, epochs: int) -> dict:
-    """Retrain settings: evaluate before/after on captures with 2D ground truth (synthetic), when there are any."""
+    """Retrain settings: new models go next to the database (models/), never into the shipped static/ folder;
+    evaluate before/after on captures with 2D ground truth (synthetic), when there are any."""
+    from pathlib import Path
+
     gt = [c["id"] for c in store.status()["captures"] if c.get("hands2d_gt")]
     kw: dict = {"epochs": int(epochs)}
+    if store.url.startswith("sqlite:///"):
+        kw["out_dir"] = str(Path(store.url[len("sqlite:///"):]).parent / "models")
     if gt:
         kw["eval_capture_ids"] = gt
     return kw

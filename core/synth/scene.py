@@ -220,8 +220,12 @@ def sample_lighting(rng: np.random.Generator, up: np.ndarray) -> Lighting:
                 return d
 
     tint = 1.0 + rng.normal(0, 0.04, 3)
-    return Lighting(key_dir=direction(0.1), fill_dir=direction(-0.6), key=float(rng.uniform(0.7, 1.05)),
-                    fill=float(rng.uniform(0.15, 0.4)), ambient=float(rng.uniform(0.18, 0.32)),
+    # Soft, studio-like light (a MediaPipe check preferred it to high contrast: docs/synth.md), with an
+    # exposure cap so light skin does not clip.
+    key_dir, fill_dir = direction(0.1), direction(-0.6)
+    key, fill, amb = float(rng.uniform(0.63, 0.95)), float(rng.uniform(0.22, 0.6)), float(rng.uniform(0.23, 0.42))
+    expo = min(1.0, 1.6 / (key + amb + 0.5 * fill))
+    return Lighting(key_dir=key_dir, fill_dir=fill_dir, key=key * expo, fill=fill * expo, ambient=amb * expo,
                     wrap=float(rng.uniform(0.25, 0.5)), color=tint / tint.mean())
 
 

@@ -31,12 +31,11 @@ def main() -> int:
     ap.add_argument("--epochs", type=int, default=30)
     ap.add_argument("--out", default="/tmp/mvboot-mp-shadow")
     ap.add_argument("--python", default="/work/mpenv/bin/python")
+    ap.add_argument("--eval-only", action="store_true", help="reuse the captures, store and checkpoint in --out")
     a = ap.parse_args()
 
     from app import pipeline
     from app.commands.video import use_mediapipe_model
-    from core.detector import Detector
-    from core.evaluate import evaluate_detector
     from core.synth.capture import write_capture
     from core.train import TrainConfig, train
     from db.panoptic import import_panoptic
@@ -44,6 +43,11 @@ def main() -> int:
 
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    if a.eval_only:
+        store = Store(out / "m.db")
+        tid = store.get_capture(str((out / "test").resolve())).id
+        mp = use_mediapipe_model(store, f"mediapipe:{a.python}")
+        return evaluate(store, tid, mp, out / "cpm_from_mediapipe.pt", out, {})
     t0 = time.time()
     tr = write_capture(out / "train", rig="dome10", frames=a.frames, seed=21, width=320, height=240, force=True)
     te = write_capture(out / "test", rig="dome10", frames=a.test_frames, seed=22, width=320, height=240, force=True)
@@ -70,7 +74,17 @@ def main() -> int:
     summary = train(samples, ck, TrainConfig(epochs=a.epochs, batch_size=16, time_limit_s=a.train_seconds),
                     overwrite=True)
     t_train = time.time() - t2
-    print(f"trained {summary.get('epochs_run', summary.get('epoch'))} epochs in {t_train:.0f} s", flush=True)
+    print(f"trained in {t_train:.0f} s: {({k: v for k, v in summary.items() if isinstance(v, (int, float))})}",
+          flush=True)
+    return evaluate(store, tid, mp, ck, out, {"labels": n_labels, "label_report": report, "detect_s": t_det,
+                                             "train_s": t_train, "round_counts": rnd.counts})
+
+
+def evaluate(store, tid, mp, ck, out, info) -> int:
+    from app import pipeline
+    from core.detector import Detector
+    from core.evaluate import evaluate_detector
+
     test = pipeline.gt_samples(store, tid)
     res = {}
     for name, det in (("mediapipe", pipeline.load_detector(mp)), ("cpm_bootstrapped", Detector.load(ck))):
@@ -81,15 +95,13 @@ def main() -> int:
     print(f"{'detector':20s} {'group':5s} {'n':>5s} {'PCK@0.1':>8s} {'PCK@0.2':>8s} {'px err':>7s}")
     for name, r in res.items():
         for g, m in r.items():
-            print(f"{name:20s} {g:5s} {m['examples']:5d} {m['pck@0.1']:8.3f} {m['pck@0.2']:8.3f} "
+            print(f"{name:20s} {g:5s} {int(m['examples']):5d} {m['pck@0.1']:8.3f} {m['pck@0.2']:8.3f} "
                   f"{m['mean_px_error']:7.1f}")
     h = res["cpm_bootstrapped"].get("hard", {}), res["mediapipe"].get("hard", {})
     if h[0] and h[1]:
         print(f"hard views PCK@0.2: CPM {h[0]['pck@0.2']:.3f} vs MediaPipe {h[1]['pck@0.2']:.3f} "
               f"(ratio {h[0]['pck@0.2'] / max(h[1]['pck@0.2'], 1e-9):.2f})")
-    (out / "result.json").write_text(json.dumps({"results": res, "labels": n_labels, "label_report": report,
-                                                 "detect_s": t_det, "train_s": t_train, "round_counts": rnd.counts},
-                                                default=str, indent=1))
+    (out / "result.json").write_text(json.dumps({"results": res, **info}, default=str, indent=1))
     return 0
 
 

@@ -29,7 +29,7 @@ class JobState:
     def fraction(self) -> float:
         if not self.running:
             return 1.0 if self.finished and self.error is None else 0.0
-        return min(1.0, self.done / self.total) if self.total else 0.0
+        return min(0.99, self.done / self.total) if self.total else 0.0  # 100 % only once the job returned
 
     @property
     def eta_s(self) -> float | None:
@@ -44,6 +44,8 @@ class JobState:
             eta = self.eta_s
             eta_txt = f", about {eta:.0f} s left" if eta is not None else ""
             step = f"{self.done}/{self.total} " if self.total else ""
+            if self.total and self.done >= self.total:
+                step += "done, now evaluating and registering "
             return (f"**{self.kind}** running: {self.stage} {step}"
                     f"({100 * self.fraction:.0f} %{eta_txt}; {time.time() - self.started:.0f} s elapsed)")
         if self.error:

@@ -60,9 +60,11 @@ def smooth_tracks(points: np.ndarray, sigma: float = 2.0, *, frame_numbers: np.n
                   outlier_scale: float = 6.0) -> SmoothResult:
     """Smooth joint tracks `(F, ..., 3)` over frames with a robust local polynomial (see the module docstring).
 
-    sigma: Gaussian kernel width in frames (window ±3σ); 0 returns the input. degree 0, 1 or 2 (2: no lag on
-    accelerating motion). frame_numbers (F,) gives real frame spacing (default 0..F-1); max_gap: missing frames
-    a run may span. outlier_scale: biweight cut-off in median absolute residuals (per joint over the sequence)."""
+    sigma: Gaussian kernel width in frame numbers (window ±3σ), so subsampled captures (frame step k) are smoothed
+    over the same time span (σ < k leaves them nearly as they are); 0 returns the input.
+    degree 0, 1 or 2 (2: no lag on accelerating motion). frame_numbers (F,) gives real frame spacing (default
+    0..F-1); max_gap: missing frames a run may span. outlier_scale: biweight cut-off in median absolute
+    residuals (per joint over the sequence)."""
     X = np.asarray(points, dtype=np.float64)
     if X.shape[-1] != 3 or X.ndim < 2:
         raise ValueError(f"points must be (F, ..., 3), got {X.shape}")
@@ -79,8 +81,8 @@ def smooth_tracks(points: np.ndarray, sigma: float = 2.0, *, frame_numbers: np.n
         return SmoothResult(X.copy(), np.zeros(shape[:-1], bool), seg.reshape(shape[:-1]))
     if degree not in (0, 1, 2):
         raise ValueError("degree must be 0, 1 or 2")
-    h = max(1, int(np.ceil(3 * sigma)))
-    step = float(np.median(np.diff(numbers)))
+    step = max(float(np.median(np.diff(numbers))), 1e-9)
+    h = max(1, int(np.ceil(3 * sigma / step)))  # window in samples; sigma is in frame numbers
     X0 = np.where(valid[..., None], Xf, 0.0)
     rw = valid.astype(np.float64)  # robust weights
     fit = X0.copy()
@@ -93,7 +95,7 @@ def smooth_tracks(points: np.ndarray, sigma: float = 2.0, *, frame_numbers: np.n
             if lo >= hi:
                 continue
             src = slice(lo + k, hi + k)
-            t = (numbers[src] - numbers[lo:hi]) / step  # (n,) in frame steps
+            t = numbers[src] - numbers[lo:hi]  # (n,) in frame numbers
             g = np.exp(-0.5 * (t / sigma) ** 2)
             w = g[:, None] * rw[src] * (seg[src] == seg[lo:hi])  # (n, N)
             tp = np.stack([t ** i for i in range(2 * D - 1)], axis=-1)  # (n, 2D-1)
@@ -110,7 +112,7 @@ def smooth_tracks(points: np.ndarray, sigma: float = 2.0, *, frame_numbers: np.n
             if need.any():
                 coef = np.linalg.solve(Sd[need], Td[need])  # (n, d, 3)
                 est[need] = coef[:, 0, :]
-        fit = est
+        fit = np.where(np.isnan(est) & valid[..., None], Xf, est)  # no support at all: keep the input
         if it == robust_iterations:
             break
         r = np.linalg.norm(np.where(valid[..., None], Xf - fit, 0.0), axis=-1)  # (F, N)

@@ -83,6 +83,16 @@ def test_smoothing_is_robust_nan_and_gap_aware():
     assert np.linalg.norm(filled[61] - X[61], axis=-1).max() < 1.0
 
 
+def test_sigma_is_in_frame_numbers():
+    rng = np.random.default_rng(5)
+    X = rigid_track(270)
+    Y = (X + rng.normal(0, 0.3, X.shape))[::9]  # every 9th frame (import --frame-step 9)
+    n = np.arange(270)[::9]
+    assert np.allclose(smooth_tracks(Y, 1.0, frame_numbers=n).points, Y, atol=1e-6)  # σ ≪ step: untouched
+    wide = smooth_tracks(Y, 9.0, frame_numbers=n).points  # same time span as σ = 1 sample
+    assert np.allclose(wide, smooth_tracks(Y, 1.0).points, atol=1e-9)
+
+
 def test_bone_lengths_constant_with_minimal_displacement():
     rng = np.random.default_rng(3)
     X = rigid_track(60)

@@ -238,3 +238,22 @@ def test_mediapipe_detector_signature_and_presence():
         assert np.isfinite(kp).all()
     finally:
         det.close()
+
+
+def test_failed_registration_removes_the_written_capture(tmp_path, rig, monkeypatch):
+    import db.videos
+
+    calib = tmp_path / "calibration_rig.json"
+    save_calibration(calib, rig)
+    vids = [write_video(tmp_path / f"{n}.avi", 4) for n in rig.names]
+    out = tmp_path / "cap"
+
+    def boom(store, directory, **kw):
+        assert (directory / "hdImgs" / "00" / "00_00000003.jpg").is_file()  # fully written before registering
+        raise db.videos.CaptureImportError("simulated failure while registering")
+
+    monkeypatch.setattr(db.videos, "import_panoptic", boom)
+    with Store(tmp_path / "m.db") as store:
+        with pytest.raises(db.videos.CaptureImportError, match="simulated"):
+            import_videos(store, calib, vids, out_dir=out)
+        untouched(store, tmp_path, out)

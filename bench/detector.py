@@ -8,7 +8,8 @@ weighted L2 over all stages, backward, AdamW) at batch 32, and at batch 8 (the t
 The paper network (368 px, 6 stages) is run with small batches and few repetitions.
 MediaPipe's hand landmark model is timed if `mediapipe` or `ai_edge_litert` is importable with a local
 `hand_landmark_full.tflite` (pass --tflite); otherwise the peers' number is quoted. The machine is shared:
-the load average is printed with the numbers.
+the load average is printed with the numbers. OpenMP waits passively unless OMP_WAIT_POLICY says otherwise
+(spinning threads collapse throughput on shared cores).
 """
 
 from __future__ import annotations
@@ -21,8 +22,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as core.detector does; OMP_WAIT_POLICY=ACTIVE to compare
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -138,6 +141,7 @@ def main() -> int:
     mp_rate, mp_note = time_mediapipe(args.tflite, args.seconds)
 
     print()
+    print(f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
     print("| arch | threads | input | params | GMAC | infer crops/s | train samples/s | load |")
     print("|--|--|--|--|--|--|--|--|")
     for r in rows:

@@ -190,3 +190,17 @@ def test_vgg19_weights_from_a_local_file(tmp_path):
     torch.save(sd, tmp_path / "bad.pth")
     with pytest.raises(ValueError, match="bad.pth"):
         model.load_vgg19(tmp_path / "bad.pth")
+
+
+def test_shipped_d0_loads_and_is_small():
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "static" / "d0.pt"
+    if not path.is_file():
+        pytest.skip("static/d0.pt not built (bench/train_d0.sh)")
+    assert path.stat().st_size <= 8 * 2**20
+    det = Detector.load(path)
+    assert det.config.arch == "cpu" and det.num_keypoints == 21
+    img = np.zeros((200, 200, 3), np.uint8)
+    kp, conf = det.detect(img, [[100.0, 100.0, 150.0]], "left")
+    assert kp.shape == (1, 21, 2) and np.isfinite(kp).all()

@@ -1,5 +1,12 @@
 """Convolutional Pose Machine hand keypoint detector (Simon et al. 2017, §4)."""
 
+import os
+
+# OpenMP threads that spin while they wait collapse torch's throughput when the cores are shared with other jobs
+# (measured here at load 4 on 2 cores: 2 threads 54 -> 382 crops/s, 2 -> 87 training samples/s with passive
+# waiting). It only takes effect before the process's first `import torch`; an explicit setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 from core.detector.checkpoint import export_checkpoint, load_checkpoint, save_checkpoint
 from core.detector.config import ARCHS, DetectorConfig, make_config
 from core.detector.detector import Detector

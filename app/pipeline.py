@@ -431,7 +431,9 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
         raise PipelineError(f"round {rnd.index}: no training labels (accept some frames, or import T0)")
     out_dir = Path(out_dir) if out_dir else Path(model_in.path).resolve().parent
     out_dir.mkdir(parents=True, exist_ok=True)
-    out = out_dir / f"d{rnd.index + 1}.pt"
+    # Named after the store too: a checkpoint left by another store's round must never be resumed as ours.
+    tag = Path(store.url.split(":///", 1)[-1]).stem if store.url.startswith("sqlite:///") else "store"
+    out = out_dir / f"{tag}-d{rnd.index + 1}.pt"
     cfg = config or default_train_config(epochs)
     store.update_round(rnd.id, status="training", counts={"labels": n_labels, "train_samples": len(samples),
                                                            "open_candidates": len(open_c)})

@@ -66,6 +66,10 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=4)
     ap.add_argument("--window", type=int, default=5)
     ap.add_argument("--n-best", type=int, default=30)
+    ap.add_argument("--sigma", type=float, default=4.0, help="RANSAC inlier threshold in px (paper: 4)")
+    ap.add_argument("--min-avg-inliers", type=float, default=5.0, help="frame filter (paper: 5)")
+    ap.add_argument("--max-avg-reproj", type=float, default=None,
+                    help="frame filter in px (paper: 5 px with σ = 4 px; default 1.25 σ)")
     ap.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     args = ap.parse_args()
     if args.quick:
@@ -90,15 +94,17 @@ def main() -> None:
         log(f"training d0 on easy T0 ({args.d0_epochs} epochs)")
         train(load_singles(work / "t0_easy"), d0, TrainConfig(epochs=args.d0_epochs, seed=0))
 
-    db = work / "bench.db"
-    for f in work.glob("bench.db*"):
+    db = work / f"bench_sigma{args.sigma:g}.db"
+    for f in work.glob(db.name + "*"):
         f.unlink()
     store = Store(db)
     cid = import_panoptic(store, cap).capture_id
     hid = import_panoptic(store, held).capture_id
     import_singles(store, work / "t0_easy")
     model = pipeline.resolve_model(store, str(d0))
-    params = {"window": args.window, "n_best": args.n_best}
+    params = {"window": args.window, "n_best": args.n_best, "sigma": args.sigma,
+              "min_avg_inliers": args.min_avg_inliers,
+              "max_avg_reproj_px": args.max_avg_reproj if args.max_avg_reproj is not None else 1.25 * args.sigma}
 
     rows = []
     before = pipeline.evaluate_on_captures(store, model, [hid])
@@ -108,7 +114,7 @@ def main() -> None:
         rnd = pipeline.start_round(store, model=model.id if k == 0 else None, capture_ids=[cid], params=params)
         pipeline.auto_review(store, rnd.index)
         n_lab = pipeline.build_labels(store, rnd.index)
-        rep = pipeline.shadow_report(store, rnd.index)
+        rep = pipeline.shadow_report(store, rnd.index, sigma=args.sigma)
         log(f"round {k}: {n_lab} labels; training d{k + 1}")
         rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, out_dir=work)
         after = pipeline.evaluate_on_captures(store, store.get_model(rnd.model_out_id), [hid])
@@ -118,7 +124,8 @@ def main() -> None:
 
     print(f"\nshadow-mode bootstrapping: {args.rig}{'' if not args.views else f' V={args.views}'}, "
           f"{args.frames} frames (held-out {args.heldout_frames}), T0 = {n_easy} easy singles, "
-          f"W = {args.window}, N = {args.n_best}, {time.time() - t_start:.0f} s in all\n")
+          f"W = {args.window}, N = {args.n_best}, σ = {args.sigma:g} px, min average inliers "
+          f"{args.min_avg_inliers:g}, {time.time() - t_start:.0f} s in all\n")
     print("| model | PCK@0.1 hard | PCK@0.2 hard | PCK@0.1 all | PCK@0.2 all | accepted frames | labels | "
           "label median px | labels > σ | false triangulations | predicted FP_p (§5) |")
     print("|--|--|--|--|--|--|--|--|--|--|--|")
@@ -133,7 +140,7 @@ def main() -> None:
               f"{sci(rep.get('predicted_fp_point'))} |")
     gain = rows[-1]["eval"]["hard"]["pck@0.2"] - rows[0]["eval"]["hard"]["pck@0.2"]
     print(f"\nPCK@0.2 on hard views: {gain * 100:+.1f} points over {args.rounds} round(s)")
-    (work / "result.json").write_text(json.dumps(rows, indent=1, default=float))
+    (work / f"result_sigma{args.sigma:g}.json").write_text(json.dumps(rows, indent=1, default=float))
     store.close()
 
 

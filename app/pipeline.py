@@ -76,6 +76,10 @@ def resolve_model(store: Store, model: int | str | None, round_index: int | None
     m = store.get_model(str(model))
     if m is not None:
         return m
+    if str(model).startswith("mediapipe"):  # 'mediapipe[:PYTHON]': MediaPipe's landmark model as d0
+        from app.commands.video import use_mediapipe_model
+
+        return use_mediapipe_model(store, str(model))
     path = Path(str(model)).expanduser()
     if not path.is_file():
         raise PipelineError(f"{model}: neither a registered model nor a checkpoint file")
@@ -105,7 +109,13 @@ def load_detector(model_row, threads: int | None = None):
     key = (str(path.resolve()), path.stat().st_mtime)
     with _DETECTOR_LOCK:
         if key not in _DETECTORS:
-            _DETECTORS[key] = Detector.load(path, threads=threads)
+            if (model_row.architecture or "").startswith("mediapipe"):  # path is its interpreter
+                from core.mediapipe import MediaPipeDetector
+
+                variant = "mediapipe-lite" if model_row.name.endswith("lite") else "mediapipe"
+                _DETECTORS[key] = MediaPipeDetector.from_spec(f"{variant}:{path}")
+            else:
+                _DETECTORS[key] = Detector.load(path, threads=threads)
         return _DETECTORS[key]
 
 
@@ -429,7 +439,8 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
         samples = [samples[i] for i in np.sort(keep)]
     if not samples:
         raise PipelineError(f"round {rnd.index}: no training labels (accept some frames, or import T0)")
-    out_dir = Path(out_dir) if out_dir else Path(model_in.path).resolve().parent
+    out_dir = Path(out_dir) if out_dir else (Path(store.url.split(":///", 1)[-1]).parent / "models"
+                                             if store.url.startswith("sqlite:///") else Path("models"))
     out_dir.mkdir(parents=True, exist_ok=True)
     # Named after the store too: a checkpoint left by another store's round must never be resumed as ours.
     tag = Path(store.url.split(":///", 1)[-1]).stem if store.url.startswith("sqlite:///") else "store"
@@ -446,13 +457,16 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
 
     t0 = time.time()
     try:
-        summary = train(samples, out, cfg, init=model_in.path, resume=out.exists(), progress=on_train,
+        # A MediaPipe d0 has no weights to fine-tune: d1 then trains from scratch.
+        init = None if (model_in.architecture or "").startswith("mediapipe") else model_in.path
+        summary = train(samples, out, cfg, init=init, resume=out.exists(), progress=on_train,
                         overwrite=not out.exists())
     except Exception as exc:
         store.update_round(rnd.id, status="review", metrics={"train_error": f"{type(exc).__name__}: {exc}"})
         raise
     model_out = store.add_model(f"{Path(out).stem}-r{rnd.index}", path=str(out.resolve()),
-                                architecture=model_in.architecture, parent_id=model_in.id,
+                                architecture=cfg.arch or ("cpu" if (model_in.architecture or "").startswith(
+                                    "mediapipe") else model_in.architecture), parent_id=model_in.id,
                                 training_set={"T0": "manual labels", "bootstrap_round": rnd.index + 1,
                                               "samples": len(samples)},
                                 metrics={"train": _small(summary)})
@@ -523,7 +537,7 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
     rnd = _open_round(store, round_index)
     report: dict[str, Any] = {"round": rnd.index}
     labels = store.training_labels(rounds=[rnd.index + 1], manual=False)
-    errs, n_false, n_tri, pck_hits, pck_total, widths, views = [], 0, 0, 0, 0, [], 0
+    errs, n_false, n_tri, pck_hits, pck_total, widths, views, n_points = [], 0, 0, 0, 0, [], 0, 0
     for cid in {int(c) for c in store.get_triangulations(rnd.id).capture_ids}:
         gt = store.get_gt_hands2d(cid)
         if not gt["has"].any():
@@ -548,6 +562,7 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
             bad, tot = false_triangulations(rig, tri, gt["points"][rows[m], :, int(h)].astype(np.float64), sigma)
             n_false += bad
             n_tri += tot
+            n_points += int(m.sum()) * NUM_KEYPOINTS
         det = store.get_detections(cid, int(rnd.model_in_id))
         g = gt["points"][:, :, 0].astype(np.float64)
         seen = gt["in_image"][:, :, 0] & (det.confidence > 0)
@@ -561,13 +576,17 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
     report["label_keypoints"] = int(e.size)
     report["label_median_px"] = float(np.median(e)) if e.size else None
     report["label_share_over_sigma"] = float(np.mean(e > sigma)) if e.size else None
-    report["false_triangulation_rate"] = n_false / n_tri if n_tri else None
+    report["false_triangulation_rate"] = n_false / n_tri if n_tri else None  # of triangulated keypoints
+    if n_points:  # per keypoint and frame, like Result 2's TP_p and FP_p
+        report["observed_tp_point"] = (n_tri - n_false) / n_points
+        report["observed_fp_point"] = n_false / n_points
     if pck_total and widths and views:
         pck_sigma = pck_hits / pck_total
         w = float(np.median(widths))
         p = predict(views=views, inliers=3, pck=pck_sigma, sigma=sigma, width=w, keypoints=NUM_KEYPOINTS)
         report["detector_pck_sigma_px"] = pck_sigma
         report["predicted_fp_point"] = float(p.fp_point)
+        report["predicted_tp_point"] = float(p.tp_point)
         report["predicted_ft"] = float(p.ft)
         report["crop_width_px"] = w
     return report

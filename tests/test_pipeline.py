@@ -132,3 +132,16 @@ def test_detection_resumes_after_a_kill_and_skips_corrupt_images(world, tmp_path
             assert pipeline.detect_capture(store, model, cid, params) == 0  # nothing left to do
         finally:
             open(broken, "wb").write((tmp_path / "keep.jpg").read_bytes())
+
+
+def test_cli_round_commands_report_clear_errors(tmp_path, capsys):
+    from app.cli import main
+
+    db = str(tmp_path / "c.db")
+    assert main(["init", "--db", db]) == 0
+    assert main(["review", "--auto", "--db", db]) == 1
+    assert "no round yet" in capsys.readouterr().err
+    assert main(["round", "start", "--db", db, "--model", str(tmp_path / "none.pt")]) == 1
+    assert "neither a registered model nor a checkpoint" in capsys.readouterr().err
+    assert main(["bootstrap", "--db", db]) == 1  # without --auto it needs a person
+    assert "--auto" in capsys.readouterr().err

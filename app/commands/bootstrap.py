@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import contextmanager
 
 from app.commands.store import add_db_argument, open_store
 
@@ -38,6 +39,20 @@ class TqdmProgress:
         for bar in self.bars.values():
             bar.close()
         self.bars.clear()
+
+
+@contextmanager
+def _pipeline_errors(progress: TqdmProgress | None = None):
+    """PipelineError → ValueError (the CLI prints one line); progress bars closed either way."""
+    from app.pipeline import PipelineError
+
+    try:
+        yield
+    except PipelineError as exc:
+        raise ValueError(str(exc)) from None
+    finally:
+        if progress is not None:
+            progress.close()
 
 
 def _params(args) -> dict:
@@ -110,15 +125,10 @@ def cmd_round_start(args) -> int:
     from app import pipeline
 
     prog = TqdmProgress(not args.no_progress)
-    with open_store(args) as store:
-        try:
-            rnd = pipeline.start_round(store, round_index=args.round, model=args.model, capture_ids=args.capture,
-                                       params=_params(args), hands=_hands(args), progress=prog)
-        except pipeline.PipelineError as exc:
-            raise ValueError(str(exc)) from None
-        finally:
-            prog.close()
-        _print_round(rnd)
+    with open_store(args) as store, _pipeline_errors(prog):
+        rnd = pipeline.start_round(store, round_index=args.round, model=args.model, capture_ids=args.capture,
+                                   params=_params(args), hands=_hands(args), progress=prog)
+    _print_round(rnd)
     return 0
 
 
@@ -126,15 +136,10 @@ def cmd_round_finish(args) -> int:
     from app import pipeline
 
     prog = TqdmProgress(not args.no_progress)
-    with open_store(args) as store:
-        try:
-            rnd = pipeline.finish_round(store, args.round, epochs=args.epochs, progress=prog,
-                                        eval_capture_ids=args.eval_capture)
-        except pipeline.PipelineError as exc:
-            raise ValueError(str(exc)) from None
-        finally:
-            prog.close()
-        _print_round(rnd)
+    with open_store(args) as store, _pipeline_errors(prog):
+        rnd = pipeline.finish_round(store, args.round, epochs=args.epochs, progress=prog,
+                                    eval_capture_ids=args.eval_capture)
+    _print_round(rnd)
     return 0
 
 
@@ -155,12 +160,9 @@ def cmd_review(args) -> int:
     if not args.auto:
         print("interactive review runs in the browser: mvboot serve --db PATH", file=sys.stderr)
         return 2
-    with open_store(args) as store:
-        try:
-            out = pipeline.auto_review(store, args.round, reviewer=args.reviewer)
-        except pipeline.PipelineError as exc:
-            raise ValueError(str(exc)) from None
-        print(json.dumps(out))
+    with open_store(args) as store, _pipeline_errors():
+        out = pipeline.auto_review(store, args.round, reviewer=args.reviewer)
+    print(json.dumps(out))
     return 0
 
 
@@ -171,18 +173,13 @@ def cmd_bootstrap(args) -> int:
         raise ValueError("bootstrap without --auto needs a person: run `mvboot round start`, review in "
                          "`mvboot serve`, then `mvboot round finish`")
     prog = TqdmProgress(not getattr(args, "no_progress", False))
-    with open_store(args) as store:
-        try:
-            for k in range(args.rounds):
-                rnd = pipeline.start_round(store, model=args.model if k == 0 else None, capture_ids=args.capture,
-                                           params=_params(args), hands=_hands(args), progress=prog)
-                pipeline.auto_review(store, rnd.index)
-                rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, progress=prog,
-                                            eval_capture_ids=args.eval_capture)
-                prog.close()
-                _print_round(rnd)
-        except pipeline.PipelineError as exc:
-            raise ValueError(str(exc)) from None
-        finally:
+    with open_store(args) as store, _pipeline_errors(prog):
+        for k in range(args.rounds):
+            rnd = pipeline.start_round(store, model=args.model if k == 0 else None, capture_ids=args.capture,
+                                       params=_params(args), hands=_hands(args), progress=prog)
+            pipeline.auto_review(store, rnd.index)
+            rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, progress=prog,
+                                        eval_capture_ids=args.eval_capture)
             prog.close()
+            _print_round(rnd)
     return 0

@@ -123,20 +123,24 @@ def _log_tail_sum(k: np.ndarray, N: np.ndarray, p: np.ndarray, upper: bool) -> n
     return out
 
 
-def log_binom_sf(k, N, p) -> np.ndarray:
-    """log Pr(X ≥ k) for X ~ B(N, p), exact, broadcast over k, N, p.
-
-    Note the convention: this is Pr(X ≥ k) (the paper's), i.e. scipy.stats.binom.sf(k − 1, N, p).
-    Relative accuracy holds for any magnitude: the tail is summed term by term in log space.
-    """
+def _flat_tail_args(k, N, p) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, ...]]:
+    """Validated, broadcast and flattened (k, N, p) of a binomial tail, and the broadcast shape."""
     k = np.asarray(k)
     if not np.all(k == np.round(k)):
         raise ValueError(f"k must be an integer, got {k!r}")
     N = _as_int_array(N, "N", 0)
     p = _as_prob_array(p, "p")
     k, N, p = np.broadcast_arrays(k.astype(np.int64), N, p)
-    shape = k.shape
-    k, N, p = k.ravel(), N.ravel(), p.ravel()
+    return k.ravel(), N.ravel(), p.ravel(), k.shape
+
+
+def log_binom_sf(k, N, p) -> np.ndarray:
+    """log Pr(X ≥ k) for X ~ B(N, p), exact, broadcast over k, N, p.
+
+    Note the convention: this is Pr(X ≥ k) (the paper's), i.e. scipy.stats.binom.sf(k − 1, N, p).
+    Relative accuracy holds for any magnitude: the tail is summed term by term in log space.
+    """
+    k, N, p, shape = _flat_tail_args(k, N, p)
     out = np.empty(k.shape, dtype=np.float64)
     trivial = k <= 0
     empty = k > N
@@ -164,14 +168,7 @@ def log_binom_sf(k, N, p) -> np.ndarray:
 
 def log_binom_cdf_below(k, N, p) -> np.ndarray:
     """log Pr(X < k) = log(1 − Pr(X ≥ k)) for X ~ B(N, p), exact and accurate when tiny (e.g. 1 − TP_p)."""
-    k = np.asarray(k)
-    if not np.all(k == np.round(k)):
-        raise ValueError(f"k must be an integer, got {k!r}")
-    N = _as_int_array(N, "N", 0)
-    p = _as_prob_array(p, "p")
-    k, N, p = np.broadcast_arrays(k.astype(np.int64), N, p)
-    shape = k.shape
-    k, N, p = k.ravel(), N.ravel(), p.ravel()
+    k, N, p, shape = _flat_tail_args(k, N, p)
     out = np.empty(k.shape, dtype=np.float64)
     none = k <= 0
     allk = (k > N) & ~none

@@ -67,6 +67,16 @@ _CHUNK = 500  # ids per IN (...) list
 MIGRATIONS: dict[int, Callable[[Connection], None]] = {}
 
 
+
+def _set_fields(row, scalars: dict[str, Any], dicts: dict[str, dict[str, Any] | None], merge: bool) -> None:
+    """Set the given (non-None) columns of an ORM row; JSON dicts are merged into the stored ones unless not merge."""
+    for attr, value in scalars.items():
+        if value is not None:
+            setattr(row, attr, value)
+    for attr, value in dicts.items():
+        if value is not None:
+            setattr(row, attr, {**(getattr(row, attr) if merge else {}), **_jsonable(value)})
+
 class StoreError(ValueError):
     """A store operation that cannot be done; the message says why."""
 
@@ -690,14 +700,8 @@ class Store:
             m = s.get(Model, model_id)
             if m is None:
                 raise StoreError(f"no model with id {model_id}")
-            if path is not None:
-                m.path = path
-            if architecture is not None:
-                m.architecture = architecture
-            if training_set is not None:
-                m.training_set = {**(m.training_set if merge else {}), **_jsonable(training_set)}
-            if metrics is not None:
-                m.metrics = {**(m.metrics if merge else {}), **_jsonable(metrics)}
+            _set_fields(m, {"path": path, "architecture": architecture},
+                        {"training_set": training_set, "metrics": metrics}, merge)
             s.flush()
             return m
 
@@ -738,15 +742,8 @@ class Store:
             r = s.get(Round, round_id)
             if r is None:
                 raise StoreError(f"no round with id {round_id}")
-            if status is not None:
-                r.status = status
-            if model_in_id is not None:
-                r.model_in_id = model_in_id
-            if model_out_id is not None:
-                r.model_out_id = model_out_id
-            for attr, value in (("params", params), ("counts", counts), ("metrics", metrics)):
-                if value is not None:
-                    setattr(r, attr, {**(getattr(r, attr) if merge else {}), **_jsonable(value)})
+            _set_fields(r, {"status": status, "model_in_id": model_in_id, "model_out_id": model_out_id},
+                        {"params": params, "counts": counts, "metrics": metrics}, merge)
             s.flush()
             return r
 

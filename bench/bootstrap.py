@@ -58,6 +58,9 @@ def main() -> None:
     ap.add_argument("--rig", default="dome31")
     ap.add_argument("--views", type=int, default=None)
     ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--resolution", default="480x360",
+                    help="WIDTHxHEIGHT of the views (focal length scales with the width: hands ≈ 147 px across at "
+                         "480x360, ≈ 98 px at 320x240 — about their size in Panoptic's 1080p views)")
     ap.add_argument("--heldout-frames", type=int, default=40)
     ap.add_argument("--singles", type=int, default=2500)
     ap.add_argument("--d0", default=None, help="use this checkpoint as d0 instead of training one on easy T0")
@@ -79,10 +82,14 @@ def main() -> None:
     t_start = time.time()
 
     log("rendering captures and singles (reused when present)")
+    w, h = (int(v) for v in args.resolution.lower().split("x"))
     cap = write_capture(work / "bootstrap_cap", rig=args.rig, frames=args.frames, seed=11, views=args.views,
-                        force=False) if not (work / "bootstrap_cap" / "meta.json").exists() else work / "bootstrap_cap"
-    held = write_capture(work / "heldout_cap", rig=args.rig, frames=args.heldout_frames, seed=12, views=args.views
-                         ) if not (work / "heldout_cap" / "meta.json").exists() else work / "heldout_cap"
+                        width=w, height=h, force=False
+                        ) if not (work / "bootstrap_cap" / "meta.json").exists() else work / "bootstrap_cap"
+    held = work / "heldout_cap"
+    if not (held / "meta.json").exists():
+        held = write_capture(held, rig=args.rig, frames=args.heldout_frames, seed=12, views=args.views, width=w,
+                             height=h)
     singles = work / "singles"
     if not (singles / "labels.json").exists():
         write_singles(singles, count=args.singles, seed=13)

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # Reproduce the demo's initial detector d0 (static/d0.pt) from synthetic singles, and evaluate it.
-#   bench/train_d0.sh   [OUT=runs/d0 EPOCHS=12 D0=static/d0.pt]   (~8-15 min training)
+#   bench/train_d0.sh   [OUT=runs/d0 EPOCHS=36 D0=static/d0.pt]   (~30-40 min training on 2 cores)
 # Deterministic: fixed renderer seeds, fixed training seed, one torch thread (thread count changes float sums).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/d0}
-EPOCHS=${EPOCHS:-12}
+EPOCHS=${EPOCHS:-36}
 D0=${D0:-static/d0.pt}
 mkdir -p "$OUT"
 [ -f "$OUT/train/labels.json" ] || .venv/bin/mvboot synth singles --count 3000 --seed 100 --out "$OUT/train"

@@ -4,7 +4,16 @@ import torch
 from torch import nn
 
 from core.crop import crop_matrices, crop_to_image
-from core.detector import CPM, Detector, cpm_loss, decode_maps, export_checkpoint, make_config, make_targets
+from core.detector import (
+    CPM,
+    Detector,
+    cpm_loss,
+    decode_maps,
+    export_checkpoint,
+    make_config,
+    make_targets,
+    output_targets,
+)
 from core.detector.checkpoint import save_checkpoint
 from core.detector.maps import decode_maps_full
 
@@ -20,9 +29,14 @@ def test_forward_shapes_cpu_and_paper():
     cpu = CPM(make_config("cpu"))
     assert cpu.config.input_size == 96
     outs = cpu(torch.zeros(2, 3, 96, 96))
-    assert len(outs) == cpu.config.stages and all(o.shape == (2, 22, 12, 12) for o in outs)
+    # T stage maps at stride 8, then the head's maps at stride 4
+    assert len(outs) == cpu.config.stages + 1 and all(o.shape == (2, 22, 12, 12) for o in outs[:-1])
+    assert outs[-1].shape == (2, 22, 24, 24) and cpu.config.output_strides == [8, 8, 8, 4]
     outs = CPM(make_config("cpu", input_size=128))(torch.zeros(1, 3, 128, 128))
-    assert outs[-1].shape == (1, 22, 16, 16)
+    assert outs[-1].shape == (1, 22, 32, 32)
+    plain = CPM(make_config("cpu", out_stride=None))
+    outs = plain(torch.zeros(1, 3, 96, 96))
+    assert len(outs) == 3 and outs[-1].shape == (1, 22, 12, 12) and not hasattr(plain, "head")
     paper = CPM(make_config("paper", input_size=64))
     outs = paper(torch.zeros(1, 3, 64, 64))
     assert len(outs) == 6 and all(o.shape == (1, 22, 8, 8) for o in outs)
@@ -63,6 +77,51 @@ def test_loss_ignores_zero_weight_keypoints():
     assert float(cpm_loss(changed, t, mw, foreground_weight=5.0)[0]) == pytest.approx(float(fg.detach()))
 
 
+def test_head_targets_match_each_output_and_train_the_head():
+    cfg = make_config("cpu", input_size=64)
+    kp = torch.tensor([[[21.5, 37.5]] * 21])
+    targets, mw = output_targets(kp, torch.ones(1, 21), cfg)
+    assert [t.shape[-1] for t in targets] == [8, 8, 8, 16] and mw.shape == (1, 22)
+    assert targets[0] is targets[1]  # one tensor per resolution
+    # the same Gaussian in crop pixels: the fine peak at cell (21.5 + 0.5) / 4 - 0.5 = 5, the coarse at 2.25
+    assert int(targets[-1][0, 0].argmax()) == 9 * 16 + 5
+    assert float(targets[-1][0, 0].max()) == pytest.approx(1.0)
+    model = CPM(cfg)
+    outs = model(torch.zeros(1, 3, 64, 64))
+    loss, per_stage = cpm_loss(outs, targets, mw)
+    assert len(per_stage) == 4
+    loss.backward()
+    assert float(model.head[-1].weight.grad.abs().max()) > 0  # zero-initialised: the head starts as upsampling
+    np.testing.assert_allclose(outs[-1].detach().numpy(), torch.nn.functional.interpolate(
+        outs[-2], size=(16, 16), mode="bilinear", align_corners=False).detach().numpy(), atol=1e-6)
+    with pytest.raises(ValueError, match="targets"):
+        cpm_loss(outs, targets[:2], mw)
+
+
+def test_checkpoints_without_a_head_still_load(tmp_path):
+    """Checkpoints written before the head existed have no `out_stride`: they load as stride-8 networks."""
+    torch.manual_seed(0)
+    plain = CPM(make_config("cpu", input_size=32, out_stride=None, sigma=1.0))
+    d = plain.config.to_dict()
+    d.pop("out_stride"), d.pop("head_channels")
+    path = tmp_path / "old.pt"
+    save_checkpoint(path, {"config": d, "state_dict": plain.state_dict()})
+    det = Detector.load(path)
+    assert det.config.map_stride == 8 and not det.config.has_head
+    with pytest.raises(ValueError, match="out_stride"):
+        make_config("paper", out_stride=4)
+
+
+def test_decoder_at_the_head_stride_recovers_subcell_positions():
+    kp = torch.rand(3, 21, 2, generator=torch.Generator().manual_seed(3)) * 80 + 8
+    t, _ = make_targets(kp, torch.ones(3, 21), 24, 4, 1.5, background=False)
+    a, _ = decode_maps(t, 4, 96, refine=False)
+    b, _ = decode_maps_full(t, 96)
+    np.testing.assert_array_equal(a, b)
+    r, _ = decode_maps(t, 4, 96, refine=True)
+    assert np.abs(r - kp.numpy()).max() < 0.35
+
+
 def test_windowed_decoder_equals_full_bicubic_upsampling():
     torch.manual_seed(1)
     kp = torch.rand(4, 21, 2) * 120 + 4
@@ -90,7 +149,8 @@ class _Oracle(nn.Module):
 
     def forward(self, x):
         n = x.shape[0]
-        t, _ = make_targets(self.kp[None].repeat(n, 1, 1), torch.ones(n, 21), self.config.map_size, 8, 1.0, True)
+        s = self.config.map_stride
+        t, _ = make_targets(self.kp[None].repeat(n, 1, 1), torch.ones(n, 21), self.config.map_size, s, 8.0 / s, True)
         return [t * 0.9]
 
 

@@ -101,3 +101,20 @@ def test_early_stopping_fine_tuning_and_validation_split(tmp_path, singles):
             assert torch.equal(a["state_dict"][k], b["state_dict"][k]), k
     det = Detector.load(tmp_path / "ft.pt")
     assert det.input_size == 32
+
+
+def test_time_limit_anneals_the_learning_rate_by_the_clock():
+    from core.train import _lr_at
+
+    cfg = TrainConfig(lr=1.0, min_lr_ratio=0.0, warmup_steps=0, time_limit_s=100.0)
+    # halfway through the steps but 90 % through the time: the clock wins
+    assert _lr_at(50, 100, cfg, time_frac=0.9) == pytest.approx(0.5 * (1 + np.cos(np.pi * 0.9)))
+    assert _lr_at(50, 100, cfg, time_frac=0.1) == pytest.approx(0.5)
+    assert _lr_at(10, 100, cfg, time_frac=1.5) == pytest.approx(0.0)
+
+
+def test_time_limited_run_ends_with_a_small_learning_rate(tmp_path, singles):
+    s = load_singles(singles)
+    res = train(s, tmp_path / "t.pt", _cfg(epochs=1000, time_limit_s=3.0, min_lr_ratio=0.0, val_fraction=0))
+    assert res["stopped"] == "time" and res["epochs_done"] < 1000
+    assert res["metrics"][-1]["lr"] < 0.35 * 2e-3  # the schedule was mostly done when the time ran out

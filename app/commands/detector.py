@@ -38,6 +38,8 @@ def register(subparsers) -> None:
     p.add_argument("--patience", type=int, default=None, help="early stopping after this many epochs without gain")
     p.add_argument("--limit", type=int, default=None, help="use only the first N samples")
     p.add_argument("--input-size", type=int, default=None, help="network input side in pixels")
+    p.add_argument("--out-stride", type=int, choices=(4, 8), default=None,
+                   help="cpu arch: stride of the final maps (default 4: a head refines the stride-8 stages' maps)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--max-minutes", type=float, default=None, help="stop after the last epoch that fits")
     p.add_argument("--no-augment", action="store_true", help="train on plain crops")
@@ -92,6 +94,10 @@ def run_train(args: argparse.Namespace) -> int:
     samples = _load_samples(args.data, args.limit)
     val = _load_samples(args.val_data, None) if args.val_data else None
     model = {"input_size": args.input_size} if args.input_size else {}
+    if args.out_stride == 8:
+        model.update(out_stride=None, sigma=1.0)  # no head: the paper's maps at the stages' stride
+    elif args.out_stride:
+        model["out_stride"] = args.out_stride
     cfg = TrainConfig(arch=args.arch, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                       val_fraction=args.val_fraction, patience=args.patience, threads=args.threads,
                       foreground_weight=args.foreground_weight,

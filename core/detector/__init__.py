@@ -10,8 +10,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from core.detector.checkpoint import export_checkpoint, load_checkpoint, save_checkpoint
 from core.detector.config import ARCHS, DetectorConfig, make_config
 from core.detector.detector import Detector
-from core.detector.maps import cpm_loss, decode_maps, make_targets
+from core.detector.maps import cpm_loss, decode_maps, make_targets, output_targets
 from core.detector.model import CPM, count_macs
 
 __all__ = ["ARCHS", "CPM", "Detector", "DetectorConfig", "count_macs", "cpm_loss", "decode_maps",
-           "export_checkpoint", "load_checkpoint", "make_config", "make_targets", "save_checkpoint"]
+           "export_checkpoint", "load_checkpoint", "make_config", "make_targets", "output_targets", "save_checkpoint"]

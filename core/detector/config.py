@@ -16,8 +16,13 @@ class DetectorConfig:
     num_keypoints: int = NUM_KEYPOINTS
     stages: int = 3  # T: stage 1 plus T-1 refinement stages
     background: bool = True  # predict a background map as map P
-    sigma: float = 1.0  # Gaussian target std in output cells (stride 8 pixels)
-    stride: int = 8
+    sigma: float = 1.0  # Gaussian target std in cells of the final maps (stride `map_stride` pixels)
+    stride: int = 8  # stride of the features the CPM stages work on
+    # Stride of the final maps: None = the stages' own maps (the paper). stride / 2 adds a head that upsamples the
+    # last stage's maps and refines them with the stride-4 features: at 96-128 px inputs the hand spans only 5-7
+    # cells of a stride-8 map, too coarse to place joints to a few pixels.
+    out_stride: int | None = None
+    head_channels: int = 48
     feature_channels: int = 128
     # cpu backbone widths (3 stride-2 levels) and stage width
     widths: tuple[int, int, int] = (24, 48, 96)
@@ -32,8 +37,23 @@ class DetectorConfig:
         return self.num_keypoints + (1 if self.background else 0)
 
     @property
+    def map_stride(self) -> int:
+        """Stride of the final maps (what decoding works at)."""
+        return self.out_stride or self.stride
+
+    @property
+    def has_head(self) -> bool:
+        return self.map_stride != self.stride
+
+    @property
     def map_size(self) -> int:
-        return self.input_size // self.stride
+        """Side of the final maps."""
+        return self.input_size // self.map_stride
+
+    @property
+    def output_strides(self) -> list[int]:
+        """Stride of each map the network returns: the T stages, then the head's maps if any."""
+        return [self.stride] * self.stages + ([self.map_stride] if self.has_head else [])
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -62,6 +82,9 @@ class DetectorConfig:
             raise ValueError(f"the cpu architecture takes inputs of at most 128 px, not {self.input_size}")
         if self.stages < 1:
             raise ValueError("a CPM needs at least one stage")
+        if self.has_head and (self.arch != "cpu" or 2 * self.map_stride != self.stride):
+            raise ValueError(f"out_stride {self.out_stride}: only the cpu architecture has a head, at stride "
+                             f"{self.stride // 2}")
 
 
 ARCHS = ("cpu", "paper")
@@ -74,7 +97,9 @@ _IMAGENET_STD = (0.229, 0.224, 0.225)
 def make_config(arch: str = "cpu", **overrides) -> DetectorConfig:
     """The named configuration, with optional field overrides (e.g. `input_size=64` for a quick test)."""
     if arch == "cpu":
-        cfg = DetectorConfig(arch="cpu", **overrides)
+        base = dict(arch="cpu", out_stride=4, sigma=1.5)
+        base.update(overrides)
+        cfg = DetectorConfig(**base)
     elif arch == "paper":
         base = dict(arch="paper", input_size=368, stages=6, mean=_IMAGENET_MEAN, std=_IMAGENET_STD,
                     stage_channels=128)

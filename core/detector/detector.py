@@ -83,7 +83,10 @@ class Detector:
         return ((x - self._mean) * self._scale).contiguous(memory_format=torch.channels_last)
 
     def predict_maps(self, crops: np.ndarray, all_stages: bool = False) -> np.ndarray | list[np.ndarray]:
-        """Score maps `(N, P[+1], S/8, S/8)` of the last stage (or a list of every stage's) for crops `(N, S, S, 3)`."""
+        """Score maps `(N, P[+1], S/m, S/m)` (m = map_stride) of the last output, or a list of every output's.
+
+        `crops` are `(N, S, S, 3)` uint8 RGB.
+        """
         self._threads()
         outs = []
         with torch.inference_mode():
@@ -91,9 +94,10 @@ class Detector:
                 o = self.model(self.preprocess(crops[i:i + self.batch_size]))
                 outs.append([m.float().contiguous().numpy() for m in (o if all_stages else o[-1:])])
         if not outs:
-            h = self.config.map_size
-            empty = np.zeros((0, self.config.num_maps, h, h), np.float32)
-            return [empty] * self.config.stages if all_stages else empty
+            c = self.config
+            empty = [np.zeros((0, c.num_maps, c.input_size // s, c.input_size // s), np.float32)
+                     for s in c.output_strides]
+            return empty if all_stages else empty[-1]
         stages = [np.concatenate([b[t] for b in outs]) for t in range(len(outs[0]))]
         return stages if all_stages else stages[0]
 
@@ -109,7 +113,7 @@ class Detector:
         with torch.inference_mode():
             for i in range(0, len(crops), self.batch_size):
                 maps = self.model(self.preprocess(crops[i:i + self.batch_size]))[-1][:, :P]
-                kp, cf = decode_maps(maps, self.config.stride, S)
+                kp, cf = decode_maps(maps, self.config.map_stride, S)
                 kps.append(kp)
                 confs.append(cf)
         if not kps:

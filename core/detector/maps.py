@@ -41,22 +41,48 @@ def make_targets(keypoints: torch.Tensor, weights: torch.Tensor, map_size: int, 
     return t, w
 
 
-def cpm_loss(outputs: list[torch.Tensor], targets: torch.Tensor, map_weights: torch.Tensor,
+def output_targets(keypoints: torch.Tensor, weights: torch.Tensor, config) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """Targets for every map a CPM of `config` returns (`config.output_strides`), and the per-map weights.
+
+    All targets have the same Gaussian in crop pixels (`config.sigma` cells of the final maps).
+    """
+    sigma_px = config.sigma * config.map_stride
+    by_stride: dict[int, torch.Tensor] = {}
+    mw = None
+    for s in sorted(set(config.output_strides)):
+        by_stride[s], mw = make_targets(keypoints, weights, config.input_size // s, s, sigma_px / s,
+                                        config.background)
+    return [by_stride[s] for s in config.output_strides], mw
+
+
+def cpm_loss(outputs: list[torch.Tensor], targets: torch.Tensor | list[torch.Tensor], map_weights: torch.Tensor,
              foreground_weight: float = 0.0, num_keypoints: int | None = None) -> tuple[torch.Tensor, list[float]]:
     """Weighted L2 summed over maps and pixels, averaged over the batch, summed over stages (every stage supervised).
 
+    `targets` is one tensor for all outputs or a list with one per output (maps of different sizes).
     Maps with weight 0 (missing keypoints) contribute nothing. `foreground_weight` k > 0 additionally weights the
     pixels of the first `num_keypoints` maps (all if None) by 1 + k·target; the paper's loss is k = 0.
     Returns the total and the per-stage values.
     """
-    n = targets.shape[0]
-    wm = map_weights[..., None, None]
-    if foreground_weight:
-        P = targets.shape[1] if num_keypoints is None else num_keypoints
-        boost = torch.ones_like(targets)
-        boost[:, :P] += foreground_weight * targets[:, :P]
-        wm = wm * boost
-    per_stage = [0.5 * (wm * (o - targets) ** 2).sum() / n for o in outputs]
+    tlist = list(targets) if isinstance(targets, (list, tuple)) else [targets] * len(outputs)
+    if len(tlist) != len(outputs):
+        raise ValueError(f"{len(tlist)} targets for {len(outputs)} outputs")
+    n = tlist[0].shape[0]
+    weighted: dict[int, torch.Tensor] = {}
+
+    def pixel_weights(t: torch.Tensor) -> torch.Tensor:
+        key = id(t)
+        if key not in weighted:
+            wm = map_weights[..., None, None]
+            if foreground_weight:
+                P = t.shape[1] if num_keypoints is None else num_keypoints
+                boost = torch.ones_like(t)
+                boost[:, :P] += foreground_weight * t[:, :P]
+                wm = wm * boost
+            weighted[key] = wm
+        return weighted[key]
+
+    per_stage = [0.5 * (pixel_weights(t) * (o - t) ** 2).sum() / n for o, t in zip(outputs, tlist, strict=True)]
     return torch.stack(per_stage).sum(), [float(v.detach()) for v in per_stage]
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from core.detector.config import DetectorConfig
@@ -73,14 +74,36 @@ class CPM(nn.Module):
                 nn.Sequential(_cbr(C + P, sc), _cbr(sc, sc, dilation=2), _cbr(sc, sc, dilation=4),
                               _cbr(sc, sc, k=1), nn.Conv2d(sc, P, 1))
                 for _ in range(config.stages - 1))
+            if config.has_head:
+                hc = config.head_channels
+                self.head = nn.Sequential(_cbr(w2 + P, hc), _cbr(hc, hc), _cbr(hc, hc, dilation=2),
+                                          nn.Conv2d(hc, P, 1))
+                nn.init.zeros_(self.head[-1].weight)  # starts as plain upsampling
+                nn.init.zeros_(self.head[-1].bias)
+
+    # features[:_STRIDE4_END] ends at stride 4 (the cpu backbone's second level), where the head takes its features
+    _STRIDE4_END = 3
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        f = self.neck(self.features(x))
+        """Maps of every stage `(N, P[+1], S/8, S/8)`, then the head's `(N, P[+1], S/4, S/4)` if it has one."""
+        head = getattr(self, "head", None)
+        if head is None:
+            f4 = None
+            f = self.neck(self.features(x))
+        else:
+            f4 = self.features[:self._STRIDE4_END](x)
+            f = self.neck(self.features[self._STRIDE4_END:](f4))
         s = self.stage1(f)
         out = [s]
         for stage in self.refine:
             s = stage(torch.cat([f, s], dim=1))
             out.append(s)
+        if head is not None:
+            # The head predicts a correction to the upsampled last-stage maps: the stages keep the global layout
+            # (which joint is where), the head only sharpens it locally. Predicting the maps from scratch at
+            # stride 4 placed joints finer but made more gross errors (PCK@0.2 0.68 vs 0.76 in 10 minutes).
+            up = F.interpolate(s, size=f4.shape[-2:], mode="bilinear", align_corners=False)
+            out.append(up + head(torch.cat([f4, up], dim=1)))
         return out
 
     def load_vgg19(self, path: str | Path) -> int:

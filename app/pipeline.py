@@ -538,6 +538,8 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
     report: dict[str, Any] = {"round": rnd.index}
     labels = store.training_labels(rounds=[rnd.index + 1], manual=False)
     errs, n_false, n_tri, pck_hits, pck_total, widths, views, n_points = [], 0, 0, 0, 0, [], 0, 0
+    queued = {int(c.triangulation_id) for c in store.candidates(rnd.id) if c.triangulation_id is not None}
+    q_false = q_tri = 0
     for cid in {int(c) for c in store.get_triangulations(rnd.id).capture_ids}:
         gt = store.get_gt_hands2d(cid)
         if not gt["has"].any():
@@ -559,10 +561,18 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
             m = tris.hands == h
             tri = Triangulation(tris.points[m], tris.inliers[m], tris.reproj_error[m],
                                 tris.inliers[m].sum(axis=1), tris.residuals[m])
-            bad, tot = false_triangulations(rig, tri, gt["points"][rows[m], :, int(h)].astype(np.float64), sigma)
+            g2 = gt["points"][rows[m], :, int(h)].astype(np.float64)  # (F, V, 21, 2)
+            bad, tot = false_triangulations(rig, tri, g2, sigma)
             n_false += bad
             n_tri += tot
             n_points += int(m.sum()) * NUM_KEYPOINTS
+            q = np.isin(tris.ids[m], list(queued))
+            if q.any():  # the same count over the frames the round queued for review
+                qtri = Triangulation(tri.points3d[q], tri.inliers[q], tri.reproj_error[q], tri.n_inliers[q],
+                                     tri.residuals[q])
+                bad, tot = false_triangulations(rig, qtri, g2[q], sigma)
+                q_false += bad
+                q_tri += tot
         det = store.get_detections(cid, int(rnd.model_in_id))
         g = gt["points"][:, :, 0].astype(np.float64)
         seen = gt["in_image"][:, :, 0] & (det.confidence > 0)
@@ -577,6 +587,8 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
     report["label_median_px"] = float(np.median(e)) if e.size else None
     report["label_share_over_sigma"] = float(np.mean(e > sigma)) if e.size else None
     report["false_triangulation_rate"] = n_false / n_tri if n_tri else None  # of triangulated keypoints
+    report["queued_frames"] = len(queued)
+    report["queue_false_triangulation_rate"] = q_false / q_tri if q_tri else None
     if n_points:  # per keypoint and frame, like Result 2's TP_p and FP_p
         report["observed_tp_point"] = (n_tri - n_false) / n_points
         report["observed_fp_point"] = n_false / n_points

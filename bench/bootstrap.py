@@ -134,8 +134,9 @@ def main() -> None:
           f"W = {args.window}, N = {args.n_best}, σ = {args.sigma:g} px, min average inliers "
           f"{args.min_avg_inliers:g}, {time.time() - t_start:.0f} s in all\n")
     print("| model | PCK@0.1 hard | PCK@0.2 hard | PCK@0.1 all | PCK@0.2 all | accepted frames | labels | "
-          "label median px | labels > σ | false triangulations | predicted FP_p (§5) |")
-    print("|--|--|--|--|--|--|--|--|--|--|--|")
+          "label median px | labels > σ | false triangulations (queued) | observed FP_p | predicted FP_p (§5) | "
+          "detections within σ |")
+    print("|--|--|--|--|--|--|--|--|--|--|--|--|--|")
     for r in rows:
         e = r["eval"]
         rep = r.get("report", {})
@@ -143,8 +144,10 @@ def main() -> None:
               f"{fmt(e['all']['pck@0.1'])} | {fmt(e['all']['pck@0.2'])} | {r.get('accepted', '–')} | "
               f"{rep.get('labels', '–')} | {fmt(rep.get('label_median_px'))} | "
               f"{fmt(rep.get('label_share_over_sigma'), pct=True)} % | "
-              f"{fmt(rep.get('false_triangulation_rate'), pct=True)} % | "
-              f"{sci(rep.get('predicted_fp_point'))} |")
+              f"{fmt(rep.get('false_triangulation_rate'), pct=True)} % "
+              f"({fmt(rep.get('queue_false_triangulation_rate'), pct=True)} %) | "
+              f"{sci(rep.get('observed_fp_point'))} | {sci(rep.get('predicted_fp_point'))} | "
+              f"{fmt(rep.get('detector_pck_sigma_px'), pct=True)} % |")
     gain = rows[-1]["eval"]["hard"]["pck@0.2"] - rows[0]["eval"]["hard"]["pck@0.2"]
     print(f"\nPCK@0.2 on hard views: {gain * 100:+.1f} points over {args.rounds} round(s)")
     (work / f"result_sigma{args.sigma:g}.json").write_text(json.dumps(rows, indent=1, default=float))

@@ -68,6 +68,7 @@ def test_round_queue_review_labels_and_training(world, tmp_path):
         assert np.median(errs) < 1.5 and np.mean(errs > 4.0) < 0.01  # labels agree with the truth
         report = pipeline.shadow_report(store, 0)
         assert report["labels"] == len(labels.label_ids) and report["false_triangulation_rate"] < 0.01
+        assert report["queued_frames"] == len(cands) and report["queue_false_triangulation_rate"] < 0.01
         steps = []
         rnd = pipeline.finish_round(store, config=TrainConfig(epochs=1, batch_size=8, augment=None),
                                     out_dir=tmp_path, progress=lambda s, d, t: steps.append((s, d, t)),

@@ -1,6 +1,7 @@
 """`mvboot demo`: the main job on a fresh machine, idempotent (a rerun reuses what exists).
 
-1. render a small synthetic capture (default dome10, 60 frames, 320×240) into DIR/capture;
+1. render a small synthetic capture (default dome31 — the paper's 31 HD cameras — 60 frames, 320×240, hands about
+   100 px across as in Panoptic's 1080p views) into DIR/capture;
 2. import it into the store DIR/mvboot.db, with a small T0 set of synthetic singles (manual labels);
 3. take d0: --model, else static/d0.pt (reproduced by bench/train_d0.sh), else a quick d0 trained here on T0
    (weak: a stand-in so the demo runs anywhere; the queue is short with it);
@@ -23,7 +24,9 @@ STATIC_D0 = ROOT / "static" / "d0.pt"
 def register(subparsers) -> None:
     p = subparsers.add_parser("demo", help="synthetic capture, d0, one bootstrapping round, then the review UI")
     p.add_argument("--dir", default="demo", help="working folder (default ./demo): capture, store, models")
-    p.add_argument("--rig", default="dome10", help="synthetic rig preset (dome10, dome31, ring8)")
+    # 31 views: the paper's filter (>= 5 inlier views per keypoint on average) needs that many cameras for a CPU d0
+    # (dome10 asks half of the views to agree within σ; with static/d0.pt no frame passes there).
+    p.add_argument("--rig", default="dome31", help="synthetic rig preset (dome31, dome10, ring8)")
     p.add_argument("--views", type=int, default=None, help="number of cameras (default: the preset's)")
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--resolution", default="320x240", help="WIDTHxHEIGHT of each view (default 320x240)")

@@ -6,7 +6,9 @@ accepts them by the filters alone (`review --auto`), reprojects them into every 
 d_{i+1} on T0 ∪ T_{i+1}. A held-out capture (other seed, never used for labels) measures PCK on hard and on all
 views after every round; labels are compared with the renderer's ground truth.
 
-    .venv/bin/python bench/bootstrap.py                       # the README table (about 20-30 min on 2 cores)
+    .venv/bin/python bench/bootstrap.py --resolution 320x240 --d0-epochs 30   # README table 1 (about 14 min, 2 cores)
+    .venv/bin/python bench/bootstrap.py --resolution 320x240 --singles 6000 --d0-epochs 40 \
+        --work /tmp/mvboot-bench-boot6000                                 # README table 2 (about 26 min)
     .venv/bin/python bench/bootstrap.py --frames 40 --views 10 --rounds 1 --quick   # a smoke run
 """
 

@@ -53,6 +53,10 @@ class BootstrapParams:
     body_radius_m: float = 0.12  # torso and head capsule radius
     limb_radius_m: float = 0.05  # upper-arm capsule radius
     max_occluded_fraction: float = 0.2  # of inlier observations that the body hides
+    # A joint this far behind the wrist, along wrist → middle MCP, in units of that length, is anatomically
+    # impossible: no finger bends back past the wrist. Catches joints misplaced along the forearm in many views at
+    # once (consistent, so RANSAC and the bone-length limits accept them).
+    max_behind_wrist: float = 0.25
     hand_size_m: float = 0.20  # metric B for boxes from 3D (≈ an outstretched hand)
     crop_scale: float = 2.2  # box side / B
     window: int = 15  # W
@@ -262,6 +266,18 @@ def occlusion_by_body(rig: Rig, points3d: np.ndarray, body: np.ndarray | None, h
     return np.any(blocked, axis=-1) & np.all(np.isfinite(X), axis=-1)[:, None, :]
 
 
+def joints_behind_wrist(points3d: np.ndarray) -> np.ndarray:
+    """(F,) how far the farthest joint lies behind the wrist along wrist → middle-finger MCP, in units of that
+    length (≤ 0: none behind; NaN without a triangulated wrist and middle MCP). `points3d (F, 21, 3)`."""
+    P = np.asarray(points3d, np.float64)
+    axis = P[:, 9] - P[:, 0]
+    length = np.linalg.norm(axis, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = -np.einsum("fpk,fk->fp", P[:, 1:] - P[:, :1], axis) / (length[:, None] ** 2)
+        worst = np.nanmax(np.where(np.isfinite(depth), depth, -np.inf), axis=1)
+    return np.where(np.isfinite(worst) & (length > 0), worst, np.nan)
+
+
 def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: BootstrapParams, unit_m: float,
                   occluded: np.ndarray | None = None) -> FrameFilters:
     """The paper's heuristics (§3.2, §6.1) per frame, each with its value and a readable reason."""
@@ -283,6 +299,7 @@ def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: Bootstr
     longest = np.nanmax(np.where(over, np.linalg.norm(
         tri.points3d[:, [c for _, c in BONES]] - tri.points3d[:, [p for p, _ in BONES]], axis=-1) * unit_m, 0.0),
         axis=1)
+    behind = joints_behind_wrist(tri.points3d)  # (F,) worst depth behind the wrist, in palm lengths
     if occluded is None:
         occ_frac = np.zeros(F)
     else:
@@ -296,9 +313,10 @@ def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: Bootstr
         "velocity": ~vel_bad,
         "bones": ~over.any(axis=1),
         "occlusion": occ_frac <= params.max_occluded_fraction,
+        "anatomy": ~(behind > params.max_behind_wrist),
     }
     value = {"keypoints": n_valid.astype(float), "inliers": avg_inl, "reproj": avg_err, "velocity": vel_val,
-             "bones": longest, "occlusion": occ_frac}
+             "bones": longest, "occlusion": occ_frac, "anatomy": behind}
     reason = {
         "keypoints": [f"only {n} of 21 keypoints triangulated (< {params.min_keypoints})" for n in n_valid],
         "inliers": [f"average inliers {a:.1f} < {params.min_avg_inliers:g}" for a in avg_inl],
@@ -306,6 +324,7 @@ def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: Bootstr
         "velocity": [f"a point moves {v * 100:.1f} cm/frame off the median speed" for v in vel_val],
         "bones": [f"bone of {v * 100:.1f} cm exceeds the anthropometric limit" for v in longest],
         "occlusion": [f"{v * 100:.0f} % of inlier detections are hidden by the body" for v in occ_frac],
+        "anatomy": [f"a joint lies {v:.2f} palm lengths behind the wrist" for v in behind],
     }
     for name in ok:
         reason[name] = ["" if good else text for good, text in zip(ok[name], reason[name], strict=True)]

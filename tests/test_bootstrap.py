@@ -126,3 +126,26 @@ def test_round_on_arrays_and_false_triangulations():
     gt = rig.project(X)
     bad, total = false_triangulations(rig, res.tri, gt, sigma=4.0)
     assert total > 0.8 * F * 21 and bad / total < 0.01  # per finger, 0.8⁴ of views are wholly right
+
+
+def test_anatomy_filter_rejects_joints_behind_the_wrist():
+    from core.bootstrap import joints_behind_wrist
+
+    rng = np.random.default_rng(1)
+    rig = ring_rig(12, radius=250.0)
+    F = 24
+    X = hand_track(F, rng)
+    axis = X[:, 9] - X[:, 0]
+    # frame 7: the thumb tip folded back along the forearm, 0.8 palm lengths behind the wrist (consistent in all
+    # views, so RANSAC accepts it)
+    X[7, 4] = X[7, 0] - 0.8 * axis[7]
+    depth = joints_behind_wrist(X)
+    assert abs(depth[7] - 0.8) < 1e-9 and (np.delete(depth, 7) < 0).all()
+    x, conf = observe(rig, X, rng)
+    ff = filter_frames(triangulate(x, conf, rig), np.arange(F), BootstrapParams(), unit_m=0.01)
+    assert not ff.ok["anatomy"][7] and "behind the wrist" in ff.reason["anatomy"][7]
+    assert ff.ok["anatomy"][np.arange(F) != 7].all()
+    # without a triangulated wrist the test has nothing to say (NaN passes)
+    Y = X.copy()
+    Y[:, 0] = np.nan
+    assert np.isnan(joints_behind_wrist(Y)).all()

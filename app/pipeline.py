@@ -554,7 +554,8 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
         rig = store.rig(cid)
         views = len(rig)
         tris = store.get_triangulations(rnd.id, capture_id=cid)
-        rows = np.array([{int(f): j for j, f in enumerate(grid.frame_ids)}[int(f)] for f in tris.frame_ids])
+        row_of = {int(f): j for j, f in enumerate(grid.frame_ids)}
+        rows = np.array([row_of[int(f)] for f in tris.frame_ids])
         from core.triangulate import Triangulation
 
         for h in np.unique(tris.hands):
@@ -568,9 +569,7 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
             n_points += int(m.sum()) * NUM_KEYPOINTS
             q = np.isin(tris.ids[m], list(queued))
             if q.any():  # the same count over the frames the round queued for review
-                qtri = Triangulation(tri.points3d[q], tri.inliers[q], tri.reproj_error[q], tri.n_inliers[q],
-                                     tri.residuals[q])
-                bad, tot = false_triangulations(rig, qtri, g2[q], sigma)
+                bad, tot = false_triangulations(rig, tri.frames(q), g2[q], sigma)
                 q_false += bad
                 q_tri += tot
         det = store.get_detections(cid, int(rnd.model_in_id))

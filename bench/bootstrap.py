@@ -85,13 +85,10 @@ def main() -> None:
 
     log("rendering captures and singles (reused when present)")
     w, h = (int(v) for v in args.resolution.lower().split("x"))
-    cap = write_capture(work / "bootstrap_cap", rig=args.rig, frames=args.frames, seed=11, views=args.views,
-                        width=w, height=h, force=False
-                        ) if not (work / "bootstrap_cap" / "meta.json").exists() else work / "bootstrap_cap"
-    held = work / "heldout_cap"
-    if not (held / "meta.json").exists():
-        held = write_capture(held, rig=args.rig, frames=args.heldout_frames, seed=12, views=args.views, width=w,
-                             height=h)
+    cap, held = work / "bootstrap_cap", work / "heldout_cap"
+    for folder, frames, seed in ((cap, args.frames, 11), (held, args.heldout_frames, 12)):
+        if not (folder / "meta.json").exists():
+            write_capture(folder, rig=args.rig, frames=frames, seed=seed, views=args.views, width=w, height=h)
     singles = work / "singles"
     if not (singles / "labels.json").exists():
         write_singles(singles, count=args.singles, seed=13)

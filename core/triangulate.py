@@ -48,6 +48,11 @@ class Triangulation:
         """(F, P) bool: keypoints that were triangulated."""
         return np.all(np.isfinite(self.points3d), axis=-1)
 
+    def frames(self, rows: np.ndarray) -> Triangulation:
+        """The triangulation of a subset of frames (`rows`: indices or a boolean mask over F)."""
+        return Triangulation(self.points3d[rows], self.inliers[rows], self.reproj_error[rows], self.n_inliers[rows],
+                             self.residuals[rows])
+
     def score(self, conf: np.ndarray) -> np.ndarray:
         """Eq. 7, per frame (F,): the sum of inlier detection confidences over all keypoints."""
         c = np.nan_to_num(np.asarray(conf, dtype=np.float64), nan=0.0)

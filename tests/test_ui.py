@@ -284,20 +284,21 @@ def test_annotate_21_clicks_are_stored_within_2px(browser, server, review):
         page.get_by_text("20 placed").wait_for(timeout=10_000)
         page.mouse.click(*targets[20][1])
         page.get_by_text("21 placed").wait_for(timeout=10_000)
+        def pick(joint: str) -> None:  # choose the joint to edit, and let the browser catch up
+            ann.joint_dd.value = joint
+            page.wait_for_timeout(300)
+
         # move the wrist: pick it, click elsewhere (where joint 1 is)
-        ann.joint_dd.value = "wrist"
-        page.wait_for_timeout(300)
+        pick("wrist")
         page.mouse.click(*targets[1][1])
         page.wait_for_timeout(500)
         # joint 19 occluded (re-placed with O), joint 20 absent (X)
-        ann.joint_dd.value = KEYPOINT_NAMES[19]
-        page.wait_for_timeout(300)
+        pick(KEYPOINT_NAMES[19])
         page.keyboard.press("o")
         page.get_by_text("(occluded)").wait_for(timeout=10_000)
         page.mouse.click(*targets[19][1])
         page.wait_for_timeout(500)
-        ann.joint_dd.value = KEYPOINT_NAMES[20]
-        page.wait_for_timeout(300)
+        pick(KEYPOINT_NAMES[20])
         page.keyboard.press("x")
         page.get_by_text("20 placed, 1 absent").wait_for(timeout=10_000)
         page.get_by_role("button", name="Save label").click()

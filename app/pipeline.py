@@ -34,6 +34,8 @@ from core.bootstrap import (
     hand_centers_from_points,
     label_errors,
     reprojected_labels,
+    simulated_finger_rejections,
+    supported_joints,
     triangulate_and_rank,
     usable_boxes,
 )
@@ -360,6 +362,47 @@ def auto_review(store: Store, round_index: int | None = None, reviewer: str = "a
     return {"accepted": decisions.count("accept"), "rejected": decisions.count("reject")}
 
 
+def simulated_review(store: Store, round_index: int | None = None, max_finger_px: float = 6.0,
+                     reviewer: str = "simulated", max_wrong_fingers: int = 2) -> dict[str, int]:
+    """Shadow mode's stand-in for the person at the review UI, on synthetic captures: every open candidate is judged
+    against the renderer's truth as a person judges the drawn skeleton (core.bootstrap.simulated_finger_rejections).
+    Fingers off by more than `max_finger_px` are rejected; the frame is rejected when the wrist is off or more than
+    `max_wrong_fingers` fingers are. The filters are not consulted (a person sees the images)."""
+    rnd = _open_round(store, round_index)
+    open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
+    if not open_c:
+        return {"accepted": 0, "rejected": 0, "fingers_rejected": 0}
+    tris = store.get_triangulations(rnd.id, ids=[c.triangulation_id for c in open_c if c.triangulation_id])
+    verdict: dict[int, tuple[str, str, dict[str, str]]] = {}
+    for cid in np.unique(tris.capture_ids):
+        gt = store.get_gt_hands2d(int(cid))
+        if not gt["has"].any():
+            raise PipelineError(f"capture {int(cid)} has no ground truth: the simulated reviewer needs a synthetic "
+                                "capture (use the review UI or `review --auto`)")
+        grid = store.image_grid(int(cid))
+        row_of = {int(f): i for i, f in enumerate(grid.frame_ids)}
+        m = np.flatnonzero(tris.capture_ids == cid)
+        rows = np.array([row_of[int(f)] for f in tris.frame_ids[m]])
+        h = tris.hands[m].astype(int)
+        g2 = gt["points"][rows, :, h].astype(np.float64)  # (n, V, 21, 2)
+        vis = gt["visible"][rows, :, h] & gt["in_image"][rows, :, h]
+        fingers, wrist = simulated_finger_rejections(store.rig(int(cid)), tris.points[m], g2, vis, max_finger_px)
+        why = f"off by > {max_finger_px:g} px (simulated reviewer)"
+        for j, i in enumerate(m):
+            bad = {FINGER_NAMES[f]: why for f in np.flatnonzero(fingers[j])}
+            if wrist[j] or len(bad) > max_wrong_fingers:
+                verdict[int(tris.ids[i])] = ("reject", f"{'wrist' if wrist[j] else f'{len(bad)} fingers'} {why}", {})
+            else:
+                verdict[int(tris.ids[i])] = ("accept", "looks right" if not bad else "some fingers wrong", bad)
+    none = ("reject", "nothing triangulated", {})
+    chosen = [verdict.get(int(c.triangulation_id), none) if c.triangulation_id else none for c in open_c]
+    store.add_verdicts([c.id for c in open_c], reviewer, [d for d, _, _ in chosen], reasons=[r for _, r, _ in chosen],
+                       rejected_fingers=[f or None for _, _, f in chosen])
+    accepted = [c for c in chosen if c[0] == "accept"]
+    return {"accepted": len(accepted), "rejected": len(chosen) - len(accepted),
+            "fingers_rejected": sum(len(f) for _, _, f in accepted)}
+
+
 # -- e. labels and training -----------------------------------------------------------------------------------------
 def build_labels(store: Store, round_index: int | None = None, created_by: str = "bootstrap") -> int:
     """T_{i+1}: accepted 3D hands reprojected into every view where triangulated, in the image and not occluded;
@@ -387,9 +430,10 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
             body = _bodies_on_grid(store, int(cid), tris.frame_ids[idx])
         from core.bootstrap import occlusion_by_body
 
-        occ = occlusion_by_body(rig, tris.points[idx], body, "right", float(cap.unit_m or 0.01),
-                                BootstrapParams.from_dict(rnd.params))
-        kp, w, vis = reprojected_labels(rig, tris.points[idx], occ, finger_mask(rej))
+        params = BootstrapParams.from_dict(rnd.params)
+        occ = occlusion_by_body(rig, tris.points[idx], body, "right", float(cap.unit_m or 0.01), params)
+        keep = finger_mask(rej) & supported_joints(tris.inliers[idx], params.min_label_inliers)
+        kp, w, vis = reprojected_labels(rig, tris.points[idx], occ, keep)
         rows = np.array([row_of[int(f)] for f in tris.frame_ids[idx]])
         img = grid.image_ids[rows]  # (n, V)
         use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)
@@ -609,4 +653,4 @@ def ensure_finite(x: float) -> float | None:
 
 __all__ = ["PipelineError", "StoreError", "auto_review", "build_labels", "detect_capture", "evaluate_on_captures",
            "finish_round", "gt_samples", "load_detector", "resolve_model", "samples_from_labels", "shadow_report",
-           "start_round"]
+           "simulated_review", "start_round"]

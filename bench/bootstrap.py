@@ -75,6 +75,12 @@ def main() -> None:
     ap.add_argument("--min-avg-inliers", type=float, default=5.0, help="frame filter (paper: 5)")
     ap.add_argument("--max-avg-reproj", type=float, default=None,
                     help="frame filter in px (paper: 5 px with σ = 4 px; default 1.25 σ)")
+    ap.add_argument("--min-label-inliers", type=int, default=3,
+                    help="labels only for joints with at least this many inlier views (default 3: every joint)")
+    ap.add_argument("--review", choices=("auto", "simulated"), default="auto",
+                    help="auto: the filters alone (`review --auto`); simulated: a stand-in for the person at the UI "
+                         "who rejects fingers drawn more than --reviewer-px off (judged against the truth)")
+    ap.add_argument("--reviewer-px", type=float, default=6.0)
     ap.add_argument("--quick", action="store_true", help="tiny settings for a smoke run")
     args = ap.parse_args()
     if args.quick:
@@ -109,7 +115,7 @@ def main() -> None:
     import_singles(store, work / "t0_easy")
     model = pipeline.resolve_model(store, str(d0))
     params = {"window": args.window, "n_best": args.n_best, "sigma": args.sigma,
-              "min_avg_inliers": args.min_avg_inliers,
+              "min_avg_inliers": args.min_avg_inliers, "min_label_inliers": args.min_label_inliers,
               "max_avg_reproj_px": args.max_avg_reproj if args.max_avg_reproj is not None else 1.25 * args.sigma}
 
     rows = []
@@ -118,7 +124,10 @@ def main() -> None:
     for k in range(args.rounds):
         log(f"round {k}: detect, triangulate, rank")
         rnd = pipeline.start_round(store, model=model.id if k == 0 else None, capture_ids=[cid], params=params)
-        pipeline.auto_review(store, rnd.index)
+        if args.review == "auto":
+            pipeline.auto_review(store, rnd.index)
+        else:
+            log(f"simulated review: {pipeline.simulated_review(store, rnd.index, max_finger_px=args.reviewer_px)}")
         n_lab = pipeline.build_labels(store, rnd.index)
         rep = pipeline.shadow_report(store, rnd.index, sigma=args.sigma)
         log(f"round {k}: {n_lab} labels; training d{k + 1}")
@@ -131,7 +140,9 @@ def main() -> None:
     print(f"\nshadow-mode bootstrapping: {args.rig}{'' if not args.views else f' V={args.views}'}, "
           f"{args.frames} frames (held-out {args.heldout_frames}), T0 = {n_easy} easy singles, "
           f"W = {args.window}, N = {args.n_best}, σ = {args.sigma:g} px, min average inliers "
-          f"{args.min_avg_inliers:g}, {time.time() - t_start:.0f} s in all\n")
+          f"{args.min_avg_inliers:g}, review {args.review}"
+          f"{f' ({args.reviewer_px:g} px)' if args.review == 'simulated' else ''}, "
+          f"{time.time() - t_start:.0f} s in all\n")
     print("| model | PCK@0.1 hard | PCK@0.2 hard | PCK@0.1 all | PCK@0.2 all | accepted frames | labels | "
           "label median px | labels > σ | false triangulations (queued) | observed FP_p | predicted FP_p (§5) | "
           "detections within σ |")

@@ -57,6 +57,9 @@ class BootstrapParams:
     # impossible: no finger bends back past the wrist. Catches joints misplaced along the forearm in many views at
     # once (consistent, so RANSAC and the bone-length limits accept them).
     max_behind_wrist: float = 0.25
+    # Labels (step e) only for joints triangulated from at least this many inlier views: a joint that few views
+    # support is more often a consistent mistake (weight 0 elsewhere; the frame's other joints still count).
+    min_label_inliers: int = 3
     hand_size_m: float = 0.20  # metric B for boxes from 3D (≈ an outstretched hand)
     crop_scale: float = 2.2  # box side / B
     window: int = 15  # W
@@ -367,6 +370,11 @@ def finger_mask(rejected_fingers: np.ndarray) -> np.ndarray:
     return keep
 
 
+def supported_joints(inliers: np.ndarray, min_views: int) -> np.ndarray:
+    """(N, 21) bool: joints whose triangulation has at least `min_views` inlier views (inliers (N, V, 21))."""
+    return np.asarray(inliers, bool).sum(axis=-2) >= int(min_views)
+
+
 def reprojected_labels(rig: Rig, points3d: np.ndarray, occluded: np.ndarray | None = None,
                        keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Training labels from accepted 3D hands (N, 21, 3): keypoints (N, V, 21, 2) in every view, weights (N, V, 21)
@@ -416,6 +424,32 @@ def label_errors(keypoints: np.ndarray, weights: np.ndarray, gt: np.ndarray) -> 
     e = np.linalg.norm(np.asarray(keypoints, np.float64) - np.asarray(gt, np.float64), axis=-1)
     m = (np.asarray(weights) > 0) & np.isfinite(e)
     return e[m]
+
+
+def simulated_finger_rejections(rig: Rig, points3d: np.ndarray, gt2d: np.ndarray, visible: np.ndarray,
+                                max_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """A simulated reviewer for shadow mode: which fingers (N, 5) of 3D hands (N, 21, 3) look wrong, and the
+    wrist (N,) — judged against the true 2D joints (N, V, 21, 2) where `visible` (N, V, 21), as a person judges the
+    drawn skeleton: a finger is wrong when, in the median view that shows it, its worst joint is > `max_px` off.
+    Untriangulated joints count as wrong; a finger or wrist no view shows is left alone (False)."""
+    X = np.asarray(points3d, np.float64)
+    proj = rig.project(np.where(np.isfinite(X), X, 0.0))  # (N, V, 21, 2)
+    err = np.linalg.norm(proj - np.asarray(gt2d, np.float64), axis=-1)
+    err = np.where(np.isfinite(X).all(-1)[:, None, :], err, np.inf)
+    vis = np.asarray(visible, bool) & np.isfinite(np.asarray(gt2d, np.float64)).all(-1)
+    err = np.where(vis, err, np.nan)
+
+    def judged(e: np.ndarray) -> np.ndarray:  # worst error per view (N, V) -> wrong in the median view (N,)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices: nothing visible, nothing judged
+            med = np.nanmedian(e, axis=1)
+        return np.nan_to_num(med, nan=0.0) > max_px
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        worst = [np.nanmax(err[..., list(ch)], axis=-1) for ch in FINGERS]  # (N, V) each
+    fingers = np.stack([judged(w) for w in worst], axis=-1).reshape(len(X), len(FINGERS))
+    return fingers, judged(err[..., 0])
 
 
 def false_triangulations(rig: Rig, tri: Triangulation, gt2d: np.ndarray, sigma: float) -> tuple[int, int]:

@@ -10,6 +10,7 @@ from core.bootstrap import (
     occlusion_by_body,
     reprojected_labels,
     select_candidates,
+    simulated_finger_rejections,
     triangulate_and_rank,
 )
 from core.skeleton import BONES, FINGERS
@@ -95,6 +96,26 @@ def test_labels_reproject_into_every_view_with_weights():
     np.testing.assert_allclose(kp[0], rig.project(X[0]))
     assert w[0, 3, 4] == 0 and not vis[0, 3, 4] and w[0, 2, 4] == 1
     assert (w[0, :, list(FINGERS[2])] == 0).all() and (w[1, :, 5] == 0).all() and np.isnan(kp[1, :, 5]).all()
+
+
+def test_simulated_reviewer_rejects_the_fingers_drawn_off():
+    rng = np.random.default_rng(2)
+    rig = ring_rig(8, radius=250.0)
+    truth = hand_track(3, rng)
+    gt2d = rig.project(truth)
+    vis = np.ones(gt2d.shape[:-1], bool)
+    X = truth.copy()
+    X[0, FINGERS[1][3]] += [4.0, 0, 0]  # index tip 4 cm off: many px in every view
+    X[1, 0] += [0, 3.0, 0]  # the wrist
+    X[2, FINGERS[4][1]] = np.nan  # a pinky joint not triangulated
+    vis[2, :, list(FINGERS[3])] = False  # the ring finger hidden in every view: nothing to judge
+    X[2, FINGERS[3][0]] += [5.0, 0, 0]
+    fingers, wrist = simulated_finger_rejections(rig, X, gt2d, vis, max_px=6.0)
+    assert fingers.tolist() == [[False, True, False, False, False], [False] * 5,
+                                [False, False, False, False, True]]
+    assert wrist.tolist() == [False, True, False]
+    ok, w_ok = simulated_finger_rejections(rig, truth, gt2d + rng.normal(0, 1.0, gt2d.shape), vis, max_px=6.0)
+    assert not ok.any() and not w_ok.any()
 
 
 def test_body_occlusion_blocks_rays_through_the_torso():

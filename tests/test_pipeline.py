@@ -80,6 +80,53 @@ def test_round_queue_review_labels_and_training(world, tmp_path):
         assert pipeline.resolve_model(store, None).id == d1.id  # the next round starts from d1
 
 
+def test_label_support_gate_drops_weakly_supported_joints(world, tmp_path):
+    """`min_label_inliers` gives weight 0 to the joints of accepted frames that fewer inlier views support."""
+    root, cap, singles, d0 = world
+    with Store(tmp_path / "g.db") as store:
+        cid = import_panoptic(store, cap).capture_id
+        model = pipeline.resolve_model(store, str(d0))
+        gt_detections(store, cid, model.id, np.random.default_rng(1), wrong=0.35)
+        rnd = pipeline.start_round(store, model=str(d0), params={"window": 2, "n_best": 5, "min_avg_inliers": 3,
+                                                                 "min_label_inliers": 6})
+        pipeline.auto_review(store)
+        assert pipeline.build_labels(store) > 0
+        labels = store.training_labels(rounds=[1], manual=False)
+        tris = store.get_triangulations(rnd.id, ids=sorted({int(t) for t in labels.triangulation_ids}))
+        support = tris.inliers.sum(axis=1)  # (N, 21) inlier views per joint
+        row = {int(t): i for i, t in enumerate(tris.ids)}
+        s = support[[row[int(t)] for t in labels.triangulation_ids]]
+        assert (labels.weight[s < 6] == 0).all()
+        assert (s < 6).any() and (labels.weight[s >= 6] > 0).any()  # the gate bites, and keeps the rest
+
+
+def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, tmp_path):
+    root, cap, singles, d0 = world
+    with Store(tmp_path / "s.db") as store:
+        cid = import_panoptic(store, cap).capture_id
+        model = pipeline.resolve_model(store, str(d0))
+        gt_detections(store, cid, model.id, np.random.default_rng(2))
+        rnd = pipeline.start_round(store, model=str(d0), params={"window": 2, "n_best": 5})
+        tris = store.get_triangulations(rnd.id)
+        n = len(store.candidates(rnd.id))
+        out = pipeline.simulated_review(store, max_finger_px=6.0)
+        assert out == {"accepted": n, "rejected": 0, "fingers_rejected": 0}  # labels from the truth look right
+        assert {v.reviewer for v in store.effective_verdicts(rnd.id)} == {"simulated"}
+        assert pipeline.simulated_review(store) == {"accepted": 0, "rejected": 0, "fingers_rejected": 0}
+        assert len(tris.ids) >= n
+    # a reviewer stricter than the detections' noise rejects fingers or frames, and says why
+    with Store(tmp_path / "s2.db") as store:
+        cid = import_panoptic(store, cap).capture_id
+        model = pipeline.resolve_model(store, str(d0))
+        gt_detections(store, cid, model.id, np.random.default_rng(3), noise=2.0)
+        rnd = pipeline.start_round(store, model=str(d0), params={"window": 2, "n_best": 5, "sigma": 8.0})
+        out = pipeline.simulated_review(store, max_finger_px=0.5)
+        assert out["rejected"] + out["fingers_rejected"] > 0
+        vs = store.effective_verdicts(rnd.id)
+        assert all("simulated reviewer" in v.reason for v in vs if v.decision == "reject")
+        assert all("simulated reviewer" in why for v in vs for why in v.rejected_fingers.values())
+
+
 def test_errors_are_clear(tmp_path):
     with Store(tmp_path / "e.db") as store:
         with pytest.raises(pipeline.PipelineError, match="no detector"):

@@ -12,6 +12,7 @@ from app.commands.store import add_db_argument, open_store
 _PARAM_FLAGS = {  # CLI flag -> BootstrapParams field
     "window": int, "n_best": int, "conf_threshold": float, "sigma": float, "min_inliers": int,
     "min_avg_inliers": float, "max_avg_reproj_px": float, "min_keypoints": int, "hand_size_m": float,
+    "min_label_inliers": int,
 }
 
 

@@ -1,6 +1,8 @@
 """The bootstrapping round end to end on a small synthetic capture, with detections derived from ground truth
 (so the test checks the pipeline, not a detector) and a tiny detector trained for real in `finish_round`."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -100,7 +102,7 @@ def test_label_support_gate_drops_weakly_supported_joints(world, tmp_path):
         assert (s < 6).any() and (labels.weight[s >= 6] > 0).any()  # the gate bites, and keeps the rest
 
 
-def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, tmp_path):
+def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, tmp_path, capsys):
     root, cap, singles, d0 = world
     with Store(tmp_path / "s.db") as store:
         cid = import_panoptic(store, cap).capture_id
@@ -120,7 +122,10 @@ def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, t
         model = pipeline.resolve_model(store, str(d0))
         gt_detections(store, cid, model.id, np.random.default_rng(3), noise=2.0)
         rnd = pipeline.start_round(store, model=str(d0), params={"window": 2, "n_best": 5, "sigma": 8.0})
-        out = pipeline.simulated_review(store, max_finger_px=0.5)
+        from app.cli import main
+
+        assert main(["review", "--simulated", "0.5", "--db", str(tmp_path / "s2.db")]) == 0  # the CLI's way in
+        out = json.loads(capsys.readouterr().out)
         assert out["rejected"] + out["fingers_rejected"] > 0
         vs = store.effective_verdicts(rnd.id)
         assert all("simulated reviewer" in v.reason for v in vs if v.decision == "reject")
@@ -189,6 +194,8 @@ def test_cli_round_commands_report_clear_errors(tmp_path, capsys):
     assert main(["init", "--db", db]) == 0
     assert main(["review", "--auto", "--db", db]) == 1
     assert "no round yet" in capsys.readouterr().err
+    assert main(["review", "--auto", "--simulated", "6", "--db", db]) == 1
+    assert "not both" in capsys.readouterr().err
     assert main(["round", "start", "--db", db, "--model", str(tmp_path / "none.pt")]) == 1
     assert "neither a registered model nor a checkpoint" in capsys.readouterr().err
     assert main(["bootstrap", "--db", db]) == 1  # without --auto it needs a person

@@ -94,8 +94,11 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("review", help="review the round's queue (interactive review: `mvboot serve`)")
     add_db_argument(p)
     p.add_argument("--auto", action="store_true", help="verdicts from the filters alone (headless runs)")
+    p.add_argument("--simulated", type=float, default=None, metavar="PX",
+                   help="shadow mode on synthetic captures: a stand-in for the person, judging against the truth "
+                        "(fingers drawn more than PX off are rejected)")
     p.add_argument("--round", type=int, default=None)
-    p.add_argument("--reviewer", default="auto")
+    p.add_argument("--reviewer", default=None, help="name recorded with the verdicts (default: auto / simulated)")
     p.set_defaults(func=cmd_review)
 
     p = subparsers.add_parser("bootstrap", help="K rounds of start, review and finish")
@@ -158,11 +161,17 @@ def cmd_round_report(args) -> int:
 def cmd_review(args) -> int:
     from app import pipeline
 
-    if not args.auto:
+    if args.auto and args.simulated is not None:
+        raise ValueError("review: choose --auto or --simulated PX, not both")
+    if not args.auto and args.simulated is None:
         print("interactive review runs in the browser: mvboot serve --db PATH", file=sys.stderr)
         return 2
     with open_store(args) as store, _pipeline_errors():
-        out = pipeline.auto_review(store, args.round, reviewer=args.reviewer)
+        if args.auto:
+            out = pipeline.auto_review(store, args.round, reviewer=args.reviewer or "auto")
+        else:
+            out = pipeline.simulated_review(store, args.round, max_finger_px=args.simulated,
+                                            reviewer=args.reviewer or "simulated")
     print(json.dumps(out))
     return 0
 

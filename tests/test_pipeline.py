@@ -132,6 +132,30 @@ def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, t
         assert all("simulated reviewer" in why for v in vs for why in v.rejected_fingers.values())
 
 
+def test_cli_bootstrap_runs_headless_rounds_with_the_simulated_reviewer(world, tmp_path, capsys):
+    from app.cli import main
+
+    root, cap, singles, d0 = world
+    db = str(tmp_path / "b.db")
+    assert main(["import", "panoptic", str(cap), "--db", db]) == 0
+    assert main(["import", "singles", str(singles), "--db", db]) == 0
+    with Store(db) as store:  # d0's detections, derived from the truth, stored before the round (it reuses them)
+        gt_detections(store, 1, pipeline.resolve_model(store, str(d0)).id, np.random.default_rng(4))
+    capsys.readouterr()
+    assert main(["bootstrap", "--db", db, "--rounds", "1", "--simulated", "8", "--model", str(d0), "--epochs", "1",
+                 "--window", "2", "--no-progress"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["round"] == 0 and out["status"] == "finished" and out["model_out"] is not None
+    with Store(db) as store:
+        rnd = store.get_round(0)
+        verdicts = store.effective_verdicts(rnd.id)
+        assert len(verdicts) == len(store.candidates(rnd.id)) > 0  # every queued frame got a verdict
+        assert {v.reviewer for v in verdicts} == {"simulated"}
+        assert any(v.decision == "accept" for v in verdicts) and out["counts"]["labels"] > 0
+    assert main(["bootstrap", "--db", db, "--auto", "--simulated", "8"]) == 1
+    assert "not both" in capsys.readouterr().err
+
+
 def test_errors_are_clear(tmp_path):
     with Store(tmp_path / "e.db") as store:
         with pytest.raises(pipeline.PipelineError, match="no detector"):

@@ -104,7 +104,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("bootstrap", help="K rounds of start, review and finish")
     add_db_argument(p)
     p.add_argument("--rounds", type=int, default=1)
-    p.add_argument("--auto", action="store_true", help="review by the filters alone (required for now)")
+    p.add_argument("--auto", action="store_true", help="review by the filters alone")
+    p.add_argument("--simulated", type=float, default=None, metavar="PX",
+                   help="shadow mode: review by the simulated reviewer instead (synthetic captures; see `review`)")
     p.add_argument("--model", default=None, help="d0 for the first round (model id, name or checkpoint path)")
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--eval-capture", type=int, action="append", default=None)
@@ -179,15 +181,20 @@ def cmd_review(args) -> int:
 def cmd_bootstrap(args) -> int:
     from app import pipeline
 
-    if not args.auto:
-        raise ValueError("bootstrap without --auto needs a person: run `mvboot round start`, review in "
-                         "`mvboot serve`, then `mvboot round finish`")
+    if args.auto and args.simulated is not None:
+        raise ValueError("bootstrap: choose --auto or --simulated PX, not both")
+    if not args.auto and args.simulated is None:
+        raise ValueError("bootstrap without --auto (or --simulated PX) needs a person: run `mvboot round start`, "
+                         "review in `mvboot serve`, then `mvboot round finish`")
     prog = TqdmProgress(not getattr(args, "no_progress", False))
     with open_store(args) as store, _pipeline_errors(prog):
         for k in range(args.rounds):
             rnd = pipeline.start_round(store, model=args.model if k == 0 else None, capture_ids=args.capture,
                                        params=_params(args), hands=_hands(args), progress=prog)
-            pipeline.auto_review(store, rnd.index)
+            if args.auto:
+                pipeline.auto_review(store, rnd.index)
+            else:
+                pipeline.simulated_review(store, rnd.index, max_finger_px=args.simulated)
             rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, progress=prog,
                                         eval_capture_ids=args.eval_capture)
             prog.close()

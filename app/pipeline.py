@@ -33,6 +33,7 @@ from core.bootstrap import (
     hand_centers_from_body,
     hand_centers_from_points,
     label_errors,
+    occlusion_by_body,
     reprojected_labels,
     simulated_finger_rejections,
     supported_joints,
@@ -267,6 +268,12 @@ def _capture_ids(store: Store, capture_ids: Sequence[int] | None) -> list[int]:
     return caps
 
 
+def _grid_rows(grid, frame_ids) -> np.ndarray:
+    """Rows of the capture's (F, V) image grid for frame ids (KeyError for a frame not in it)."""
+    row_of = {int(f): i for i, f in enumerate(grid.frame_ids)}
+    return np.array([row_of[int(f)] for f in frame_ids], dtype=np.int64)
+
+
 def _open_round(store: Store, round_index: int | None):
     if round_index is not None:
         r = store.get_round(round_index)
@@ -380,9 +387,8 @@ def simulated_review(store: Store, round_index: int | None = None, max_finger_px
             raise PipelineError(f"capture {int(cid)} has no ground truth: the simulated reviewer needs a synthetic "
                                 "capture (use the review UI or `review --auto`)")
         grid = store.image_grid(int(cid))
-        row_of = {int(f): i for i, f in enumerate(grid.frame_ids)}
         m = np.flatnonzero(tris.capture_ids == cid)
-        rows = np.array([row_of[int(f)] for f in tris.frame_ids[m]])
+        rows = _grid_rows(grid, tris.frame_ids[m])
         h = tris.hands[m].astype(int)
         g2 = gt["points"][rows, :, h].astype(np.float64)  # (n, V, 21, 2)
         vis = gt["visible"][rows, :, h] & gt["in_image"][rows, :, h]
@@ -413,12 +419,12 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
         return 0
     tris = store.get_triangulations(rnd.id, ids=[v.triangulation_id for v in accepted if v.triangulation_id])
     by_id = {int(t): i for i, t in enumerate(tris.ids)}
+    params = BootstrapParams.from_dict(rnd.params)
     total = 0
     for cid in np.unique(tris.capture_ids):
         rig = store.rig(int(cid))
         cap = store.get_capture(int(cid))
         grid = store.image_grid(int(cid))
-        row_of = {int(f): i for i, f in enumerate(grid.frame_ids)}
         sel = [(v, by_id[v.triangulation_id]) for v in accepted
                if v.triangulation_id in by_id and tris.capture_ids[by_id[v.triangulation_id]] == cid]
         if not sel:
@@ -428,13 +434,10 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
         body = None
         if cap.kind != "synthetic":
             body = _bodies_on_grid(store, int(cid), tris.frame_ids[idx])
-        from core.bootstrap import occlusion_by_body
-
-        params = BootstrapParams.from_dict(rnd.params)
         occ = occlusion_by_body(rig, tris.points[idx], body, "right", float(cap.unit_m or 0.01), params)
         keep = finger_mask(rej) & supported_joints(tris.inliers[idx], params.min_label_inliers)
         kp, w, vis = reprojected_labels(rig, tris.points[idx], occ, keep)
-        rows = np.array([row_of[int(f)] for f in tris.frame_ids[idx]])
+        rows = _grid_rows(grid, tris.frame_ids[idx])
         img = grid.image_ids[rows]  # (n, V)
         use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)
         n, V = img.shape
@@ -598,8 +601,7 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
         rig = store.rig(cid)
         views = len(rig)
         tris = store.get_triangulations(rnd.id, capture_id=cid)
-        row_of = {int(f): j for j, f in enumerate(grid.frame_ids)}
-        rows = np.array([row_of[int(f)] for f in tris.frame_ids])
+        rows = _grid_rows(grid, tris.frame_ids)
         from core.triangulate import Triangulation
 
         for h in np.unique(tris.hands):

@@ -439,17 +439,12 @@ def simulated_finger_rejections(rig: Rig, points3d: np.ndarray, gt2d: np.ndarray
     vis = np.asarray(visible, bool) & np.isfinite(np.asarray(gt2d, np.float64)).all(-1)
     err = np.where(vis, err, np.nan)
 
-    def judged(e: np.ndarray) -> np.ndarray:  # worst error per view (N, V) -> wrong in the median view (N,)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices: nothing visible, nothing judged
-            med = np.nanmedian(e, axis=1)
-        return np.nan_to_num(med, nan=0.0) > max_px
-
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        worst = [np.nanmax(err[..., list(ch)], axis=-1) for ch in FINGERS]  # (N, V) each
-    fingers = np.stack([judged(w) for w in worst], axis=-1).reshape(len(X), len(FINGERS))
-    return fingers, judged(err[..., 0])
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices: nothing visible, nothing judged
+        # per finger and view the worst joint (N, V); then wrong when the median view's is over max_px (N,)
+        worst = np.stack([err[..., 0]] + [np.nanmax(err[..., list(ch)], axis=-1) for ch in FINGERS], axis=-1)
+        wrong = np.nan_to_num(np.nanmedian(worst, axis=1), nan=0.0) > max_px  # (N, 1 + 5)
+    return wrong[:, 1:], wrong[:, 0]
 
 
 def false_triangulations(rig: Rig, tri: Triangulation, gt2d: np.ndarray, sigma: float) -> tuple[int, int]:

@@ -160,20 +160,28 @@ def cmd_round_report(args) -> int:
     return 0
 
 
-def cmd_review(args) -> int:
+def _headless_review(args, command: str):
+    """review(store, round_index) for --auto or --simulated PX; None when neither is given (a person reviews)."""
     from app import pipeline
 
     if args.auto and args.simulated is not None:
-        raise ValueError("review: choose --auto or --simulated PX, not both")
-    if not args.auto and args.simulated is None:
+        raise ValueError(f"{command}: choose --auto or --simulated PX, not both")
+    name = getattr(args, "reviewer", None)
+    if args.auto:
+        return lambda store, index: pipeline.auto_review(store, index, reviewer=name or "auto")
+    if args.simulated is not None:
+        return lambda store, index: pipeline.simulated_review(store, index, max_finger_px=args.simulated,
+                                                              reviewer=name or "simulated")
+    return None
+
+
+def cmd_review(args) -> int:
+    review = _headless_review(args, "review")
+    if review is None:
         print("interactive review runs in the browser: mvboot serve --db PATH", file=sys.stderr)
         return 2
     with open_store(args) as store, _pipeline_errors():
-        if args.auto:
-            out = pipeline.auto_review(store, args.round, reviewer=args.reviewer or "auto")
-        else:
-            out = pipeline.simulated_review(store, args.round, max_finger_px=args.simulated,
-                                            reviewer=args.reviewer or "simulated")
+        out = review(store, args.round)
     print(json.dumps(out))
     return 0
 
@@ -181,9 +189,8 @@ def cmd_review(args) -> int:
 def cmd_bootstrap(args) -> int:
     from app import pipeline
 
-    if args.auto and args.simulated is not None:
-        raise ValueError("bootstrap: choose --auto or --simulated PX, not both")
-    if not args.auto and args.simulated is None:
+    review = _headless_review(args, "bootstrap")
+    if review is None:
         raise ValueError("bootstrap without --auto (or --simulated PX) needs a person: run `mvboot round start`, "
                          "review in `mvboot serve`, then `mvboot round finish`")
     prog = TqdmProgress(not getattr(args, "no_progress", False))
@@ -191,10 +198,7 @@ def cmd_bootstrap(args) -> int:
         for k in range(args.rounds):
             rnd = pipeline.start_round(store, model=args.model if k == 0 else None, capture_ids=args.capture,
                                        params=_params(args), hands=_hands(args), progress=prog)
-            if args.auto:
-                pipeline.auto_review(store, rnd.index)
-            else:
-                pipeline.simulated_review(store, rnd.index, max_finger_px=args.simulated)
+            review(store, rnd.index)
             rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, progress=prog,
                                         eval_capture_ids=args.eval_capture)
             prog.close()

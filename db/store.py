@@ -61,6 +61,8 @@ from db.models import (
 DEFAULT_DB = "mvboot.db"
 ENV_VAR = "MVBOOT_DB"
 _CHUNK = 500  # ids per IN (...) list
+# A claim lasts this long without a heartbeat (`renew_lease`); a closed or frozen tab frees its frame soon after.
+LEASE_SECONDS = 60.0
 
 # Schema migrations: MIGRATIONS[v](connection) upgrades a database from version v to v + 1 (run in one
 # transaction on open). A version with no path to SCHEMA_VERSION raises SchemaVersionError.
@@ -83,6 +85,10 @@ class StoreError(ValueError):
 
 class SchemaVersionError(StoreError):
     """The database was written by a different schema version."""
+
+
+class StaleVerdictError(StoreError):
+    """A verdict based on a state of the candidate that is no longer current (another tab or reviewer decided)."""
 
 
 class LeaseError(StoreError):
@@ -205,6 +211,7 @@ class CandidateInfo:
     decision: str | None
     lease_reviewer: str | None
     lease_expires_at: datetime | None
+    verdict_id: int | None = None  # head of the verdict chain (undo rows included): the state a verdict is based on
 
 
 @dataclass
@@ -974,32 +981,44 @@ class Store:
                 .where(Candidate.round_id == round_id))}
         return [have[k] for k in keys]
 
-    def _candidate_info(self, s: Session, cand: Candidate) -> CandidateInfo:
+    @staticmethod
+    def _verdict_head(s: Session, candidate_id: int) -> int | None:
+        return s.scalar(select(func.max(Verdict.id)).where(Verdict.candidate_id == candidate_id))
+
+    def _candidate_info(self, s: Session, cand: Candidate, head: int | None | object = ...) -> CandidateInfo:
         fr = s.get(Frame, cand.frame_id)
         rd = s.get(Round, cand.round_id)
+        if head is ...:
+            head = self._verdict_head(s, cand.id)
         return CandidateInfo(cand.id, cand.round_id, rd.index, fr.capture_id, cand.frame_id, fr.number,
                              cand.person, cand.hand, cand.rank, cand.triangulation_id, cand.decision,
-                             cand.lease_reviewer, cand.lease_expires_at)
+                             cand.lease_reviewer, cand.lease_expires_at, head)
 
     def candidates(self, round_id: int, *, active_only: bool = True) -> list[CandidateInfo]:
-        """The round's queue in rank order, with decision and lease."""
+        """The round's queue in rank order, with decision, lease and verdict head."""
         with self.session() as s:
             q = select(Candidate).where(Candidate.round_id == round_id)
             if active_only:
                 q = q.where(Candidate.active.is_(True))
-            return [self._candidate_info(s, c) for c in s.scalars(q.order_by(Candidate.rank, Candidate.id))]
+            heads = dict(s.execute(select(Verdict.candidate_id, func.max(Verdict.id))
+                                   .join(Candidate, Candidate.id == Verdict.candidate_id)
+                                   .where(Candidate.round_id == round_id).group_by(Verdict.candidate_id)).all())
+            return [self._candidate_info(s, c, heads.get(c.id))
+                    for c in s.scalars(q.order_by(Candidate.rank, Candidate.id))]
 
     def get_candidate(self, candidate_id: int) -> CandidateInfo | None:
         with self.session() as s:
             c = s.get(Candidate, candidate_id)
             return None if c is None else self._candidate_info(s, c)
 
-    def next_candidate(self, round_id: int, reviewer: str, lease_seconds: float = 900.0) -> CandidateInfo | None:
+    def next_candidate(self, round_id: int, reviewer: str, lease_seconds: float = LEASE_SECONDS
+                       ) -> CandidateInfo | None:
         """Claim the best-ranked unreviewed candidate for `reviewer` (atomic; renews the lease); once none is left,
         the skipped ones come back, best-ranked first (a skip defers a frame, it does not judge it).
 
         A reviewer who already holds a claim gets that same candidate back (a page reload resumes it).
-        Candidates leased to someone else are passed over until their lease expires. None when the queue is done."""
+        Candidates leased to someone else are passed over until their lease expires (a client keeps its lease
+        alive with `renew_lease`). None when the queue is done."""
         if not reviewer:
             raise StoreError("next_candidate needs a reviewer id")
         reviewable = Candidate.decision.is_(None) | (Candidate.decision == "skip")
@@ -1031,6 +1050,16 @@ class Store:
                     return self._candidate_info(s, cand)
         raise StoreError(f"round {round_id}: could not claim a candidate for {reviewer!r} (contention)")
 
+    def renew_lease(self, candidate_id: int, reviewer: str, lease_seconds: float = LEASE_SECONDS) -> bool:
+        """Heartbeat: extend `reviewer`'s claim on an undecided candidate. False when the claim is gone (it
+        expired and someone else took it, or the candidate was decided meanwhile)."""
+        reviewable = Candidate.decision.is_(None) | (Candidate.decision == "skip")
+        with self.session(write=True) as s:
+            expires = utcnow() + timedelta(seconds=lease_seconds)
+            return s.execute(update(Candidate).where(Candidate.id == candidate_id, Candidate.lease_reviewer == reviewer,
+                                                     reviewable)
+                             .values(lease_expires_at=expires)).rowcount == 1
+
     def release_candidate(self, candidate_id: int, reviewer: str) -> bool:
         """Give back a claim without a verdict (e.g. the reviewer closed the page). True if it was theirs."""
         with self.session(write=True) as s:
@@ -1041,9 +1070,13 @@ class Store:
     # -- verdicts -----------------------------------------------------------------------------------------
     def add_verdict(self, candidate_id: int, reviewer: str, decision: str, *,
                     rejected_fingers: dict[str, str] | Sequence[str] | None = None, reason: str | None = None,
-                    seconds: float | None = None, ignore_lease: bool = False) -> Verdict:
+                    seconds: float | None = None, ignore_lease: bool = False,
+                    based_on: int | None | object = ...) -> Verdict:
         """Record and commit a verdict ('accept', 'reject' or 'skip') before returning.
 
+        `based_on`: the candidate's `verdict_id` when the reviewer saw it (None: no verdict yet). When given, the
+        verdict is refused with StaleVerdictError if the chain moved on meanwhile (another tab or reviewer decided,
+        or an undo), checked inside the write transaction.
         `rejected_fingers` ({finger name: reason} or a list of names; names from core.skeleton.FINGER_NAMES)
         marks fingers as wrong; with 'accept' the rest of the hand is accepted. A verdict on a candidate that
         already has one supersedes it. Refused while another reviewer holds an unexpired lease on it, unless
@@ -1066,7 +1099,13 @@ class Store:
                     and cand.lease_expires_at > now):
                 raise LeaseError(f"candidate {candidate_id} is leased to {cand.lease_reviewer!r} until "
                                  f"{cand.lease_expires_at.isoformat()}Z")
-            head = s.scalar(select(func.max(Verdict.id)).where(Verdict.candidate_id == candidate_id))
+            head = self._verdict_head(s, candidate_id)
+            if based_on is not ... and head != based_on:
+                latest = s.get(Verdict, head) if head is not None else None
+                said = (f"{latest.decision} by {latest.reviewer} at {latest.created_at:%H:%M:%S}" if latest
+                        else "its verdict was withdrawn")
+                raise StaleVerdictError(f"candidate {candidate_id} changed since it was shown ({said}); "
+                                        "this verdict was not stored")
             v = Verdict(candidate_id=candidate_id, reviewer=reviewer, decision=decision,
                         rejected_fingers=_jsonable(fingers), reason=reason,
                         seconds=None if seconds is None else float(seconds), supersedes_id=head, created_at=now)
@@ -1118,7 +1157,7 @@ class Store:
         return out
 
     def undo_last_verdict(self, reviewer: str, round_id: int | None = None,
-                          lease_seconds: float = 900.0) -> Verdict | None:
+                          lease_seconds: float = LEASE_SECONDS) -> Verdict | None:
         """Withdraw `reviewer`'s latest standing verdict with a new 'undo' row that supersedes it. The candidate
         goes back to the queue, leased to `reviewer` (so their next_candidate returns it). Repeated undos walk
         further back. Returns the undo row, or None when there is nothing to undo."""

@@ -214,8 +214,13 @@ def serve_playback(directory: str | Path, *, host: str = "127.0.0.1", port: int 
     if not is_loopback(host):
         print(f"warning: serving the playback on {host}: anyone who can reach this machine can watch it; viser has "
               "no login (use 127.0.0.1 and an SSH tunnel instead)", file=sys.stderr)
+    load_playback(directory)  # a missing or truncated tracks file: one clear error before any server starts
     server = viser.ViserServer(host=host, port=port, verbose=False)
-    pb = Playback(server, directory, max_views=max_views)
+    try:
+        pb = Playback(server, directory, max_views=max_views)
+    except BaseException:
+        server.stop()
+        raise
     print(f"playback of {directory} on http://{host}:{server.get_port()}  (Ctrl+C to stop)")
     try:
         while True:

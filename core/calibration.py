@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from core.camera import Camera, Rig, matrix_to_rodrigues, rodrigues_to_matrix
+from core.formats.atomic import atomic_path, write_json, write_text
 
 
 class CalibrationError(ValueError):
@@ -65,9 +66,30 @@ def _dist(path: Path, where: str, mapping: dict, key: str) -> np.ndarray:
     return np.pad(arr, (0, 5 - arr.size))
 
 
+MAX_IMAGE_SIDE = 100_000  # px
+
+
 def _size(path: Path, where: str, mapping: dict, key: str) -> tuple[int, int]:
     wh = _field(path, where, mapping, key, shape=(2,))
-    return int(wh[0]), int(wh[1])
+    return _checked_size(path, where, key, wh[0], wh[1])
+
+
+def _checked_size(path: Path, where: str, key: str, w: float, h: float) -> tuple[int, int]:
+    """(width, height) as whole pixels in 1..MAX_IMAGE_SIDE, or CalibrationError naming the field."""
+    if not (w == int(w) and h == int(h) and 1 <= w <= MAX_IMAGE_SIDE and 1 <= h <= MAX_IMAGE_SIDE):
+        raise CalibrationError(f"{path}: {where} field {key!r} is {w:g}x{h:g}; an image size is whole pixels, "
+                               f"1 to {MAX_IMAGE_SIDE} on each side")
+    return int(w), int(h)
+
+
+def _unique_names(path: Path, cameras: list[Camera]) -> list[Camera]:
+    """The cameras, or CalibrationError naming the first name given to two cameras (views are keyed by name)."""
+    seen: set[str] = set()
+    for cam in cameras:
+        if cam.name in seen:
+            raise CalibrationError(f"{path}: two cameras are named {cam.name!r}; camera names must be unique")
+        seen.add(cam.name)
+    return cameras
 
 
 # -- CMU Panoptic -----------------------------------------------------------------------------------------
@@ -92,7 +114,7 @@ def read_panoptic(path: str | Path, camera_type: str | None = "hd") -> Rig:
         cameras.append(_checked(path, where, cam))
     if not cameras:
         raise CalibrationError(f"{path}: no cameras" + (f" of type {camera_type!r}" if camera_type else ""))
-    return Rig(cameras)
+    return Rig(_unique_names(path, cameras))
 
 
 def write_panoptic(path: str | Path, rig: Rig | list[Camera], source: str = "mvboot",
@@ -108,7 +130,7 @@ def write_panoptic(path: str | Path, rig: Rig | list[Camera], source: str = "mvb
             "K": cam.K.tolist(), "distCoef": cam.dist.tolist(), "R": cam.R.tolist(),
             "t": cam.t.reshape(3, 1).tolist(),
         })
-    Path(path).write_text(json.dumps({"calibDataSource": source, "cameras": cams}, indent=1))
+    write_json(path, {"calibDataSource": source, "cameras": cams}, indent=1)
 
 
 # -- anipose ----------------------------------------------------------------------------------------------
@@ -138,7 +160,7 @@ def read_anipose(path: str | Path) -> Rig:
         cameras.append(_checked(path, where, cam))
     if not cameras:
         raise CalibrationError(f"{path}: no camera sections")
-    return Rig(cameras)
+    return Rig(_unique_names(path, cameras))
 
 
 def _toml_value(v: Any) -> str:
@@ -162,7 +184,7 @@ def write_anipose(path: str | Path, rig: Rig | list[Camera]) -> None:
                   f"rotation = {_toml_value(matrix_to_rodrigues(cam.R).tolist())}",
                   f"translation = {_toml_value(cam.t.tolist())}", ""]
     lines += ["[metadata]", "adjusted = false", "error = 0.0", ""]
-    Path(path).write_text("\n".join(lines))
+    write_text(path, "\n".join(lines))
 
 
 # -- OpenCV-style JSON / YAML -----------------------------------------------------------------------------
@@ -192,7 +214,8 @@ def _opencv_camera(path: Path, where: str, c: dict, default_name: str) -> Camera
             raise CalibrationError(f"{path}: {where} field {rkey!r} must be a 3x3 matrix or a Rodrigues vector")
     t = np.zeros(3) if tkey is None else _field(path, where, c, tkey, (3,))
     if "image_width" in c or "image_height" in c:
-        w, h = int(_field(path, where, c, "image_width", ())), int(_field(path, where, c, "image_height", ()))
+        w, h = _checked_size(path, where, "image_width/image_height", float(_field(path, where, c, "image_width", ())),
+                             float(_field(path, where, c, "image_height", ())))
     else:
         w, h = _size(path, where, c, "image_size")
     cam = Camera(K=K, R=R, t=t, dist=_dist(path, where, c, "distortion_coefficients"), width=w, height=h,
@@ -207,7 +230,8 @@ def _opencv_rig(path: Path, data: Any) -> Rig:
             items = [dict(v, name=v.get("name", k)) for k, v in items.items()]
         if not isinstance(items, list) or not items:
             raise CalibrationError(f"{path}: field 'cameras' is empty or not a list")
-        return Rig(_opencv_camera(path, f"cameras[{i}]", c, str(i)) for i, c in enumerate(items))
+        return Rig(_unique_names(path, [_opencv_camera(path, f"cameras[{i}]", c, str(i))
+                                        for i, c in enumerate(items)]))
     if isinstance(data, dict) and "camera_matrix" in data:
         return Rig([_opencv_camera(path, "top level", data, path.stem)])
     raise CalibrationError(f"{path}: no field 'cameras' or 'camera_matrix'")
@@ -228,24 +252,25 @@ def write_opencv(path: str | Path, rig: Rig | list[Camera]) -> None:
              "distortion_coefficients": c.dist, "rotation": c.R, "translation": c.t} for c in rig]
     if path.suffix.lower() == ".json":
         plain = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in c.items()} for c in cams]
-        path.write_text(json.dumps({"cameras": plain}, indent=1))
+        write_json(path, {"cameras": plain}, indent=1)
         return
     import cv2
 
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    try:
-        fs.startWriteStruct("cameras", cv2.FILE_NODE_SEQ)
-        for c in cams:
-            fs.startWriteStruct("", cv2.FILE_NODE_MAP)
-            for k, v in c.items():
-                if isinstance(v, np.ndarray):
-                    fs.write(k, v.reshape(-1, 1) if v.ndim == 1 else v)
-                else:
-                    fs.write(k, v)
+    with atomic_path(path) as tmp:  # same suffix: FileStorage picks YAML or XML by it
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+        try:
+            fs.startWriteStruct("cameras", cv2.FILE_NODE_SEQ)
+            for c in cams:
+                fs.startWriteStruct("", cv2.FILE_NODE_MAP)
+                for k, v in c.items():
+                    if isinstance(v, np.ndarray):
+                        fs.write(k, v.reshape(-1, 1) if v.ndim == 1 else v)
+                    else:
+                        fs.write(k, v)
+                fs.endWriteStruct()
             fs.endWriteStruct()
-        fs.endWriteStruct()
-    finally:
-        fs.release()
+        finally:
+            fs.release()
 
 
 def _read_filestorage(path: Path) -> Any:
@@ -287,6 +312,8 @@ def _load_json(path: Path) -> Any:
         raise CalibrationError(f"{path}: file not found") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CalibrationError(f"{path}: not valid JSON: {exc}") from None
+    except RecursionError:
+        raise CalibrationError(f"{path}: JSON nested too deeply to read") from None
 
 
 # -- dispatch ---------------------------------------------------------------------------------------------

@@ -12,6 +12,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 _EPS_DEPTH = 1e-9
+# Bounds no real camera comes near; beyond them a value is a typo or garbage, and projecting with it overflows.
+MAX_PIXELS = 1e6  # focal lengths and principal point, px
+MAX_TRANSLATION = 1e12  # world units
 
 
 def rodrigues_to_matrix(rvec: np.ndarray) -> np.ndarray:
@@ -136,8 +139,13 @@ class Camera:
         for label, arr in (("K", self.K), ("R", self.R), ("t", self.t), ("dist", self.dist)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{who}: {label} has non-finite values")
+        if np.abs(self.K[:2]).max() > MAX_PIXELS:
+            raise ValueError(f"{who}: K has a focal length or principal point beyond {MAX_PIXELS:g} px "
+                             f"({np.abs(self.K[:2]).max():.3g})")
         if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or abs(np.linalg.det(self.K)) < 1e-12:
             raise ValueError(f"{who}: K is singular or has a non-positive focal length")
+        if np.abs(self.t).max() > MAX_TRANSLATION:
+            raise ValueError(f"{who}: t is beyond {MAX_TRANSLATION:g} world units ({np.abs(self.t).max():.3g})")
         if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-5) or np.linalg.det(self.R) < 0:
             raise ValueError(f"{who}: R is not a rotation matrix")
         if self.width < 0 or self.height < 0:

@@ -21,9 +21,12 @@ import numpy as np
 import torch
 
 from core.crop import apply_affine, crop_images, crop_matrices, crop_to_image, training_boxes
-from core.detector.checkpoint import load_raw, save_checkpoint
+from core.detector.checkpoint import VERSION as CHECKPOINT_VERSION
+from core.detector.checkpoint import load_raw
 from core.detector.landmark import upright_angles
 from core.evaluate import keypoint_mask, normalized_errors, pck
+from core.formats.atomic import atomic_path
+from core.formats.images import probe_image_bytes
 from core.skeleton import NUM_KEYPOINTS
 from core.train_tasks import MEDIAPIPE_ARCHS, CPMTask, task_from_checkpoint
 
@@ -31,8 +34,18 @@ TRAIN_SCALE = 2.2
 
 
 # -- samples -------------------------------------------------------------------------------------------------------
+class ImageReadError(ValueError):
+    """A training image that is missing or cannot be decoded; `path` names it, `missing` tells which."""
+
+    def __init__(self, message: str, path: str | None = None, missing: bool = False):
+        super().__init__(message)
+        self.path = path
+        self.missing = missing
+
+
 def load_image(src: str | Path | np.ndarray | bytes, name: str | None = None) -> np.ndarray:
-    """RGB uint8 `(H, W, 3)` from a file path, encoded bytes or an array; ValueError naming the file if unreadable."""
+    """RGB uint8 `(H, W, 3)` from a file path, encoded bytes or an array; ImageReadError (a ValueError) naming the
+    file if it is missing or cannot be decoded."""
     if isinstance(src, np.ndarray):
         if src.ndim != 3 or src.shape[2] != 3 or src.dtype != np.uint8:
             raise ValueError(f"{name or 'image'}: expected an RGB uint8 (H, W, 3) array, got {src.shape} {src.dtype}")
@@ -45,11 +58,34 @@ def load_image(src: str | Path | np.ndarray | bytes, name: str | None = None) ->
         try:
             data = np.fromfile(path, np.uint8)
         except OSError as exc:
-            raise ValueError(f"{name}: cannot read image ({exc.strerror or exc})") from None
+            raise ImageReadError(f"{name}: cannot read image ({exc.strerror or exc})", str(path),
+                                 missing=isinstance(exc, FileNotFoundError)) from None
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if img is None:
-        raise ValueError(f"{name or 'image'}: not a readable image (corrupt or unknown format)")
+        raise ImageReadError(f"{name or 'image'}: not a readable image (corrupt or unknown format)",
+                             None if isinstance(src, bytes | bytearray | memoryview) else str(src))
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def image_problem(path: str | Path) -> tuple[str, str] | None:
+    """None if the image file is sound, else ('missing' | 'corrupt', why), to check a training set before training.
+
+    JPEG and PNG files get the structural check of `probe_image_bytes` (garbage inside an intact header decodes
+    with mere warnings; about 1 ms an image, so checking a whole training set costs seconds); other formats are
+    decoded at 1/8 scale. A file that passes and still fails to decode in training is marked then."""
+    try:
+        raw = Path(path).read_bytes()
+    except FileNotFoundError:
+        return "missing", "file not found"
+    except OSError as exc:
+        return "corrupt", f"cannot read ({exc.strerror or exc})"
+    if raw[:2] == b"\xff\xd8" or raw[:8] == b"\x89PNG\r\n\x1a\n":
+        status, _, _, why = probe_image_bytes(raw)
+        return None if status == "ok" else ("corrupt", str(why))
+    data = np.frombuffer(raw, np.uint8)
+    if not data.size or cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8) is None:
+        return "corrupt", "cannot be decoded"
+    return None
 
 
 @dataclass
@@ -106,8 +142,8 @@ def load_singles(folder: str | Path, occluded_weight: float = 1.0) -> list[Sampl
     try:
         doc = json.loads(labels.read_text())
         items = doc["items"]
-    except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{labels}: not a singles labels file ({type(exc).__name__}: {exc})") from None
+    except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError, RecursionError) as exc:
+        raise ValueError(f"{labels}: not a singles labels file ({type(exc).__name__}: {str(exc)[:80]})") from None
     samples = []
     for i, it in enumerate(items):
         try:
@@ -392,6 +428,13 @@ def validate(task, dataset: CropSet, indices: np.ndarray, batch_size: int = 64) 
             "val_mean_normalized_error": float(e[m].mean()) if m.any() else float("nan")}
 
 
+def _write_checkpoint(out: Path, payload: dict, fmt: str) -> None:
+    """The epoch's checkpoint through a unique temporary name in its folder: two runs writing the same `out` never
+    share a temporary file, and a kill leaves the previous epoch's checkpoint whole."""
+    with atomic_path(out) as tmp:
+        torch.save({"format": fmt, "version": CHECKPOINT_VERSION, **payload}, tmp)  # as save_checkpoint writes it
+
+
 class TrainingDiverged(ValueError):
     """The loss stopped being finite; the checkpoint on disk keeps the last finite epoch."""
 
@@ -532,9 +575,9 @@ def train(samples: Sequence[Sample], out: str | Path, config: TrainConfig | None
             stop = "time"
         state["stopped"] = stop
         cur_sd = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        save_checkpoint(out, {**task.payload(), "state_dict": cur_sd, "best_state_dict": best_sd,
-                              "epoch": epoch, "metrics": metrics, "optimizer": opt.state_dict(),
-                              "train_state": state}, fmt=task.fmt)
+        _write_checkpoint(out, {**task.payload(), "state_dict": cur_sd, "best_state_dict": best_sd,
+                                "epoch": epoch, "metrics": metrics, "optimizer": opt.state_dict(),
+                                "train_state": state}, task.fmt)
         prev_sd = cur_sd
         if progress:
             progress({"kind": "epoch", "epoch": epoch, "epochs": cfg.epochs, "metrics": m, "best": is_best,

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import re
-import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +26,7 @@ from sqlalchemy import func, select
 
 from core.calibration import CalibrationError, read_panoptic
 from core.camera import Rig
+from core.formats.images import probe_image_bytes
 from db.arrays import encode_many
 from db.models import Body3D, Frame, Hand2DGT, Hand3D, Image, P
 from db.store import Store, _jsonable, _upsert
@@ -65,71 +65,16 @@ class ImportReport:
 
 
 # -- cheap image checks -----------------------------------------------------------------------------------
-_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-
-
 def probe_image(path: Path) -> tuple[str, int | None, int | None, str | None]:
-    """(status, width, height, message) from the file's header and trailer, without decoding pixels.
-
-    JPEG: SOI, segment walk to the SOF marker, and an EOI marker in the last bytes (catches truncation).
-    PNG: signature, IHDR and an IEND chunk at the end. Other formats: 'unchecked'."""
+    """(status, width, height, message) from the file's structure, without decoding pixels
+    (`core.formats.images.probe_image_bytes`)."""
     try:
-        size = path.stat().st_size
-        with open(path, "rb") as f:
-            head = f.read(8)
-            if size == 0:
-                return "corrupt", None, None, "empty file"
-            if head[:2] == b"\xff\xd8":
-                return _probe_jpeg(f, size)
-            if head == b"\x89PNG\r\n\x1a\n":
-                ihdr = f.read(16)
-                if len(ihdr) < 16 or ihdr[4:8] != b"IHDR":
-                    return "corrupt", None, None, "PNG without an IHDR chunk"
-                w, h = struct.unpack(">II", ihdr[8:16])
-                f.seek(max(0, size - 12))
-                if b"IEND" not in f.read(12):
-                    return "corrupt", w, h, "truncated PNG (no IEND chunk at the end)"
-                return "ok", w, h, None
-            return "corrupt", None, None, f"not a JPEG or PNG file (starts with {head[:4].hex()})"
+        data = path.read_bytes()
     except FileNotFoundError:
         return "missing", None, None, "file not found"
     except OSError as exc:
         return "corrupt", None, None, f"unreadable: {exc}"
-
-
-def _probe_jpeg(f, size: int) -> tuple[str, int | None, int | None, str | None]:
-    f.seek(2)
-    w = h = None
-    while True:
-        b = f.read(1)
-        while b == b"\xff":  # fill bytes
-            b = f.read(1)
-        if not b:
-            return "corrupt", None, None, "truncated JPEG header (no frame marker)"
-        marker = b[0]
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            continue
-        if marker == 0xD9 or marker == 0xDA:  # EOI / SOS before any SOF
-            return "corrupt", None, None, "JPEG without a frame (SOF) marker"
-        seg = f.read(2)
-        if len(seg) < 2:
-            return "corrupt", None, None, "truncated JPEG header"
-        length = struct.unpack(">H", seg)[0]
-        if length < 2:
-            return "corrupt", None, None, "bad JPEG segment length"
-        if marker in _SOF:
-            body = f.read(5)
-            if len(body) < 5:
-                return "corrupt", None, None, "truncated JPEG frame header"
-            h, w = struct.unpack(">HH", body[1:5])
-            break
-        f.seek(length - 2, 1)
-    f.seek(max(0, size - 1024))  # some writers pad or append a little after EOI
-    if b"\xff\xd9" not in f.read(1024):
-        return "corrupt", w, h, "truncated JPEG (no end-of-image marker)"
-    if not w or not h:
-        return "corrupt", w, h, f"JPEG frame header gives size {w}x{h}"
-    return "ok", w, h, None
+    return probe_image_bytes(data)
 
 
 # -- reading ----------------------------------------------------------------------------------------------
@@ -138,8 +83,23 @@ def _load_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CaptureImportError(f"{path}: not valid JSON: {exc}") from None
+    except RecursionError:
+        raise CaptureImportError(f"{path}: JSON nested too deeply to read") from None
     except OSError as exc:
         raise CaptureImportError(f"{path}: cannot read: {exc}") from None
+
+
+def _whole_number(path: Path, where: str, value: Any) -> int:
+    """An id field as an int (7, 7.0 or "7"), or CaptureImportError naming the file and the field."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise CaptureImportError(f"{path}: {where} is {value!r:.40}, expected a whole number")
+    try:
+        number = float(value)
+    except ValueError:
+        raise CaptureImportError(f"{path}: {where} is {value!r:.40}, expected a whole number") from None
+    if not number.is_integer() or abs(number) > 2**62:
+        raise CaptureImportError(f"{path}: {where} is {value!r:.40}, expected a whole number")
+    return int(number)
 
 
 def _numbered(directory: Path, pattern: str) -> dict[int, Path]:
@@ -173,7 +133,7 @@ def read_hand_file(path: Path) -> list[dict[str, Any]]:
     for i, person in enumerate(people):
         if not isinstance(person, dict) or "id" not in person:
             raise CaptureImportError(f"{path}: people[{i}] has no 'id'")
-        pid = int(person["id"])
+        pid = _whole_number(path, f"people[{i}].id", person["id"])
         for key, hand in HANDS.items():
             h = person.get(key)
             if h is None:
@@ -201,7 +161,8 @@ def read_body_file(path: Path) -> list[tuple[int, np.ndarray]]:
     for i, b in enumerate(bodies):
         if not isinstance(b, dict) or "joints19" not in b:
             raise CaptureImportError(f"{path}: bodies[{i}] has no 'joints19'")
-        out.append((int(b.get("id", i)), _floats(path, f"bodies[{i}].joints19", b["joints19"], 76).reshape(19, 4)))
+        joints = _floats(path, f"bodies[{i}].joints19", b["joints19"], 76).reshape(19, 4)
+        out.append((_whole_number(path, f"bodies[{i}].id", b.get("id", i)), joints))
     return out
 
 
@@ -224,6 +185,20 @@ def find_calibration(root: Path) -> Path:
     if len(found) > 1:
         raise CaptureImportError(f"{root}: several calibration files ({', '.join(p.name for p in found)}); keep one")
     return found[0]
+
+
+def _requested_frames(root: Path, found: set[int], frames, warning: Callable[[str], None]) -> set[int]:
+    """The found frame numbers that `frames` (a range or any container) asks for. Only membership is tested, so a
+    range of 10^12 frames costs nothing; one reaching past the capture is imported as far as the capture goes."""
+    lo, hi = min(found), max(found)
+    chosen = {n for n in found if n in frames}
+    if not chosen:
+        raise CaptureImportError(f"{root}: none of the requested frames exist (the capture has {len(found)} "
+                                 f"frames, numbered {lo} to {hi})")
+    if isinstance(frames, range) and len(frames) and (frames[0] < lo or frames[-1] > hi):
+        warning(f"{root}: the requested frames {frames.start}:{frames.stop} reach past the capture's frames "
+                f"{lo} to {hi}; {len(chosen)} frames imported")
+    return chosen
 
 
 def import_panoptic(store: Store, directory: str | Path, *, frames: range | None = None,
@@ -291,9 +266,7 @@ def import_panoptic(store: Store, directory: str | Path, *, frames: range | None
                                      f"cameras of {calib.name} ({', '.join(rig.names[:3])}, ...)")
         warning(f"{img_dir}: no images; frames taken from the 3D files, every image recorded missing")
     if frames is not None:
-        numbers &= set(frames)
-        if not numbers:
-            raise CaptureImportError(f"{root}: none of the requested frames exist")
+        numbers = _requested_frames(root, numbers, frames, warning)
     numbers_sorted = sorted(numbers)
 
     # check images (header only)

@@ -15,7 +15,6 @@ lengths constant (`core.mocap`), and write (docs/mocap.md):
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -80,6 +79,7 @@ def run_mocap(store, model: str | int | None, capture_id: int | None = None, *, 
     """Detect (as needed), triangulate, post-process and write every output; returns the summary dict."""
     from app import pipeline
     from core.bootstrap import BootstrapParams
+    from core.formats.atomic import write_json
     from core.formats.glb import write_skeleton_glb
     from core.formats.panoptic import write_hand_frames
     from core.formats.tracks import save_tracks_csv, save_tracks_npz
@@ -157,12 +157,13 @@ def run_mocap(store, model: str | int | None, capture_id: int | None = None, *, 
         "triangulate_frames_per_s": round(F / timing["triangulate_s"], 1) if timing["triangulate_s"] > 0 else None,
         "out": str(out),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    write_json(out / "summary.json", summary, indent=1, default=float)
     return summary
 
 
 def cmd_mocap(args: argparse.Namespace) -> int:
     from app.commands.bootstrap import TqdmProgress
+    from app.pipeline import PipelineError
 
     store = open_store(args)
     prog = TqdmProgress(enabled=not args.no_progress and sys.stderr.isatty())
@@ -171,6 +172,8 @@ def cmd_mocap(args: argparse.Namespace) -> int:
                       smooth=args.smooth, bones=args.bones, max_gap=args.max_gap, fill_gaps=args.fill_gaps,
                       conf_threshold=args.conf_threshold, sigma=args.sigma, min_inliers=args.min_inliers,
                       fps=args.fps, out_dir=args.out, glb=not args.no_glb, progress=prog)
+    except PipelineError as exc:  # e.g. --model names nothing: one line, like bad input
+        raise ValueError(str(exc)) from None
     finally:
         prog.close()
     pp = s["postprocess"]

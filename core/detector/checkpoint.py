@@ -7,13 +7,13 @@ last ones), `epoch`, `metrics` (a list of per-epoch dicts), and for resuming: `o
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 
 from core.detector.config import DetectorConfig
 from core.detector.model import CPM
+from core.formats.atomic import atomic_path
 
 FORMAT = "mvboot-cpm"
 VERSION = 1
@@ -24,11 +24,8 @@ GRAPH_FORMAT = "mvboot-graph"  # a converted TFLite network (core.detector.graph
 
 def save_checkpoint(path: str | Path, payload: dict, fmt: str = FORMAT) -> None:
     """Write `payload` (plus format and version) to `path` atomically (a kill never leaves half a file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": fmt, "version": VERSION, **payload}, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:  # a unique temporary name: concurrent writers never share one
+        torch.save({"format": fmt, "version": VERSION, **payload}, tmp)
 
 
 def checkpoint_format(ckpt: dict) -> str | None:

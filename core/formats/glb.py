@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.formats.atomic import write_bytes
 from core.skeleton import BONES, KEYPOINT_NAMES, NUM_KEYPOINTS, bone_colors, keypoint_colors
 
 _FLOAT = 5126
@@ -129,10 +130,7 @@ def write_skeleton_glb(path: str | Path, points: np.ndarray, frame_numbers: np.n
         tree["animations"] = [{"name": "hands", "samplers": samplers, "channels": channels}]
 
     data = trimesh.exchange.gltf.export_glb(scene, buffer_postprocessor=add_animation)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(data)
-    return path
+    return write_bytes(path, data)
 
 
 def _glb_chunks(path: str | Path) -> tuple[dict, bytes]:

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from core.formats.atomic import write_json
+
 VERSION = 1.3
 HAND_KEYS = {"right": "hand_right_keypoints_2d", "left": "hand_left_keypoints_2d"}
 EMPTY_KEYS = ("pose_keypoints_2d", "face_keypoints_2d", "pose_keypoints_3d", "face_keypoints_3d",
@@ -56,16 +58,16 @@ def frame_filename(name: str, frame: int) -> str:
 
 def write_frame_json(path: str | Path, people: list[dict]) -> Path:
     path = Path(path)
-    path.write_text(json.dumps({"version": VERSION, "people": people}, separators=(",", ":")))
+    write_json(path, {"version": VERSION, "people": people}, separators=(",", ":"))
     return path
 
 
 def write_sequence_json(path: str | Path, frames: list[int], people_per_frame: list[list[dict]],
                         **meta) -> Path:
     path = Path(path)
-    path.write_text(json.dumps({"version": VERSION, **meta,
-                                "frames": [{"frame": int(n), "people": p}
-                                           for n, p in zip(frames, people_per_frame, strict=True)]}))
+    write_json(path, {"version": VERSION, **meta,
+                      "frames": [{"frame": int(n), "people": p}
+                                 for n, p in zip(frames, people_per_frame, strict=True)]})
     return path
 
 
@@ -98,8 +100,10 @@ def read_frame_json(path: str | Path) -> list[dict]:
     path = Path(path)
     try:
         data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not readable OpenPose JSON: {exc}") from None
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply to read") from None
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
         raise ValueError(f"{path}: no 'people' list")
     return parse_people(data["people"], f"{path}: ")

@@ -13,10 +13,11 @@ a frame is left out of the person.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
+
+from core.formats.atomic import write_json
 
 HAND_KEYS = ("right_hand", "left_hand")
 FILE_PATTERN = "handRecon3D_hd{frame:08d}.json"
@@ -63,6 +64,6 @@ def write_hand_frames(directory: str | Path, frame_numbers: np.ndarray, points: 
                 person_rec[HAND_KEYS[h]] = rec
         p = d / FILE_PATTERN.format(frame=int(n))
         people = [person_rec] if len(person_rec) > 1 else []
-        p.write_text(json.dumps({"version": 1.0, "people": people}, separators=(",", ":")))
+        write_json(p, {"version": 1.0, "people": people}, separators=(",", ":"))
         out.append(p)
     return out

@@ -12,10 +12,13 @@ CSV: one row per frame × hand × joint with a value, header
 from __future__ import annotations
 
 import csv
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 
+from core.formats.atomic import atomic_path
 from core.skeleton import KEYPOINT_NAMES
 
 CSV_HEADER = ["frame", "hand", "joint", "name", "x", "y", "z", "raw_x", "raw_y", "raw_z", "n_inliers",
@@ -35,16 +38,26 @@ def save_tracks_npz(path: str | Path, *, points: np.ndarray, frames: np.ndarray,
               "n_inliers": np.asarray(np.zeros((F, H, 21)) if n_inliers is None else n_inliers, np.int16)}
     arrays.update({k: np.asarray(v) for k, v in extra.items()})
     path = Path(path)
-    np.savez_compressed(path, **arrays)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:  # a file object: savez would append '.npz' to a name
+        np.savez_compressed(fh, **arrays)
     return path
 
 
 def load_tracks_npz(path: str | Path) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as z:
-        missing = {"points", "frames", "hands"} - set(z.files)
-        if missing:
-            raise ValueError(f"{path}: not a tracks file (missing {sorted(missing)})")
-        return {k: z[k] for k in z.files}
+    """Every array of a tracks file; ValueError naming the file when it is empty, truncated or not a tracks file."""
+    try:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise ValueError("a single .npy array, not an .npz archive")
+        with z:
+            arrays = {k: z[k] for k in z.files}
+    except (EOFError, OSError, ValueError, zipfile.BadZipFile, zlib.error) as exc:
+        # np.load raises EOFError on an empty file, BadZipFile / zlib.error / ValueError on a truncated or foreign one
+        raise ValueError(f"{path}: not a readable tracks file, empty or truncated ({type(exc).__name__}: "
+                         f"{str(exc)[:80]}); rerun `mvboot mocap`") from None
+    if {"points", "frames", "hands"} - set(arrays):
+        raise ValueError(f"{path}: not a tracks file (missing {sorted({'points', 'frames', 'hands'} - set(arrays))})")
+    return arrays
 
 
 def _cell(x) -> str:
@@ -60,7 +73,7 @@ def save_tracks_csv(path: str | Path, *, points: np.ndarray, frames: np.ndarray,
     E = np.full((F, H, 21), np.nan) if reproj_error is None else np.asarray(reproj_error, np.float64)
     N = np.zeros((F, H, 21), int) if n_inliers is None else np.asarray(n_inliers)
     path = Path(path)
-    with open(path, "w", newline="") as fh:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(CSV_HEADER)
         for f in range(F):

@@ -11,11 +11,21 @@ import importlib
 import pkgutil
 import sys
 
+from sqlalchemy.exc import DBAPIError
+
 from app import commands
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line on stderr (exit 2), naming the flag, the value and what is allowed;
+    subcommand parsers inherit it."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mvboot", description="Multiview bootstrapping of hand keypoint detectors")
+    parser = OneLineParser(prog="mvboot", description="Multiview bootstrapping of hand keypoint detectors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         module = importlib.import_module(f"app.commands.{info.name}")
@@ -34,6 +44,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, FileExistsError, PermissionError) as exc:
         # Bad input: one clear line, no traceback.
         print(f"mvboot {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except DBAPIError as exc:  # a database fault the store did not foresee: still one line, not a traceback
+        print(f"mvboot {args.command}: error: database: {' '.join(str(exc.orig).split())}", file=sys.stderr)
         return 1
 
 

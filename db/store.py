@@ -14,7 +14,9 @@ Nothing is ever deleted (see db.models).
 
 from __future__ import annotations
 
+import logging
 import os
+import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -24,7 +26,8 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Connection, Engine, create_engine, event, func, inspect, select, tuple_, update
-from sqlalchemy.exc import DBAPIError
+from sqlalchemy.engine import URL, make_url
+from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import StaticPool
 
@@ -96,21 +99,131 @@ class LeaseError(StoreError):
 
 
 # -- opening ----------------------------------------------------------------------------------------------
-def resolve_url(db: str | os.PathLike | None = None) -> str:
-    """`db` (a path or URL), else $MVBOOT_DB, else ./mvboot.db, as an SQLAlchemy URL."""
-    target = str(db) if db is not None else os.environ.get(ENV_VAR) or DEFAULT_DB
+log = logging.getLogger("mvboot.store")
+LOCK_ENV_VAR = "MVBOOT_LOCK_TIMEOUT"
+LOCK_TIMEOUT_S = 120.0  # how long a write waits for another process's write lock before giving up (SQLite)
+_BUSY_SLICE_S = 2.0  # SQLite's own busy wait per try; between tries we back off and say that we wait
+LABEL_ROUNDS_KEY = "label_round_index"  # meta key: labels' round_index is the round that produced them
+
+
+def _target(db: str | os.PathLike | None) -> str:
+    return str(db) if db is not None else os.environ.get(ENV_VAR) or DEFAULT_DB
+
+
+def database_url(db: str | os.PathLike | None = None) -> tuple[URL, Path | None]:
+    """(the SQLAlchemy URL, the database file or None) for `db`, else $MVBOOT_DB, else ./mvboot.db.
+
+    A value with '://' is a URL (StoreError when SQLAlchemy cannot read it or has no such dialect); anything else
+    is a file path, kept as it is (a path with '?' or '%' names that very file, never a URL query)."""
+    target = _target(db)
     if "://" in target:
-        return target
+        try:
+            url = make_url(target)
+            url.get_dialect()
+        except (ArgumentError, NoSuchModuleError, ValueError) as exc:
+            raise StoreError(f"--db {target!r}: not a database URL SQLAlchemy can use ({exc}); give a file path, "
+                             "or a URL such as sqlite:///path/to/mvboot.db") from None
+        file = url.database if url.get_backend_name() == "sqlite" and url.database not in (None, "", ":memory:") \
+            else None
+        return url, None if file is None else Path(file).expanduser().resolve()
     if target == ":memory:":
-        return "sqlite://"
-    return "sqlite:///" + str(Path(target).expanduser().resolve())
+        return URL.create("sqlite"), None
+    path = Path(target).expanduser().resolve()
+    return URL.create("sqlite", database=str(path)), path
 
 
-def _make_engine(url: str) -> Engine:
-    if not url.startswith("sqlite"):
+def resolve_url(db: str | os.PathLike | None = None) -> str:
+    """`db` (a path or URL), else $MVBOOT_DB, else ./mvboot.db, as a URL string (for messages and display)."""
+    url, path = database_url(db)
+    if path is not None:
+        return "sqlite:///" + str(path)
+    return url.render_as_string(hide_password=True)
+
+
+def lock_timeout_s() -> float:
+    """The stated limit on waiting for a write lock: $MVBOOT_LOCK_TIMEOUT seconds, else LOCK_TIMEOUT_S."""
+    text = os.environ.get(LOCK_ENV_VAR)
+    if not text:
+        return LOCK_TIMEOUT_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (0 <= value < 1e7):
+        raise StoreError(f"${LOCK_ENV_VAR}={text!r}: expected seconds, a number >= 0")
+    return value
+
+
+def _processes_with_open(path: Path) -> list[str]:
+    """'PID (command)' of the other processes that have the database (or its WAL) open, where /proc tells."""
+    names = {str(path), str(path) + "-wal", str(path) + "-shm"}
+    out = []
+    proc = Path("/proc")
+    if not proc.is_dir():
+        return out
+    for pid_dir in proc.iterdir():
+        if not pid_dir.name.isdigit() or int(pid_dir.name) == os.getpid():
+            continue
+        try:
+            if any(os.readlink(fd) in names for fd in (pid_dir / "fd").iterdir()):
+                cmd = " ".join((pid_dir / "cmdline").read_bytes().decode(errors="replace").replace("\0", " ").split())
+                out.append(f"{pid_dir.name} ({cmd[:80]})")
+        except OSError:  # gone, or not ours to look at
+            continue
+    return out
+
+
+def _locked_message(path: Path | None, limit: float) -> str:
+    where = str(path) if path is not None else "the database"
+    holders = _processes_with_open(path) if path is not None else []
+    who = (f"; processes with it open: {', '.join(holders[:5])}" if holders else
+           "; SQLite does not say which process holds the lock, and no other process of this user has it open")
+    return (f"{where}: another connection kept the write lock for the whole limit of {limit:g} s "
+            f"(${LOCK_ENV_VAR} changes it){who}")
+
+
+def _is_locked(exc: BaseException) -> bool:
+    text = str(getattr(exc, "orig", exc)).lower()
+    return "database is locked" in text or "database is busy" in text
+
+
+def _begin_with_retry(conn, sql: str, path: Path | None, busy_s: float) -> None:  # noqa: ANN001
+    """BEGIN (IMMEDIATE) that waits for another process's write lock with backoff, up to lock_timeout_s().
+
+    Each try lets SQLite wait up to `busy_s` (its busy handler); between tries we sleep 0.05 s, doubling to 1 s."""
+    limit = lock_timeout_s()
+    t0 = time.monotonic()
+    delay, retried = 0.05, False
+    try:
+        while True:
+            try:
+                conn.exec_driver_sql(sql)
+                return
+            except OperationalError as exc:
+                waited = time.monotonic() - t0
+                if not _is_locked(exc):
+                    raise
+                if waited >= limit:
+                    raise StoreError(_locked_message(path, limit)) from None
+                if not retried:
+                    log.warning("%s: waiting for another connection's write lock (up to %g s)", path or "database",
+                                limit)
+                    retried = True
+                time.sleep(min(delay, limit - waited))
+                delay = min(delay * 2, 1.0)
+                left_ms = max(1, int(min(busy_s, limit - (time.monotonic() - t0)) * 1000))
+                conn.exec_driver_sql(f"PRAGMA busy_timeout={left_ms}")  # the last try ends at the limit
+    finally:
+        if retried:
+            conn.exec_driver_sql(f"PRAGMA busy_timeout={int(busy_s * 1000)}")
+
+
+def _make_engine(url: URL, path: Path | None = None) -> Engine:
+    if url.get_backend_name() != "sqlite":
         return create_engine(url, pool_pre_ping=True)
-    memory = url in ("sqlite://", "sqlite:///:memory:")
-    kwargs: dict[str, Any] = {"connect_args": {"check_same_thread": False, "timeout": 30}}
+    memory = path is None
+    busy_s = min(_BUSY_SLICE_S, lock_timeout_s())
+    kwargs: dict[str, Any] = {"connect_args": {"check_same_thread": False, "timeout": busy_s}}
     if memory:
         kwargs["poolclass"] = StaticPool
     else:  # viser runs callbacks in a pool of up to 32 threads; SQLite connections are cheap
@@ -122,7 +235,7 @@ def _make_engine(url: str) -> Engine:
         dbapi_conn.isolation_level = None  # we emit BEGIN ourselves (see _on_begin)
         cur = dbapi_conn.cursor()
         cur.execute("PRAGMA foreign_keys=ON")
-        cur.execute("PRAGMA busy_timeout=30000")
+        cur.execute(f"PRAGMA busy_timeout={int(busy_s * 1000)}")
         if not memory:
             cur.execute("PRAGMA journal_mode=WAL")
             cur.execute("PRAGMA synchronous=FULL")  # a committed verdict survives power loss too
@@ -131,7 +244,7 @@ def _make_engine(url: str) -> Engine:
     @event.listens_for(engine, "begin")
     def _on_begin(conn):  # noqa: ANN001
         write = conn.get_execution_options().get("mvboot_write", False)
-        conn.exec_driver_sql("BEGIN IMMEDIATE" if write else "BEGIN")
+        _begin_with_retry(conn, "BEGIN IMMEDIATE" if write else "BEGIN", path, busy_s)
 
     return engine
 
@@ -303,10 +416,14 @@ class Store:
     """The store API. Open with `Store.open(db)` or `Store(url_or_path)`."""
 
     def __init__(self, db: str | os.PathLike | None = None, create: bool = True):
+        url, self.path = database_url(db)
         self.url = resolve_url(db)
-        if not create and self.url.startswith("sqlite:///") and not Path(self.url[len("sqlite:///"):]).exists():
-            raise StoreError(f"{self.url[len('sqlite:///'):]}: no database file (run `mvboot init`)")
-        self.engine = _make_engine(self.url)
+        if not create and self.path is not None and not self.path.exists():
+            raise StoreError(f"{self.path}: no mvboot store here (create one with `mvboot init --db {self.path}`, "
+                             "or check the path)")
+        if create and self.path is not None and not self.path.parent.is_dir():
+            raise StoreError(f"{self.path}: cannot open the database: folder {self.path.parent} does not exist")
+        self.engine = _make_engine(url, self.path)
         self._read = sessionmaker(bind=self.engine, expire_on_commit=False)
         self._write = sessionmaker(bind=self.engine.execution_options(mvboot_write=True), expire_on_commit=False)
         try:
@@ -314,9 +431,13 @@ class Store:
         except DBAPIError as exc:
             self.engine.dispose()
             raise StoreError(f"{self.url}: cannot open the database: {exc.orig}") from None
+        except BaseException:
+            self.engine.dispose()
+            raise
 
     @classmethod
     def open(cls, db: str | os.PathLike | None = None, create: bool = True) -> Store:
+        """The store at `db`; with create=False a missing one is a StoreError naming `mvboot init`."""
         return cls(db, create=create)
 
     def close(self) -> None:
@@ -352,6 +473,7 @@ class Store:
                 if s.get(Meta, "schema_version") is None:
                     s.add(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
                     s.add(Meta(key="created_at", value=utcnow().isoformat()))
+                    s.add(Meta(key=LABEL_ROUNDS_KEY, value="producing round"))
             return
         version = self.schema_version()
         if version is not None and version < SCHEMA_VERSION and all(v in MIGRATIONS
@@ -366,6 +488,38 @@ class Store:
             raise SchemaVersionError(
                 f"{self.url}: database schema version {version} but this mvboot uses version {SCHEMA_VERSION}; "
                 "no migration is known between them (use a matching mvboot, or a new --db)")
+        self._check_tables()
+        self._label_rounds_as_producing_round()
+
+    def _check_tables(self) -> None:
+        """StoreError naming what is missing when a table or column of the schema is gone (a damaged store)."""
+        insp = inspect(self.engine)
+        have = set(insp.get_table_names())
+        missing = sorted(set(Base.metadata.tables) - have)
+        if missing:
+            raise StoreError(f"{self.url}: damaged mvboot database: table(s) {', '.join(missing)} missing "
+                             "(restore a backup, or start a new store with another --db)")
+        for name, table in Base.metadata.tables.items():
+            cols = {c["name"] for c in insp.get_columns(name)}
+            lost = [c.name for c in table.columns if c.name not in cols]
+            if lost:
+                raise StoreError(f"{self.url}: damaged mvboot database: table {name} lacks column(s) "
+                                 f"{', '.join(lost)} (restore a backup, or start a new store with another --db)")
+
+    def _label_rounds_as_producing_round(self) -> None:
+        """Stores written before labels' round_index named the round that produced them kept the training-set
+        index (producing round + 1) there; read once, rewritten from each label's triangulation, and marked."""
+        with self.session() as s:
+            if s.get(Meta, LABEL_ROUNDS_KEY) is not None:
+                return
+        with self.session(write=True) as s:
+            if s.get(Meta, LABEL_ROUNDS_KEY) is not None:
+                return
+            produced_by = (select(Round.index).join(Triangulation, Triangulation.round_id == Round.id)
+                           .where(Triangulation.id == Label.triangulation_id).scalar_subquery())
+            s.execute(update(Label).where(Label.source == "bootstrap", Label.triangulation_id.is_not(None))
+                      .values(round_index=produced_by).execution_options(synchronize_session=False))
+            s.add(Meta(key=LABEL_ROUNDS_KEY, value="producing round"))
 
     def schema_version(self) -> int | None:
         with self.session() as s:
@@ -1275,7 +1429,7 @@ class Store:
         return [lb.id for lb in out]
 
     def retire_stale_bootstrap_labels(self, round_index: int, standing_verdict_ids: Iterable[int]) -> int:
-        """Retire (keep, flag superseded) the standing bootstrap labels of T_{round_index} whose verdict no longer
+        """Retire (keep, flag superseded) the standing bootstrap labels round `round_index` made whose verdict no longer
         stands — the frame was rejected, undone or judged again since the labels were built. Checked and written in
         one transaction; returns how many were retired."""
         keep = {int(v) for v in standing_verdict_ids}

@@ -7,13 +7,11 @@ import json
 import sys
 from contextlib import contextmanager
 
-from app.commands.store import add_db_argument, open_store
+from app.commands.store import EPOCHS, ID, PIXELS, ROUND, add_db_argument, bound_type, number, open_store
+from core.bootstrap import PARAM_BOUNDS, param_flag
 
-_PARAM_FLAGS = {  # CLI flag -> BootstrapParams field
-    "window": int, "n_best": int, "conf_threshold": float, "sigma": float, "min_inliers": int,
-    "min_avg_inliers": float, "max_avg_reproj_px": float, "min_keypoints": int, "hand_size_m": float,
-    "min_label_inliers": int,
-}
+_PARAM_FLAGS = tuple(PARAM_BOUNDS)  # every numeric BootstrapParams field is a flag, checked by its bound
+ROUNDS = number(int, 1, 1000)
 
 
 class TqdmProgress:
@@ -61,11 +59,13 @@ def _params(args) -> dict:
 
 
 def _add_params(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("round parameters (defaults: the paper's)")
-    for name, typ in _PARAM_FLAGS.items():
-        g.add_argument("--" + name.replace("_", "-"), dest=name, type=typ, default=None)
+    g = p.add_argument_group("round parameters (defaults: the paper's; stored with the round)")
+    for name in _PARAM_FLAGS:
+        bound = PARAM_BOUNDS[name]
+        g.add_argument(param_flag(name), dest=name, type=bound_type(bound), default=None,
+                       metavar=bound.kind.__name__.upper(), help=bound.describe())
     p.add_argument("--hands", default="right", help="comma-separated: right,left")
-    p.add_argument("--capture", type=int, action="append", default=None, help="capture id (repeat; default all)")
+    p.add_argument("--capture", type=ID, action="append", default=None, help="capture id (repeat; default all)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -74,42 +74,42 @@ def register(subparsers) -> None:
     sub = p.add_subparsers(dest="round_command", metavar="ACTION", required=True)
     q = sub.add_parser("start", help="detect every view, triangulate per finger, filter, score, queue the N best")
     add_db_argument(q)
-    q.add_argument("--round", type=int, default=None, help="round index (default: the latest open, else next)")
+    q.add_argument("--round", type=ROUND, default=None, help="round index (default: the latest open, else next)")
     q.add_argument("--model", default=None, help="detector: model id, name or checkpoint path (default: previous)")
     _add_params(q)
     q.set_defaults(func=cmd_round_start)
     q = sub.add_parser("finish", help="build T_{i+1} from accepted frames and train d_{i+1} on T0 ∪ T_{i+1}")
     add_db_argument(q)
-    q.add_argument("--round", type=int, default=None)
-    q.add_argument("--epochs", type=int, default=4)
-    q.add_argument("--eval-capture", type=int, action="append", default=None,
+    q.add_argument("--round", type=ROUND, default=None)
+    q.add_argument("--epochs", type=EPOCHS, default=4)
+    q.add_argument("--eval-capture", type=ID, action="append", default=None,
                    help="synthetic capture id to measure PCK before/after on (repeat)")
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=cmd_round_finish)
     q = sub.add_parser("report", help="shadow mode: labels and false triangulations against ground truth")
     add_db_argument(q)
-    q.add_argument("--round", type=int, default=None)
+    q.add_argument("--round", type=ROUND, default=None)
     q.set_defaults(func=cmd_round_report)
 
     p = subparsers.add_parser("review", help="review the round's queue (interactive review: `mvboot serve`)")
     add_db_argument(p)
     p.add_argument("--auto", action="store_true", help="verdicts from the filters alone (headless runs)")
-    p.add_argument("--simulated", type=float, default=None, metavar="PX",
+    p.add_argument("--simulated", type=PIXELS, default=None, metavar="PX",
                    help="shadow mode on synthetic captures: a stand-in for the person, judging against the truth "
                         "(fingers drawn more than PX off are rejected)")
-    p.add_argument("--round", type=int, default=None)
+    p.add_argument("--round", type=ROUND, default=None)
     p.add_argument("--reviewer", default=None, help="name recorded with the verdicts (default: auto / simulated)")
     p.set_defaults(func=cmd_review)
 
     p = subparsers.add_parser("bootstrap", help="K rounds of start, review and finish")
     add_db_argument(p)
-    p.add_argument("--rounds", type=int, default=1)
+    p.add_argument("--rounds", type=ROUNDS, default=1)
     p.add_argument("--auto", action="store_true", help="review by the filters alone")
-    p.add_argument("--simulated", type=float, default=None, metavar="PX",
+    p.add_argument("--simulated", type=PIXELS, default=None, metavar="PX",
                    help="shadow mode: review by the simulated reviewer instead (synthetic captures; see `review`)")
     p.add_argument("--model", default=None, help="d0 for the first round (model id, name or checkpoint path)")
-    p.add_argument("--epochs", type=int, default=4)
-    p.add_argument("--eval-capture", type=int, action="append", default=None)
+    p.add_argument("--epochs", type=EPOCHS, default=4)
+    p.add_argument("--eval-capture", type=ID, action="append", default=None)
     _add_params(p)
     p.set_defaults(func=cmd_bootstrap)
 

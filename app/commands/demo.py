@@ -22,25 +22,31 @@ STATIC_D0 = ROOT / "static" / "d0.pt"
 
 
 def register(subparsers) -> None:
+    from app.commands.store import COUNT, EPOCHS, PORT, SEED, bound_type, number
+    from core.bootstrap import PARAM_BOUNDS
+
     p = subparsers.add_parser("demo", help="synthetic capture, d0, one bootstrapping round, then the review UI")
     p.add_argument("--dir", default="demo", help="working folder (default ./demo): capture, store, models")
     # 31 views: the paper's 31 HD cameras (its filter keeps frames with >= 5 inlier views per keypoint on average).
     p.add_argument("--rig", default="dome31", help="synthetic rig preset (dome31, dome10, ring8)")
-    p.add_argument("--views", type=int, default=None, help="number of cameras (default: the preset's)")
-    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--views", type=number(int, 2, 1000), default=None, help="number of cameras (default: the preset's)")
+    p.add_argument("--frames", type=number(int, 1, 100_000), default=60)
     p.add_argument("--resolution", default="320x240", help="WIDTHxHEIGHT of each view (default 320x240)")
-    p.add_argument("--window", type=int, default=2, help="W: best frame per window of W frames (default 2)")
-    p.add_argument("--n-best", type=int, default=40, help="N: queue length at most (default 40)")
-    p.add_argument("--sigma", type=float, default=4.0, help="RANSAC inlier threshold in px (paper: 4)")
-    p.add_argument("--min-avg-inliers", type=float, default=5.0,
+    p.add_argument("--window", type=bound_type(PARAM_BOUNDS["window"]), default=2,
+                   help="W: best frame per window of W frames (default 2)")
+    p.add_argument("--n-best", type=bound_type(PARAM_BOUNDS["n_best"]), default=40,
+                   help="N: queue length at most (default 40)")
+    p.add_argument("--sigma", type=bound_type(PARAM_BOUNDS["sigma"]), default=4.0,
+                   help="RANSAC inlier threshold in px (paper: 4)")
+    p.add_argument("--min-avg-inliers", type=bound_type(PARAM_BOUNDS["min_avg_inliers"]), default=5.0,
                    help="drop frames with fewer average inlier views per keypoint (paper: 5)")
     p.add_argument("--model", default=None,
                    help="d0: a checkpoint or pretrained name (default mediapipe; static/d0.pt is the paper's CPM)")
-    p.add_argument("--t0", type=int, default=150, help="synthetic singles imported as T0 (default 150)")
-    p.add_argument("--epochs", type=int, default=2, help="epochs of the UI's Retrain button (default 2)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--t0", type=COUNT, default=150, help="synthetic singles imported as T0 (default 150)")
+    p.add_argument("--epochs", type=EPOCHS, default=2, help="epochs of the UI's Retrain button (default 2)")
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--port", type=PORT, default=8080)
     p.add_argument("--simulate", action="store_true",
                    help="detections = ground truth + noise (a stand-in for a good d0, clearly labelled in the store)")
     p.add_argument("--no-serve", action="store_true", help="stop once the queue is ready (tests, CI)")

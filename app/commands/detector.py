@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from app.commands.store import EPOCHS, POSITIVE_INT, SEED, THREADS, number
+
 # Before torch is imported (lazily, below): see core/detector/__init__.py.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -28,22 +30,28 @@ def register(subparsers) -> None:
     p.add_argument("--arch", choices=("cpu", "paper", "mediapipe", "mediapipe-lite"), default=None,
                    help="network (default cpu, or that of --init); mediapipe[-lite] fine-tunes MediaPipe's "
                         "converted landmark network (fetched on first use)")
-    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--epochs", type=EPOCHS, default=10)
     p.add_argument("--out", required=True, help="checkpoint to write (after every epoch)")
-    p.add_argument("--batch-size", type=int, default=None, help="default 8 (cpu, paper) or 16 (mediapipe)")
-    p.add_argument("--lr", type=float, default=None, help="default 2e-3 (cpu, paper) or 2e-4 (mediapipe)")
-    p.add_argument("--foreground-weight", type=float, default=10.0,
+    p.add_argument("--batch-size", type=number(int, 1, 4096), default=None,
+                   help="default 8 (cpu, paper) or 16 (mediapipe)")
+    p.add_argument("--lr", type=number(float, 0.0, 10.0, lo_open=True), default=None,
+                   help="default 2e-3 (cpu, paper) or 2e-4 (mediapipe)")
+    p.add_argument("--foreground-weight", type=number(float, 0.0, 1e6), default=10.0,
                    help="extra L2 weight k·target on keypoint-map pixels (0 = the paper's loss; default 10)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--val-fraction", type=float, default=0.1, help="held-out fraction for validation (default 0.1)")
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--val-fraction", type=number(float, 0.0, 1.0, hi_open=True), default=0.1,
+                   help="held-out fraction for validation (default 0.1)")
     p.add_argument("--val-data", action="append", metavar="DIR", help="separate validation singles folder(s)")
-    p.add_argument("--patience", type=int, default=None, help="early stopping after this many epochs without gain")
-    p.add_argument("--limit", type=int, default=None, help="use only the first N samples")
-    p.add_argument("--input-size", type=int, default=None, help="network input side in pixels")
+    p.add_argument("--patience", type=POSITIVE_INT, default=None,
+                   help="early stopping after this many epochs without gain")
+    p.add_argument("--limit", type=POSITIVE_INT, default=None, help="use only the first N samples")
+    p.add_argument("--input-size", type=number(int, 16, 4096, unit="px"), default=None,
+                   help="network input side in pixels")
     p.add_argument("--out-stride", type=int, choices=(4, 8), default=None,
                    help="cpu arch: stride of the final maps (default 4: a head refines the stride-8 stages' maps)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    p.add_argument("--max-minutes", type=float, default=None, help="stop after the last epoch that fits")
+    p.add_argument("--threads", type=THREADS, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--max-minutes", type=number(float, 0.0, 1e6, lo_open=True), default=None,
+                   help="stop after the last epoch that fits")
     p.add_argument("--no-augment", action="store_true", help="train on plain crops")
     p.add_argument("--init", default=None, metavar="CKPT",
                    help="fine-tune from this checkpoint (or a pretrained name: mediapipe, mediapipe-lite)")
@@ -66,8 +74,8 @@ def register(subparsers) -> None:
     p.add_argument("--json", default=None, metavar="FILE", help="write all numbers here")
     p.add_argument("--box", choices=("test", "train"), default="test",
                    help="test: 2.2 × hand_size_px (default); train: 2.2 × tight box of the joints")
-    p.add_argument("--limit", type=int, default=None)
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--limit", type=POSITIVE_INT, default=None)
+    p.add_argument("--threads", type=THREADS, default=None)
     p.set_defaults(func=run_eval)
 
     p = subparsers.add_parser("detect", help="detect hand keypoints in images; writes drawn images and JSON",
@@ -78,7 +86,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="detections", help="output folder (default ./detections)")
     p.add_argument("--box", default=None, metavar="CX,CY,SIDE", help="hand box in pixels (same for every image)")
     p.add_argument("--hand", choices=("right", "left"), default="right")
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--threads", type=THREADS, default=None)
     p.set_defaults(func=run_detect)
 
 

@@ -59,7 +59,10 @@ def cmd_export_openpose(args: argparse.Namespace) -> int:
     from db.coco import export_detections_openpose
 
     store = open_store(args, create=False)
-    model = pipeline.resolve_model(store, args.model)
+    try:
+        model = pipeline.resolve_model(store, args.model)
+    except pipeline.PipelineError as exc:
+        raise ValueError(f"--model {args.model}: {exc}") from None
     cid = _pick_capture(store, args.capture)
     r = export_detections_openpose(store, model.id, cid, args.out)
     print(json.dumps(r) if not sys.stdout.isatty() else
@@ -70,7 +73,7 @@ def cmd_export_openpose(args: argparse.Namespace) -> int:
 def cmd_import_coco(args: argparse.Namespace) -> int:
     from db.coco import import_coco
 
-    store = open_store(args)
+    store = open_store(args, create=True)  # an import may create the store, as `import panoptic` does
     print(import_coco(store, args.file, images_dir=args.images, created_by=args.created_by,
                       warn=lambda m: print(f"warning: {m}", file=sys.stderr)))
     return 0

@@ -6,16 +6,19 @@ import time
 
 
 def register(subparsers) -> None:
-    from app.commands.store import add_db_argument
+    from app.commands.store import EPOCHS, PORT, SECONDS, add_db_argument, number
+    from db.store import LEASE_SECONDS
 
     p = subparsers.add_parser("serve", help="the browser UI: verify the queue, annotate T0, retrain, dashboard")
     add_db_argument(p)
     p.add_argument("--host", default="127.0.0.1",
                    help="interface to bind (default 127.0.0.1; 0.0.0.0 exposes the UI to the network)")
-    p.add_argument("--port", type=int, default=8080)
-    p.add_argument("--epochs", type=int, default=4, help="training epochs of the Retrain button (default 4)")
-    p.add_argument("--lease", type=float, default=900.0, help="seconds a reviewer keeps a claimed frame (default 900)")
-    p.add_argument("--min-dwell", type=float, default=0.15,
+    p.add_argument("--port", type=PORT, default=8080)
+    p.add_argument("--epochs", type=EPOCHS, default=4, help="training epochs of the Retrain button (default 4)")
+    p.add_argument("--lease", type=SECONDS, default=LEASE_SECONDS,
+                   help=f"seconds a claimed frame stays with its reviewer without a heartbeat; an open tab renews it "
+                        f"every quarter of this, a closed one frees it at once (default {LEASE_SECONDS:g})")
+    p.add_argument("--min-dwell", type=number(float, 0.0, 60.0, unit="s"), default=0.15,
                    help="ignore a verdict key sooner than this many seconds after a frame was sent (key repeat)")
     p.set_defaults(func=cmd_serve)
 
@@ -34,8 +37,14 @@ def finish_kwargs_for(store, epochs: int) -> dict:
     return kw
 
 
-def serve(store, host: str, port: int, *, epochs: int = 4, lease: float = 900.0, block: bool = True, **kw):
+def serve(store, host: str, port: int, *, epochs: int = 4, lease: float | None = None, block: bool = True, **kw):
     from app.ui.server import UIServer
+    from db.store import LEASE_SECONDS
+
+    if lease is None:
+        lease = LEASE_SECONDS
+    if not lease > 0:
+        raise SystemExit(f"mvboot serve: --lease must be a positive number of seconds, got {lease}")
 
     ui = UIServer(store, host, port, lease_seconds=lease, finish_kwargs=finish_kwargs_for(store, epochs), **kw).start()
     print(f"mvboot UI at {ui.url}  (Ctrl+C to stop)", flush=True)

@@ -1,6 +1,7 @@
 """`mvboot init`, `mvboot import panoptic DIR`, `mvboot import singles DIR`, `mvboot status`.
 
-Other command modules reuse `add_db_argument(parser)` and `open_store(args)`.
+Other command modules reuse `add_db_argument(parser)`, `open_store(args)` (an existing store: only `init`, `import`
+and `demo` create one) and the checked number types (`number`, `POSITIVE_INT`, ...).
 """
 
 from __future__ import annotations
@@ -10,7 +11,39 @@ import json
 import sys
 from typing import Any
 
+from core.bootstrap import Bound
 from db.store import DEFAULT_DB, ENV_VAR, Store, resolve_url
+
+
+def number(kind: type, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
+           hi_open: bool = False, unit: str = ""):
+    """An argparse type for a finite int or float in a range: a value outside it is refused with one line
+    ("argument --x: '-1': must be a finite number > 0") before the command runs."""
+    return bound_type(Bound(kind, lo, hi, lo_open, hi_open, unit))
+
+
+def bound_type(bound: Bound):
+    def parse(text: str) -> int | float:
+        try:
+            return bound.parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parse.__name__ = bound.kind.__name__
+    return parse
+
+
+POSITIVE_INT = number(int, 1, 10**9)
+COUNT = number(int, 0, 10**9)  # zero allowed
+ID = number(int, 1, 2**62)  # a row id
+ROUND = number(int, 0, 10**6)  # a round index
+EPOCHS = number(int, 1, 100_000)
+SEED = number(int, 0, 2**32 - 1)
+PORT = number(int, 0, 65535)
+THREADS = number(int, 1, 1024)
+FRACTION = number(float, 0.0, 1.0)
+SECONDS = number(float, 0.0, 10**7, lo_open=True, unit="s")
+PIXELS = number(float, 0.0, 10**5, lo_open=True, unit="px")
 
 
 def add_db_argument(parser: argparse.ArgumentParser) -> None:
@@ -18,7 +51,8 @@ def add_db_argument(parser: argparse.ArgumentParser) -> None:
                         help=f"database file or SQLAlchemy URL (default: ${ENV_VAR}, else ./{DEFAULT_DB})")
 
 
-def open_store(args: argparse.Namespace, create: bool = True) -> Store:
+def open_store(args: argparse.Namespace, create: bool = False) -> Store:
+    """The store named by --db; a missing one is an error naming `mvboot init` unless `create` (init, import)."""
     return Store.open(getattr(args, "db", None), create=create)
 
 
@@ -53,9 +87,9 @@ def register(subparsers) -> None:
 
 
 def cmd_init(args: argparse.Namespace) -> int:
-    store = open_store(args)
-    print(f"database {store.url} ready (schema version {store.schema_version()}"
-          + (f", journal {store.journal_mode()}" if store.engine.dialect.name == "sqlite" else "") + ")")
+    with open_store(args, create=True) as store:
+        print(f"database {store.url} ready (schema version {store.schema_version()}"
+              + (f", journal {store.journal_mode()}" if store.engine.dialect.name == "sqlite" else "") + ")")
     return 0
 
 
@@ -74,7 +108,7 @@ def _parse_frames(text: str | None) -> range | None:
 def cmd_import_panoptic(args: argparse.Namespace) -> int:
     from db.panoptic import import_panoptic
 
-    store = open_store(args)
+    store = open_store(args, create=True)
     bar = None
     if not args.no_progress and sys.stderr.isatty():
         from tqdm import tqdm
@@ -100,7 +134,7 @@ def cmd_import_panoptic(args: argparse.Namespace) -> int:
 def cmd_import_singles(args: argparse.Namespace) -> int:
     from db.singles import import_singles
 
-    store = open_store(args)
+    store = open_store(args, create=True)
     report = import_singles(store, args.directory, created_by=args.created_by,
                             warn=lambda m: print(f"warning: {m}", file=sys.stderr))
     print(report)
@@ -117,8 +151,8 @@ def _table(rows: list[list[Any]], header: list[str]) -> str:
 
 def cmd_status(args: argparse.Namespace) -> int:
     url = resolve_url(args.db)
-    store = open_store(args, create=False)
-    st = store.status()
+    with open_store(args) as store:
+        st = store.status()
     if args.json:
         print(json.dumps(st, indent=1, default=str))
         return 0

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.commands.store import add_db_argument, open_store
+from app.commands.store import COUNT, FRACTION, POSITIVE_INT, add_db_argument, number, open_store
 
 FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "MJPG"}
 
@@ -39,12 +39,12 @@ def register(subparsers) -> None:
                    help="OpenPose's own layout: DIR/<name>_{frame:012d}_keypoints.json per frame")
     p.add_argument("--hand", choices=("right", "left", "both"), default="right")
     p.add_argument("--box", default=None, metavar="CX,CY,SIDE", help="first frame's hand box (default: whole image)")
-    p.add_argument("--track-conf", type=float, default=0.2)
-    p.add_argument("--min-track", type=int, default=6, help="confident keypoints needed to move the box")
-    p.add_argument("--lost", type=int, default=15, help="frames without a confident hand before resetting the box")
-    p.add_argument("--draw-conf", type=float, default=0.1, help="keypoints below this confidence are not drawn")
-    p.add_argument("--start", type=int, default=0)
-    p.add_argument("--end", type=int, default=None, help="stop before this frame")
+    p.add_argument("--track-conf", type=FRACTION, default=0.2)
+    p.add_argument("--min-track", type=number(int, 0, 21), default=6, help="confident keypoints needed to move the box")
+    p.add_argument("--lost", type=COUNT, default=15, help="frames without a confident hand before resetting the box")
+    p.add_argument("--draw-conf", type=FRACTION, default=0.1, help="keypoints below this confidence are not drawn")
+    p.add_argument("--start", type=COUNT, default=0)
+    p.add_argument("--end", type=COUNT, default=None, help="stop before this frame")
     p.set_defaults(func=cmd_detect_video)
 
 
@@ -57,12 +57,12 @@ def register_import(sub) -> None:
     q.add_argument("--out", default=None, metavar="DIR",
                    help="capture folder to write (Panoptic layout; default ./<name>)")
     q.add_argument("--name", default=None, help="capture name (default: the --out folder's name)")
-    q.add_argument("--frame-step", type=int, default=1)
-    q.add_argument("--start", type=int, default=0, help="first frame (after offsets)")
-    q.add_argument("--end", type=int, default=None, help="stop before this frame")
+    q.add_argument("--frame-step", type=POSITIVE_INT, default=1)
+    q.add_argument("--start", type=COUNT, default=0, help="first frame (after offsets)")
+    q.add_argument("--end", type=COUNT, default=None, help="stop before this frame")
     q.add_argument("--offset", action="append", default=[], metavar="CAM=K",
                    help="camera CAM's frame K is frame 0 of the others (repeat)")
-    q.add_argument("--quality", type=int, default=92, help="JPEG quality")
+    q.add_argument("--quality", type=number(int, 1, 100), default=92, help="JPEG quality")
     q.add_argument("--allow-fps-mismatch", action="store_true")
     q.add_argument("--unit", choices=("cm", "mm", "m"), default=None,
                    help="world unit of the calibration (default: guessed from the camera spacing)")
@@ -251,7 +251,7 @@ def _parse_offsets(items: list[str]) -> dict[str, int]:
 def cmd_import_videos(args: argparse.Namespace) -> int:
     from db.videos import import_videos
 
-    store = open_store(args)
+    store = open_store(args, create=True)
     report = import_videos(store, args.calib, args.inputs, out_dir=args.out, name=args.name,
                            frame_step=args.frame_step, start=args.start, end=args.end,
                            offsets=_parse_offsets(args.offset), quality=args.quality,

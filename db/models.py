@@ -29,7 +29,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 from db.arrays import NDArray
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: a bootstrap label's round_index is the round that produced it
 P = 21  # keypoints per hand
 
 DECISIONS = ("accept", "reject", "skip")

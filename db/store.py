@@ -69,7 +69,16 @@ LEASE_SECONDS = 60.0
 
 # Schema migrations: MIGRATIONS[v](connection) upgrades a database from version v to v + 1 (run in one
 # transaction on open). A version with no path to SCHEMA_VERSION raises SchemaVersionError.
-MIGRATIONS: dict[int, Callable[[Connection], None]] = {}
+def _labels_name_their_producing_round(conn: Connection) -> None:
+    """1 → 2: a bootstrap label's round_index held the training-set index (producing round + 1); it now names the
+    round that produced it, read from the label's triangulation."""
+    conn.exec_driver_sql(
+        'UPDATE label SET round_index = (SELECT r."index" FROM triangulation t JOIN "round" r '
+        "ON r.id = t.round_id WHERE t.id = label.triangulation_id) "
+        "WHERE source = 'bootstrap' AND triangulation_id IS NOT NULL")
+
+
+MIGRATIONS: dict[int, Callable[[Connection], None]] = {1: _labels_name_their_producing_round}
 
 
 
@@ -103,7 +112,6 @@ log = logging.getLogger("mvboot.store")
 LOCK_ENV_VAR = "MVBOOT_LOCK_TIMEOUT"
 LOCK_TIMEOUT_S = 120.0  # how long a write waits for another process's write lock before giving up (SQLite)
 _BUSY_SLICE_S = 2.0  # SQLite's own busy wait per try; between tries we back off and say that we wait
-LABEL_ROUNDS_KEY = "label_round_index"  # meta key: labels' round_index is the round that produced them
 
 
 def _target(db: str | os.PathLike | None) -> str:
@@ -473,7 +481,6 @@ class Store:
                 if s.get(Meta, "schema_version") is None:
                     s.add(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
                     s.add(Meta(key="created_at", value=utcnow().isoformat()))
-                    s.add(Meta(key=LABEL_ROUNDS_KEY, value="producing round"))
             return
         version = self.schema_version()
         if version is not None and version < SCHEMA_VERSION and all(v in MIGRATIONS
@@ -489,7 +496,6 @@ class Store:
                 f"{self.url}: database schema version {version} but this mvboot uses version {SCHEMA_VERSION}; "
                 "no migration is known between them (use a matching mvboot, or a new --db)")
         self._check_tables()
-        self._label_rounds_as_producing_round()
 
     def _check_tables(self) -> None:
         """StoreError naming what is missing when a table or column of the schema is gone (a damaged store)."""
@@ -505,21 +511,6 @@ class Store:
             if lost:
                 raise StoreError(f"{self.url}: damaged mvboot database: table {name} lacks column(s) "
                                  f"{', '.join(lost)} (restore a backup, or start a new store with another --db)")
-
-    def _label_rounds_as_producing_round(self) -> None:
-        """Stores written before labels' round_index named the round that produced them kept the training-set
-        index (producing round + 1) there; read once, rewritten from each label's triangulation, and marked."""
-        with self.session() as s:
-            if s.get(Meta, LABEL_ROUNDS_KEY) is not None:
-                return
-        with self.session(write=True) as s:
-            if s.get(Meta, LABEL_ROUNDS_KEY) is not None:
-                return
-            produced_by = (select(Round.index).join(Triangulation, Triangulation.round_id == Round.id)
-                           .where(Triangulation.id == Label.triangulation_id).scalar_subquery())
-            s.execute(update(Label).where(Label.source == "bootstrap", Label.triangulation_id.is_not(None))
-                      .values(round_index=produced_by).execution_options(synchronize_session=False))
-            s.add(Meta(key=LABEL_ROUNDS_KEY, value="producing round"))
 
     def schema_version(self) -> int | None:
         with self.session() as s:

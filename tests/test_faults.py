@@ -28,7 +28,7 @@ from core.detector.config import make_config
 from core.detector.model import CPM
 from core.synth.capture import write_capture
 from db.panoptic import import_panoptic
-from db.store import LABEL_ROUNDS_KEY, Store, StoreError
+from db.store import Store, StoreError
 from tests.test_db_import import table_counts
 
 GOOD = ["--window", "2", "--n-best", "5", "--no-progress"]  # a round start that queues frames on the base store
@@ -377,15 +377,15 @@ def test_status_shows_the_labels_of_the_round_that_made_them(db, capsys):
 
 
 def test_an_old_store_with_training_set_indices_is_read_as_the_producing_round(db, capsys):
-    """Before, build_labels stored round_index = round + 1 (the training set's index). Such a store is read once on
-    open: each bootstrap label gets its triangulation's round, and the store is marked so it is never redone."""
+    """Before schema version 2, build_labels stored round_index = round + 1 (the training set's index). Such a store
+    is migrated once on open: each bootstrap label gets its triangulation's round."""
     assert run_cli(["round", "start", "--db", str(db), *GOOD], capsys)[0] == 0
     assert run_cli(["review", "--auto", "--db", str(db)], capsys)[0] == 0
     with Store(db) as store:
         n = pipeline.build_labels(store, 0)
     con = sqlite3.connect(db)
     con.execute("UPDATE label SET round_index = round_index + 1 WHERE source = 'bootstrap'")  # the old meaning
-    con.execute("DELETE FROM meta WHERE key = ?", (LABEL_ROUNDS_KEY,))
+    con.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
     con.commit()
     con.close()
     with Store(db, create=False) as store:

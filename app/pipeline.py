@@ -32,6 +32,7 @@ from core.bootstrap import (
     hand_centers_from_body,
     hand_centers_from_points,
     occlusion_by_body,
+    param_flag,
     reprojected_labels,
     simulated_finger_rejections,
     supported_joints,
@@ -40,7 +41,8 @@ from core.bootstrap import (
 )
 from core.detector.palm_boxes import with_palm_retry
 from core.skeleton import FINGER_NAMES
-from core.train import Sample, TrainConfig, train, train_config_for
+from core.train import ImageReadError, Sample, TrainConfig, image_problem, train, train_config_for
+from core.visibility import elbows_from_body, self_occlusion
 from db.store import Store, StoreError
 
 log = logging.getLogger("mvboot.pipeline")
@@ -95,6 +97,7 @@ def resolve_model(store: Store, model: int | str | None, round_index: int | None
     from core.detector.loading import checkpoint_summary
 
     info = checkpoint_summary(path)  # ValueError naming the file if it is not a hand keypoint detector
+    _open_cached(path)  # loaded before it is registered: a checkpoint that does not load never becomes a model
     name = path.stem
     if store.get_model(name) is not None:  # another file with the same stem
         name = f"{path.stem}-{abs(hash(str(path.resolve()))) % 10**6}"
@@ -104,20 +107,30 @@ def resolve_model(store: Store, model: int | str | None, round_index: int | None
                            metrics=info["metrics"] if isinstance(info["metrics"], dict) else {})
 
 
-def load_detector(model_row, threads: int | None = None):
-    """The model's detector (CPM or converted landmark network), cached by checkpoint path and modification time."""
+def _open_cached(path: Path, threads: int | None = None):
+    """The detector in checkpoint `path`, cached by path and modification time; PipelineError naming the file
+    when it does not load (a config that does not match its weights, a truncated file, ...)."""
     from core.detector.loading import open_detector
 
+    key = (str(path.resolve()), path.stat().st_mtime)
+    with _DETECTOR_LOCK:
+        if key not in _DETECTORS:
+            try:
+                _DETECTORS[key] = open_detector(path, threads=threads)
+            except Exception as exc:  # noqa: BLE001 - whatever the loader trips on, the file is the problem
+                why = " ".join(str(exc).split())[:300]
+                raise PipelineError(f"{path}: checkpoint does not load ({type(exc).__name__}: {why})") from None
+        return _DETECTORS[key]
+
+
+def load_detector(model_row, threads: int | None = None):
+    """The model's detector (CPM or converted landmark network), cached by checkpoint path and modification time."""
     if not model_row.path:
         raise PipelineError(f"model {model_row.name!r} has no checkpoint path")
     path = Path(model_row.path)
     if not path.is_file():
         raise PipelineError(f"{path}: checkpoint of model {model_row.name!r} is missing")
-    key = (str(path.resolve()), path.stat().st_mtime)
-    with _DETECTOR_LOCK:
-        if key not in _DETECTORS:
-            _DETECTORS[key] = open_detector(path, threads=threads)
-        return _DETECTORS[key]
+    return _open_cached(path, threads)
 
 
 def load_palm():
@@ -288,12 +301,67 @@ def _open_round(store: Store, round_index: int | None):
     if round_index is not None:
         r = store.get_round(round_index)
         if r is None:
-            raise PipelineError(f"no round {round_index}")
+            latest = store.get_round()
+            raise PipelineError(f"no round {round_index}" + (f" (the latest is round {latest.index})" if latest
+                                                              else ": run `mvboot round start`"))
         return r
     r = store.get_round()
     if r is None:
         raise PipelineError("no round yet: run `mvboot round start`")
     return r
+
+
+def _round_params(existing, params: BootstrapParams | dict | None) -> BootstrapParams:
+    """The round's parameters: the stored ones (a rerun) overridden by `params`, checked (ValueError naming the
+    flag) before anything is written."""
+    if isinstance(params, BootstrapParams):
+        return params
+    base = dict(existing.params or {}) if existing is not None else {}
+    return BootstrapParams.from_dict({**base, **(params or {})})
+
+
+def _changed_params(existing, p: BootstrapParams, hands: Sequence[str]) -> list[str]:
+    """'--flag old -> new' for each stored parameter of `existing` that `p` / `hands` would change."""
+    known = BootstrapParams().to_dict()  # the stored values as they are (an old round may hold a bad one)
+    stored = {**known, **{k: v for k, v in (existing.params or {}).items() if k in known and v is not None}}
+    stored_hands = list((existing.params or {}).get("hands") or ["right"])
+    out = [f"{param_flag(k)} {stored[k]} -> {v}" for k, v in p.to_dict().items() if stored.get(k) != v]
+    if stored_hands != list(hands):
+        out.append(f"--hands {','.join(stored_hands)} -> {','.join(hands)}")
+    return out
+
+
+def _known_model_id(store: Store, model: int | str) -> int | None:
+    """The id of an already registered model named by id, name or checkpoint path (registers nothing)."""
+    if isinstance(model, int) or str(model).isdigit():
+        m = store.get_model(int(model))
+        return None if m is None else m.id
+    m = store.get_model(str(model))
+    if m is not None:
+        return m.id
+    path = Path(str(model)).expanduser()
+    same = [m for m in store.models() if m.path and path.exists() and Path(m.path) == path.resolve()]
+    return same[-1].id if same else None
+
+
+def _refuse_changes_after_verdicts(store: Store, existing, p: BootstrapParams, hands: Sequence[str],
+                                   model: int | str | None) -> None:
+    """A round with verdicts keeps the parameters and model its queue was made with: the record must match what
+    the reviewers judged."""
+    changes = _changed_params(existing, p, hands)
+    if model is not None and _known_model_id(store, model) != existing.model_in_id:
+        changes.append(f"--model {model}")
+    if changes:
+        raise PipelineError(f"round {existing.index} already has verdicts, so its parameters stay as they are "
+                            f"({'; '.join(changes)}); finish it and start round {existing.index + 1} with the new "
+                            "values (`mvboot round finish`, then `mvboot round start`)")
+
+
+def _check_views(store: Store, capture_ids: Sequence[int], p: BootstrapParams) -> None:
+    """ValueError when an inlier-view count asks for more views than a capture has."""
+    for cid in capture_ids:
+        cap = store.get_capture(int(cid))
+        p.check_views(len(store.rig(int(cid)).cameras), f"capture {cid} ({cap.name})")
 
 
 def start_round(store: Store, *, round_index: int | None = None, model: int | str | None = None,
@@ -302,7 +370,8 @@ def start_round(store: Store, *, round_index: int | None = None, model: int | st
     """Steps a–d for round `round_index` (default: resume the latest unfinished round, else open the next).
 
     Detects with the round's input model, triangulates per finger, filters, scores, and sets the review queue.
-    Rerunning continues an interrupted detection and recomputes the queue while no verdict exists."""
+    Rerunning continues an interrupted detection and recomputes the queue while no verdict exists. Every
+    parameter is checked before the round is written; a round with verdicts refuses new parameters."""
     latest = store.get_round()
     if round_index is None:
         round_index = latest.index if latest is not None and latest.status not in ("finished",) else (
@@ -310,20 +379,32 @@ def start_round(store: Store, *, round_index: int | None = None, model: int | st
     existing = store.get_round(round_index)
     if existing is not None and existing.status == "finished":
         raise PipelineError(f"round {round_index} is finished; start round {round_index + 1}")
-    if isinstance(params, dict) or params is None:
-        base = existing.params if existing is not None else {}
-        p = BootstrapParams.from_dict({**(base or {}), **(params or {})})
-    else:
-        p = params
+    p = _round_params(existing, params)
+    hands = tuple(hands)
+    reviewed = existing is not None and bool(store.effective_verdicts(existing.id))
+    if reviewed:
+        _refuse_changes_after_verdicts(store, existing, p, hands, model)
     if existing is not None and existing.model_in_id is not None and model is None:
         model_row = store.get_model(int(existing.model_in_id))
     else:
-        model_row = resolve_model(store, model, round_index)
+        model_row = resolve_model(store, model, round_index)  # registers only a checkpoint that loads
     caps = _capture_ids(store, capture_ids)  # validated before the round is written
+    _check_views(store, caps, p)
     rnd = store.add_round(round_index, model_in_id=model_row.id, params=p.to_dict())
+    before = rnd.status
     store.update_round(rnd.id, status="detecting", model_in_id=model_row.id, params={**p.to_dict(),
                                                                                   "hands": list(hands)})
-    reviewed = bool(store.effective_verdicts(rnd.id))
+    try:
+        return _detect_and_queue(store, rnd, model_row, caps, p, hands, reviewed, progress)
+    except Exception as exc:
+        # Not left in 'detecting': the round goes back to where it was, with the error; a rerun resumes.
+        store.update_round(rnd.id, status=before if before != "detecting" else "started",
+                           metrics={"start_error": f"{type(exc).__name__}: {exc}"[:500]})
+        raise
+
+
+def _detect_and_queue(store: Store, rnd, model_row, caps: Sequence[int], p: BootstrapParams,
+                      hands: Sequence[str], reviewed: bool, progress: Progress | None):
     queue: list[tuple[float, int, int, int]] = []  # (score, frame id, hand, triangulation id)
     counts: dict[str, Any] = {"frames": 0, "triangulated": 0, "passed": 0, "rejected_by": {}}
     for cid in caps:
@@ -343,6 +424,9 @@ def start_round(store: Store, *, round_index: int | None = None, model: int | st
             counts["passed"] += int(res.filters.passed.sum())
             for name, ok in res.filters.ok.items():
                 counts["rejected_by"][name] = counts["rejected_by"].get(name, 0) + int((~ok).sum())
+            if res.filters.fingers is not None:  # fingers pre-marked rejected in frames that passed
+                n_flagged = int(res.filters.fingers.flagged[res.filters.passed].sum())
+                counts["fingers_flagged"] = counts.get("fingers_flagged", 0) + n_flagged
             queue += [(float(res.scores[i]), int(det.frame_ids[i]), HANDS.index(hand), tri_ids[i])
                       for i in res.queue]
     if not reviewed:
@@ -366,22 +450,30 @@ def _triangulate_capture(store: Store, model_row, capture_id: int, p: BootstrapP
 
 
 def auto_review(store: Store, round_index: int | None = None, reviewer: str = "auto") -> dict[str, int]:
-    """Verdicts from the filters alone for every open candidate: accept those that passed, reject the rest."""
+    """Verdicts from the filters alone for every open candidate: accept those that passed, reject the rest. An
+    accepted frame's fingers flagged by the per-finger checks (its filter record's "fingers") are rejected, with
+    their reasons, so its labels leave them out."""
     rnd = _open_round(store, round_index)
     open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
     if not open_c:
         return {"accepted": 0, "rejected": 0, "skipped": 0}
     tris = store.get_triangulations(rnd.id, ids=[c.triangulation_id for c in open_c if c.triangulation_id])
     passed = dict(zip(tris.ids.tolist(), tris.passed.tolist(), strict=True))
+    flagged = {int(t): dict(((rec or {}).get("fingers") or {}).get("flagged") or {})
+               for t, rec in zip(tris.ids.tolist(), tris.filters, strict=True)}
     decisions = ["accept" if passed.get(c.triangulation_id, False) else "reject" for c in open_c]
     reasons = ["filters passed" if d == "accept" else "filters failed" for d in decisions]
+    fingers = [(flagged.get(c.triangulation_id) or None) if d == "accept" else None
+               for c, d in zip(open_c, decisions, strict=True)]
     # Re-checked inside the write transaction: a verdict given meanwhile (a person, another run) stands.
-    written = store.add_verdicts([c.id for c in open_c], reviewer, decisions, reasons=reasons, only_open=True)
+    written = store.add_verdicts([c.id for c in open_c], reviewer, decisions, reasons=reasons,
+                                 rejected_fingers=fingers, only_open=True)
     mine = set(written)
-    kept = {v.candidate_id: v.decision for v in store.effective_verdicts(rnd.id) if v.verdict_id in mine}
-    return {"accepted": sum(d == "accept" for d in kept.values()),
-            "rejected": sum(d == "reject" for d in kept.values()),
-            "skipped": len(open_c) - len(written)}
+    kept = {v.candidate_id: v for v in store.effective_verdicts(rnd.id) if v.verdict_id in mine}
+    return {"accepted": sum(v.decision == "accept" for v in kept.values()),
+            "rejected": sum(v.decision == "reject" for v in kept.values()),
+            "skipped": len(open_c) - len(written),
+            "fingers_rejected": sum(len(v.rejected_fingers or {}) for v in kept.values() if v.decision == "accept")}
 
 
 def simulated_review(store: Store, round_index: int | None = None, max_finger_px: float = 6.0,
@@ -426,13 +518,16 @@ def simulated_review(store: Store, round_index: int | None = None, max_finger_px
 
 # -- e. labels and training -----------------------------------------------------------------------------------------
 def build_labels(store: Store, round_index: int | None = None, created_by: str = "bootstrap") -> int:
-    """T_{i+1}: accepted 3D hands reprojected into every view where triangulated, in the image and not occluded;
-    rejected fingers get weight 0. Labels whose verdict no longer stands are retired first (kept, flagged).
+    """T_{i+1}: accepted 3D hands reprojected into every view where triangulated, in the image and not occluded
+    by the body; rejected fingers get weight 0. Each joint's visibility in each view comes from the hand itself
+    (core.visibility: rays against its finger, palm and forearm capsules); hidden joints keep their weight and are
+    stored as not visible. Stored with round_index i, the round that produced them (its triangulations and
+    verdicts). Labels whose verdict no longer stands are retired first (kept, flagged).
     Idempotent. Returns the number of labels (images) written."""
     rnd = _open_round(store, round_index)
     accepted = store.effective_verdicts(rnd.id, decisions=["accept"])
     # A verdict changed since the labels were built (rejected, undone, re-judged): its labels leave training.
-    retired = store.retire_stale_bootstrap_labels(rnd.index + 1, [v.verdict_id for v in accepted])
+    retired = store.retire_stale_bootstrap_labels(rnd.index, [v.verdict_id for v in accepted])
     if retired:
         log.info("round %d: %d labels retired (their verdicts no longer stand)", rnd.index, retired)
     if not accepted:
@@ -451,12 +546,13 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
             continue
         idx = np.array([i for _, i in sel])
         rej = np.array([[name in (v.rejected_fingers or {}) for name in FINGER_NAMES] for v, _ in sel])
-        body = None
-        if cap.kind != "synthetic":
-            body = _bodies_on_grid(store, int(cid), tris.frame_ids[idx])
-        occ = occlusion_by_body(rig, tris.points[idx], body, "right", float(cap.unit_m or 0.01), params)
+        body = _bodies_on_grid(store, int(cid), tris.frame_ids[idx])
+        # The synthetic renderer draws the forearm but no torso or head: only its elbows take part there.
+        torso = None if cap.kind == "synthetic" else body
+        occ = occlusion_by_body(rig, tris.points[idx], torso, "right", float(cap.unit_m or 0.01), params)
         keep = finger_mask(rej) & supported_joints(tris.inliers[idx], params.min_label_inliers)
-        kp, w, vis = reprojected_labels(rig, tris.points[idx], occ, keep)
+        hidden = self_occlusion(rig, tris.points[idx], elbows_from_body(body, tris.hands[idx]))
+        kp, w, vis = reprojected_labels(rig, tris.points[idx], occ, keep, hidden)
         rows = _grid_rows(grid, tris.frame_ids[idx])
         img = grid.image_ids[rows]  # (n, V)
         use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)
@@ -465,22 +561,31 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
         if not len(fi):
             continue
         store.add_labels(img[fi, vi], kp[fi, vi], w[fi, vi], vis[fi, vi], source="bootstrap",
-                         round_index=rnd.index + 1, triangulation_ids=[int(tris.ids[idx[f]]) for f in fi],
+                         round_index=rnd.index, triangulation_ids=[int(tris.ids[idx[f]]) for f in fi],
                          verdict_ids=[sel[f][0].verdict_id for f in fi], created_by=created_by,
                          hands=[int(tris.hands[idx[f]]) for f in fi])
         total += len(fi)
     return total
 
 
-def samples_from_labels(labels) -> list[Sample]:
-    """core.train samples from the store's LabelArrays."""
+def samples_from_labels(labels, occluded_weight: float = 1.0) -> list[Sample]:
+    """core.train samples from the store's LabelArrays. The loss mask is the label's weight (0 = missing: not
+    triangulated, rejected, outside the image, behind the body), × `occluded_weight` on labelled joints stored as
+    not visible — 1 by default: the detector learns to place hidden joints too, as T0's singles teach it
+    (core.train.load_singles). The visibility travels in `meta["visible"]`."""
+    if not occluded_weight >= 0:
+        raise ValueError(f"occluded_weight {occluded_weight}: must be a number >= 0")
     out = []
     for i in range(len(labels.label_ids)):
         kp = np.where(labels.weight[i][:, None] > 0, labels.keypoints[i], np.nan)
         if not np.isfinite(kp).any():
             continue
-        out.append(Sample(labels.paths[i], kp, labels.weight[i], hand=HANDS[int(labels.hands[i])],
-                          meta={"label_id": int(labels.label_ids[i]), "source": labels.sources[i]}))
+        vis = np.asarray(labels.visible[i], bool)
+        w = np.where(vis, 1.0, float(occluded_weight)) * labels.weight[i]
+        if not (w > 0).any():
+            continue
+        out.append(Sample(labels.paths[i], kp, w, hand=HANDS[int(labels.hands[i])],
+                          meta={"label_id": int(labels.label_ids[i]), "source": labels.sources[i], "visible": vis}))
     return out
 
 
@@ -493,15 +598,40 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
                  config: TrainConfig | None = None, progress: Progress | None = None,
                  eval_capture_ids: Sequence[int] | None = None, max_samples: int | None = None):
     """Step e: build T_{i+1} and train d_{i+1} on T0 ∪ T_{i+1}, fine-tuning from d_i. The round is finished only
-    when training succeeded; a failure leaves it in review with the error recorded and d_i still in use."""
+    when training succeeded; a failure leaves it in review with the error recorded and d_i still in use.
+
+    One finish per round at a time (a lock row in the store; a second is refused). Training images that are missing
+    or cannot be decoded are marked in the store, counted in the round's `counts` and left out."""
+    _check_epochs(config.epochs if config is not None else epochs)
     rnd = _open_round(store, round_index)
     if rnd.status == "finished":
+        return rnd
+    from app.locks import LockHeld, store_lock
+
+    try:
+        with store_lock(store, f"round_finish:{rnd.index}", f"`round finish` of round {rnd.index}"):
+            return _finish_locked(store, rnd.index, epochs=epochs, out_dir=out_dir, config=config,
+                                  progress=progress, eval_capture_ids=eval_capture_ids, max_samples=max_samples)
+    except LockHeld as exc:
+        raise PipelineError(str(exc)) from None
+
+
+def _check_epochs(epochs) -> None:
+    if isinstance(epochs, bool) or not isinstance(epochs, int | np.integer) or epochs < 1:
+        raise PipelineError(f"--epochs {epochs}: must be a whole number of at least 1")
+
+
+def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str | Path | None,
+                   config: TrainConfig | None, progress: Progress | None, eval_capture_ids: Sequence[int] | None,
+                   max_samples: int | None):
+    rnd = _open_round(store, round_index)
+    if rnd.status == "finished":  # finished by another process while this one waited
         return rnd
     open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
     n_labels = build_labels(store, rnd.index)
     model_in = store.get_model(int(rnd.model_in_id))
-    labels = store.training_labels(rounds=[rnd.index + 1], manual=True)
-    samples = samples_from_labels(labels)
+    labels = store.training_labels(rounds=[rnd.index], manual=True)  # T_{i+1}: the labels round i produced
+    samples, n_unreadable = _readable_samples(store, samples_from_labels(labels), labels)
     if max_samples is not None and len(samples) > max_samples:
         keep = np.random.default_rng(rnd.index).choice(len(samples), max_samples, replace=False)
         samples = [samples[i] for i in np.sort(keep)]
@@ -515,7 +645,9 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
     out = out_dir / f"{tag}-d{rnd.index + 1}.pt"
     cfg = config or default_train_config(epochs, arch=model_in.architecture)
     store.update_round(rnd.id, status="training", counts={"labels": n_labels, "train_samples": len(samples),
-                                                           "open_candidates": len(open_c)})
+                                                           "open_candidates": len(open_c),
+                                                           "unreadable_images": n_unreadable})
+    resume = out.exists() and _resumable(out, cfg, len(samples))
 
     def on_train(info: dict) -> None:
         if progress and info.get("kind") == "step":
@@ -525,14 +657,16 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
 
     t0 = time.time()
     try:
-        summary = train(samples, out, cfg, init=model_in.path, resume=out.exists(), progress=on_train,
-                        overwrite=not out.exists())
+        summary = train(samples, out, cfg, init=model_in.path, resume=resume, progress=on_train,
+                        overwrite=not resume)
     except Exception as exc:
+        if isinstance(exc, ImageReadError):  # unreadable since the check: marked, so a rerun leaves it out
+            _mark_unreadable(store, labels, exc.path, "missing" if exc.missing else "corrupt", str(exc))
         store.update_round(rnd.id, status="review", metrics={"train_error": f"{type(exc).__name__}: {exc}"})
         raise
     model_out = store.add_model(f"{Path(out).stem}-r{rnd.index}", path=str(out.resolve()),
                                 architecture=model_in.architecture, parent_id=model_in.id,
-                                training_set={"T0": "manual labels", "bootstrap_round": rnd.index + 1,
+                                training_set={"T0": "manual labels", "bootstrap_round": rnd.index,
                                               "samples": len(samples)},
                                 metrics={"train": _small(summary)})
     metrics: dict[str, Any] = {"train_seconds": round(time.time() - t0, 1)}
@@ -546,7 +680,51 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
         n_left = sum(len(v) for v in used.values())
         metrics["pck_measured_on"] = (f"ground-truth views of capture(s) {', '.join(str(c) for c in eval_capture_ids)}"
                                       f" without the {n_left} frame(s) labelled for training")
-    return store.update_round(rnd.id, status="finished", model_out_id=model_out.id, metrics=metrics)
+    # Replaces the metrics (not merged): a train_error of an earlier failed try does not describe this round.
+    earlier = {k: v for k, v in (store.get_round(rnd.index).metrics or {}).items() if k != "train_error"}
+    return store.update_round(rnd.id, status="finished", model_out_id=model_out.id, metrics={**earlier, **metrics},
+                              merge=False)
+
+
+def _readable_samples(store: Store, samples: list[Sample], labels) -> tuple[list[Sample], int]:
+    """The samples whose image decodes, and the number of images left out. Each missing or corrupt image is marked
+    in the store (so later label queries skip it) and warned about once, as detection does."""
+    problems: dict[str, tuple[str, str] | None] = {}
+    for s in samples:
+        path = str(s.image)
+        if path not in problems:
+            problems[path] = image_problem(path)
+            if problems[path] is not None:
+                status, why = problems[path]
+                _mark_unreadable(store, labels, path, status, f"{why} when training")
+    return [s for s in samples if problems[str(s.image)] is None], sum(p is not None for p in problems.values())
+
+
+def _mark_unreadable(store: Store, labels, path: str | None, status: str, message: str) -> None:
+    ids = {p: int(i) for p, i in zip(labels.paths, labels.image_ids, strict=True)}
+    if path is None or path not in ids:
+        return
+    log.warning("training image %s is %s (%s); left out", path, status, message)
+    store.mark_image(ids[path], status, message)
+
+
+def _resumable(out: Path, cfg: TrainConfig, n_samples: int) -> bool:
+    """Whether the checkpoint at `out` is a run of this very training set (seed and sample count); one of another
+    set (images left out since, a changed --max-samples) cannot be resumed and is trained afresh."""
+    from core.detector.checkpoint import load_raw
+    from core.train import split_indices
+
+    try:
+        state = load_raw(out).get("train_state") or {}
+    except ValueError as exc:
+        log.warning("%s; training afresh", exc)
+        return False
+    n_train = len(split_indices(n_samples, cfg.val_fraction, cfg.seed)[0])
+    if state.get("seed") == cfg.seed and state.get("n_train") == n_train:
+        return True
+    log.warning("%s was trained on %s samples (seed %s), not %d (seed %d); training afresh", out,
+                state.get("n_train"), state.get("seed"), n_train, cfg.seed)
+    return False
 
 
 def _labelled_frames(store: Store, image_ids, capture_ids: Sequence[int]) -> dict[int, set[int]]:

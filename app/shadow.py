@@ -73,7 +73,7 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
 
     rnd = _open_round(store, round_index)
     report: dict[str, Any] = {"round": rnd.index}
-    labels = store.training_labels(rounds=[rnd.index + 1], manual=False)
+    labels = store.training_labels(rounds=[rnd.index], manual=False)
     errs, rel, n_false, n_tri, pck_hits, pck_total, widths, views, n_points = [], [], 0, 0, 0, 0, [], 0, 0
     queued = {int(c.triangulation_id) for c in store.candidates(rnd.id) if c.triangulation_id is not None}
     q_false = q_tri = 0

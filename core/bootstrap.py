@@ -23,6 +23,7 @@ import numpy as np
 
 from core.camera import Rig
 from core.crop import metric_boxes
+from core.finger_checks import FingerFlags, check_fingers
 from core.skeleton import BONES, FINGERS, NUM_KEYPOINTS, bones_over_limit
 from core.triangulate import Triangulation, triangulate
 
@@ -36,9 +37,93 @@ HANDS = ("right", "left")
 FOREARM_EXTENSION = 0.15  # hand centre beyond the wrist, × forearm length (paper §4)
 
 
+@dataclass(frozen=True)
+class Bound:
+    """The allowed values of one numeric setting: its type, a closed or open range, and a unit for messages."""
+
+    kind: type  # int or float
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    unit: str = ""
+
+    def describe(self) -> str:
+        def num(x: float) -> str:
+            return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+
+        what = "an integer" if self.kind is int else "a finite number"
+        if self.lo is not None and self.hi is not None:
+            rng = f" in {'(' if self.lo_open else '['}{num(self.lo)}, {num(self.hi)}{')' if self.hi_open else ']'}"
+        elif self.lo is not None:
+            rng = f" {'>' if self.lo_open else '>='} {num(self.lo)}"
+        elif self.hi is not None:
+            rng = f" {'<' if self.hi_open else '<='} {num(self.hi)}"
+        else:
+            rng = ""
+        return what + rng + (f" {self.unit}" if self.unit else "")
+
+    def problem(self, value: Any) -> str | None:
+        """None when `value` is allowed, else what is wrong with it ("must be ...")."""
+        if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+            return f"must be {self.describe()}"
+        v = float(value)
+        if not math.isfinite(v) or (self.kind is int and v != int(v)):
+            return f"must be {self.describe()}"
+        if self.lo is not None and (v <= self.lo if self.lo_open else v < self.lo):
+            return f"must be {self.describe()}"
+        if self.hi is not None and (v >= self.hi if self.hi_open else v > self.hi):
+            return f"must be {self.describe()}"
+        return None
+
+    def parse(self, text: str) -> int | float:
+        """`text` as a value of this bound (a command-line value); ValueError("TEXT: must be ...") otherwise."""
+        try:
+            value: int | float = float(text) if self.kind is float else int(text)
+        except ValueError:
+            value = math.nan
+        why = self.problem(value)
+        if why:
+            raise ValueError(f"{text!r}: {why}")
+        return value
+
+
+# Allowed ranges of BootstrapParams' numeric fields: wide enough for any rig and capture, narrow enough that a typo
+# (a sign, a missing decimal point, 1e12) is refused before a round stores it.
+PARAM_BOUNDS: dict[str, Bound] = {
+    "conf_threshold": Bound(float, 0.0, 1.0),
+    "sigma": Bound(float, 0.0, 1000.0, lo_open=True, unit="px"),
+    "min_inliers": Bound(int, 2, 10_000),
+    "min_avg_inliers": Bound(float, 0.0, 10_000.0),
+    "max_avg_reproj_px": Bound(float, 0.0, 1000.0, lo_open=True, unit="px"),
+    "min_keypoints": Bound(int, 0, NUM_KEYPOINTS),
+    "velocity_factor": Bound(float, 0.0, 1000.0, lo_open=True),
+    "velocity_floor_m": Bound(float, 0.0, 10.0, unit="m"),
+    "body_radius_m": Bound(float, 0.0, 2.0, unit="m"),
+    "limb_radius_m": Bound(float, 0.0, 2.0, unit="m"),
+    "max_occluded_fraction": Bound(float, 0.0, 1.0),
+    "max_behind_wrist": Bound(float, 0.0, 100.0),
+    "min_label_inliers": Bound(int, 0, 10_000),
+    "hand_size_m": Bound(float, 0.0, 1.0, lo_open=True, unit="m"),
+    "crop_scale": Bound(float, 0.0, 20.0, lo_open=True),
+    "window": Bound(int, 1, 1_000_000, unit="frames"),
+    "n_best": Bound(int, 1, 1_000_000, unit="frames"),
+    "fps": Bound(float, 0.0, 10_000.0, lo_open=True),
+}
+GROUPS = ("fingers", "points")
+
+
+def param_flag(name: str) -> str:
+    """The command-line spelling of a round parameter: n_best -> --n-best."""
+    return "--" + name.replace("_", "-")
+
+
 @dataclass
 class BootstrapParams:
-    """Every knob of one round; stored with the round so it can be audited and rerun."""
+    """Every knob of one round; stored with the round so it can be audited and rerun.
+
+    Checked on construction: a value out of range (PARAM_BOUNDS) raises ValueError naming the flag, the value and
+    the allowed range, so nothing out of range is ever stored with a round."""
 
     conf_threshold: float = 0.2  # λ
     sigma: float = 4.0  # px, RANSAC inlier threshold
@@ -66,13 +151,38 @@ class BootstrapParams:
     n_best: int | None = None  # N; default 100 per 3 minutes of video
     fps: float = 30.0
 
+    def __post_init__(self) -> None:
+        for name, bound in PARAM_BOUNDS.items():
+            value = getattr(self, name)
+            if value is None and name == "n_best":
+                continue
+            why = bound.problem(value)
+            if why:
+                raise ValueError(f"{param_flag(name)} {value!r}: {why}")
+            setattr(self, name, bound.kind(value))  # 5.0 -> 5 for integer fields, numpy scalars -> Python
+        if self.groups not in GROUPS:
+            raise ValueError(f"--groups {self.groups!r}: must be one of {', '.join(GROUPS)}")
+        if not isinstance(self.body_occlusion, bool | np.bool_):
+            raise ValueError(f"--body-occlusion {self.body_occlusion!r}: must be true or false")
+        self.body_occlusion = bool(self.body_occlusion)
+
+    def check_views(self, n_views: int, capture: str = "the capture") -> None:
+        """ValueError when a count of inlier views exceeds the views `capture` has (no frame could ever pass)."""
+        for name in ("min_inliers", "min_label_inliers"):
+            value = getattr(self, name)
+            if value > n_views:
+                raise ValueError(f"{param_flag(name)} {value}: {capture} has {n_views} views; "
+                                 f"use at most {n_views}")
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> BootstrapParams:
+        """From stored params; unknown keys are ignored, and None (how JSON keeps a non-finite number) means the
+        default, so a round stored with a bad value can be rerun."""
         known = {f for f in cls.__dataclass_fields__}
-        return cls(**{k: v for k, v in (d or {}).items() if k in known})
+        return cls(**{k: v for k, v in (d or {}).items() if k in known and (v is not None or k == "n_best")})
 
     def n_best_for(self, n_frames: int) -> int:
         if self.n_best is not None:
@@ -168,9 +278,12 @@ class FrameFilters:
     ok: dict[str, np.ndarray]
     value: dict[str, np.ndarray]
     reason: dict[str, list[str]] = field(default_factory=dict)
+    # Per finger (core.finger_checks): flagged fingers are pre-marked rejected, they do not fail the frame.
+    fingers: FingerFlags | None = None
 
     def as_records(self) -> list[dict[str, dict[str, Any]]]:
-        """One {filter: {"ok", "value", "reason"}} dict per frame (what the store keeps)."""
+        """One {filter: {"ok", "value", "reason"}} dict per frame (what the store keeps); with per-finger checks
+        also "fingers": {"ok", "value" (fingers flagged), "reason", "flagged" {finger name: reason}}."""
         F = len(self.passed)
         out = []
         for f in range(F):
@@ -179,6 +292,8 @@ class FrameFilters:
                 v = float(self.value[name][f])
                 rec[name] = {"ok": bool(self.ok[name][f]), "value": None if not math.isfinite(v) else v,
                              "reason": self.reason[name][f]}
+            if self.fingers is not None:
+                rec["fingers"] = self.fingers.record(f)
             out.append(rec)
         return out
 
@@ -283,7 +398,8 @@ def joints_behind_wrist(points3d: np.ndarray) -> np.ndarray:
 
 def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: BootstrapParams, unit_m: float,
                   occluded: np.ndarray | None = None) -> FrameFilters:
-    """The paper's heuristics (§3.2, §6.1) per frame, each with its value and a readable reason."""
+    """The paper's heuristics (§3.2, §6.1) per frame, each with its value and a readable reason, and the
+    per-finger checks (core.finger_checks), which flag fingers without failing the frame."""
     F = tri.points3d.shape[0]
     valid = tri.valid
     n_valid = valid.sum(axis=1)
@@ -332,7 +448,7 @@ def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: Bootstr
     for name in ok:
         reason[name] = ["" if good else text for good, text in zip(ok[name], reason[name], strict=True)]
     passed = np.logical_and.reduce([ok[k] for k in ok])
-    return FrameFilters(passed=passed, ok=ok, value=value, reason=reason)
+    return FrameFilters(passed=passed, ok=ok, value=value, reason=reason, fingers=check_fingers(tri.points3d))
 
 
 # -- d. scoring and selection -----------------------------------------------------------------------------------------
@@ -376,10 +492,13 @@ def supported_joints(inliers: np.ndarray, min_views: int) -> np.ndarray:
 
 
 def reprojected_labels(rig: Rig, points3d: np.ndarray, occluded: np.ndarray | None = None,
-                       keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       keep: np.ndarray | None = None, hidden: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Training labels from accepted 3D hands (N, 21, 3): keypoints (N, V, 21, 2) in every view, weights (N, V, 21)
-    1 where the joint was triangulated, kept (`keep` (N, 21)), inside the image and not occluded (N, V, 21),
-    and visibility (N, V, 21) = not occluded."""
+    1 where the joint was triangulated, kept (`keep` (N, 21)), inside the image and not occluded by the body
+    (`occluded` (N, V, 21)), and visibility (N, V, 21): weighted and not hidden by the hand itself (`hidden`
+    (N, V, 21), core.visibility.self_occlusion). A self-occluded joint keeps its weight (the paper labels the
+    views where a joint is hidden: that is what bootstrapping is for) and is stored as not visible."""
     X = np.asarray(points3d, dtype=np.float64)
     N = len(X)
     V = len(rig)
@@ -388,8 +507,9 @@ def reprojected_labels(rig: Rig, points3d: np.ndarray, occluded: np.ndarray | No
     occ = np.zeros((N, V, NUM_KEYPOINTS), bool) if occluded is None else np.asarray(occluded, bool)
     k = np.ones((N, NUM_KEYPOINTS), bool) if keep is None else np.asarray(keep, bool)
     w = valid & k[:, None, :] & rig.in_image(kp) & ~occ
+    vis = w if hidden is None else w & ~np.asarray(hidden, bool)
     kp = np.where(valid[..., None], kp, np.nan)
-    return kp, w.astype(np.float32), ~occ
+    return kp, w.astype(np.float32), vis
 
 
 # -- the round, on arrays ---------------------------------------------------------------------------------------------

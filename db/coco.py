@@ -10,11 +10,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from core.formats.atomic import write_bytes
 from core.formats.coco import CocoItem, read_coco, write_coco
 from db.panoptic import CaptureImportError, probe_image
 from db.store import Store
 
 HANDS = ("right", "left")
+MAX_CROP_SIZE = 4096  # px: a crop side beyond this is a typo (100000 px would take 28 GiB per crop)
 
 
 def bootstrap_rounds(store: Store) -> list[int]:
@@ -32,6 +34,7 @@ def export_training_coco(store: Store, out_dir: str | Path, *, rounds: Sequence[
     `out_dir/images/{label_id:08d}.jpg` and the keypoints are in crop pixels. Returns counts."""
     from core.crop import crop_images, crop_matrices, image_to_crop, training_boxes
 
+    check_crop_size(crop_size)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rounds = bootstrap_rounds(store) if rounds is None else list(rounds)
@@ -54,18 +57,31 @@ def export_training_coco(store: Store, out_dir: str | Path, *, rounds: Sequence[
                 skipped += 1
                 continue
             box = training_boxes(kp[None], scale=crop_scale)
-            size = int(crop_size or max(8, round(box[0, 2])))
+            size = int(crop_size or min(MAX_CROP_SIZE, max(8, round(box[0, 2]))))
             M = crop_matrices(box, size)
             crop = crop_images([im], M, size)[0]
             kp = image_to_crop(kp[None], M)[0]
             name = f"images/{int(labels.label_ids[i]):08d}.jpg"
-            cv2.imwrite(str(out / name), crop, [cv2.IMWRITE_JPEG_QUALITY, 95])
+            write_bytes(out / name, _jpeg(crop))
             w = h = size
         items.append(CocoItem(name, w, h, kp, labels.visible[i].astype(bool), hand, labels.weight[i]))
     info = {"description": "mvboot training labels", "rounds": rounds, "manual": manual, "crops": crops}
     write_coco(out / "annotations.json", items, info)
     return {"annotations": len(items), "images": len({it.file_name for it in items}), "skipped": skipped,
             "rounds": rounds, "path": str(out / "annotations.json")}
+
+
+def check_crop_size(crop_size: int | None) -> None:
+    """ValueError naming --crop-size unless it is None (native size) or 8..MAX_CROP_SIZE px."""
+    if crop_size is not None and not 8 <= int(crop_size) <= MAX_CROP_SIZE:
+        raise ValueError(f"--crop-size {crop_size}: must be 0 (native size) or 8 to {MAX_CROP_SIZE} px")
+
+
+def _jpeg(image_bgr: np.ndarray) -> bytes:
+    ok, enc = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    if not ok:
+        raise ValueError(f"cannot encode a {image_bgr.shape} crop as JPEG")
+    return enc.tobytes()
 
 
 def export_detections_openpose(store: Store, model_id: int, capture_id: int, out_dir: str | Path) -> dict:

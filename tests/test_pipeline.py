@@ -58,7 +58,7 @@ def test_round_queue_review_labels_and_training(world, tmp_path):
         assert out["accepted"] == len(cands)
         n = pipeline.build_labels(store)
         assert n > 0 and pipeline.build_labels(store) == n  # idempotent
-        labels = store.training_labels(rounds=[1], manual=False)
+        labels = store.training_labels(rounds=[0], manual=False)
         grid = store.image_grid(cid)
         pos = {int(i): (f, v) for (f, v), i in np.ndenumerate(grid.image_ids)}
         errs = []
@@ -93,7 +93,7 @@ def test_label_support_gate_drops_weakly_supported_joints(world, tmp_path):
                                                                  "min_label_inliers": 6})
         pipeline.auto_review(store)
         assert pipeline.build_labels(store) > 0
-        labels = store.training_labels(rounds=[1], manual=False)
+        labels = store.training_labels(rounds=[0], manual=False)
         tris = store.get_triangulations(rnd.id, ids=sorted({int(t) for t in labels.triangulation_ids}))
         support = tris.inliers.sum(axis=1)  # (N, 21) inlier views per joint
         row = {int(t): i for i, t in enumerate(tris.ids)}
@@ -325,11 +325,11 @@ def test_a_verdict_changed_after_labels_were_built_retires_its_labels(world, tmp
         n = pipeline.build_labels(store, rnd.index)
         accepted = store.effective_verdicts(rnd.id, decisions=["accept"])
         assert n > 0 and len(accepted) >= 2
-        before = len(store.training_labels(rounds=[rnd.index + 1], manual=False).label_ids)
+        before = len(store.training_labels(rounds=[rnd.index], manual=False).label_ids)
         changed = accepted[0]
         store.add_verdict(changed.candidate_id, "person", "reject", reason="two fingers on one")
         assert pipeline.build_labels(store, rnd.index) < n  # the rejected frame is no longer labelled
-        live = store.training_labels(rounds=[rnd.index + 1], manual=False)
+        live = store.training_labels(rounds=[rnd.index], manual=False)
         assert len(live.label_ids) < before
         with store.session() as s:  # kept, flagged, with the reason; nothing deleted
             from sqlalchemy import select

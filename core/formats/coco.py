@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.formats.atomic import write_json
 from core.skeleton import BONES, KEYPOINT_NAMES
 
 CATEGORY = {"id": 1, "name": "hand", "supercategory": "hand", "keypoints": list(KEYPOINT_NAMES),
@@ -86,7 +87,7 @@ def build_coco(items: list[CocoItem], info: dict | None = None) -> dict:
 
 def write_coco(path: str | Path, items: list[CocoItem], info: dict | None = None) -> Path:
     path = Path(path)
-    path.write_text(json.dumps(build_coco(items, info)))
+    write_json(path, build_coco(items, info))
     return path
 
 
@@ -97,6 +98,8 @@ def read_coco(path: str | Path) -> list[CocoItem]:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not readable JSON: {exc}") from None
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply to read") from None
     if not isinstance(data, dict) or not isinstance(data.get("images"), list) \
             or not isinstance(data.get("annotations"), list):
         raise ValueError(f"{path}: a COCO file needs 'images' and 'annotations' lists")

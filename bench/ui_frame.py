@@ -12,7 +12,8 @@ Measured per frame, same process, same candidates:
   render (the background prefetch has drawn and encoded it while the reviewer looked at the previous frame) and
   count the queue.
 With --browser: the same store served to headless Debian chromium; key press (Y) → next frame's grid in the DOM,
-median over the frames (software WebGL on this machine, so an upper bound); --screenshot saves the Verify view.
+for every frame of the queue, median and max (software WebGL on this machine, so an upper bound); --screenshot
+saves the Verify view.
 """
 
 from __future__ import annotations
@@ -91,12 +92,12 @@ def main() -> int:
     print(f"  claim + load + render + counts (warm)  {med(claim):7.1f} ms   target <= 50 ms: "
           f"{'OK' if med(claim) <= 50 else 'MISSED'}")
     if a.browser or a.screenshot:
-        browser_bench(db, cap, a.screenshot, len(frames))
+        browser_bench(db, cap, a.screenshot)
     store.close()
     return 0
 
 
-def browser_bench(db: Path, cap: Path, screenshot: str | None, n: int) -> None:
+def browser_bench(db: Path, cap: Path, screenshot: str | None) -> None:
     import socket
 
     from playwright.sync_api import sync_playwright
@@ -120,18 +121,20 @@ def browser_bench(db: Path, cap: Path, screenshot: str | None, n: int) -> None:
             page.wait_for_selector("#mvb-grid[data-candidate]", timeout=60_000)
             page.wait_for_timeout(1500)
             lat = []
-            for _ in range(max(1, n - 2)):
+            while True:  # the whole queue, first frame to last (the first press found the slow paths)
                 before = page.locator("#mvb-grid").get_attribute("data-candidate")
+                if before == "none":
+                    break
+                page.wait_for_timeout(300)  # a person looks at the frame first
                 t = time.perf_counter()
                 page.keyboard.press("y")
                 page.wait_for_function("b => document.querySelector('#mvb-grid').dataset.candidate !== b",
                                        arg=before, timeout=20_000)
-                page.locator("#mvb-grid img").last.wait_for(state="visible")
                 lat.append(time.perf_counter() - t)
-                page.wait_for_timeout(300)
             srv = [t["total_ms"] for t in ui.app.timings[1:]]
             print(f"  browser: key -> next frame (V grid in the DOM), headless chromium, software WebGL: median "
-                  f"{med(lat):.3f} s, max {max(lat):.3f} s over {len(lat)} presses (target <= 1 s)")
+                  f"{med(lat):.3f} s, max {max(lat):.3f} s over the whole queue, {len(lat)} presses "
+                  f"(targets: median <= 0.5 s, max <= 1 s)\n  per press: {', '.join(f'{x:.2f}' for x in lat)}")
             print(f"  server, per keypress in the running UI (claim, load, prefetched render, push): median "
                   f"{med(srv):.1f} ms")
             if screenshot:

@@ -1,5 +1,7 @@
 """The Dashboard: rounds, label counts by source, PCK per round (a plot), mean residual per camera with a
-calibration-fault flag, and the paper's Section 5 prediction for this rig and detector (core.theory.predict)."""
+calibration-fault flag, the paper's Section 5 prediction for this rig and detector (core.theory.predict), and
+beside its FDR the rates the reviewers observed in the round (their verdicts are the only truth a real capture
+has)."""
 
 from __future__ import annotations
 
@@ -85,7 +87,7 @@ def dashboard_html(app) -> str:
     by_src: dict[str, int] = {}
     for lb in st["labels"]:
         if not lb["superseded"]:
-            key = lb["source"] + ("" if lb["round_index"] is None else f" (T{lb['round_index']})")
+            key = lb["source"] + ("" if lb["round_index"] is None else f" (round {lb['round_index']})")
             by_src[key] = by_src.get(key, 0) + lb["count"]
     parts.append("<b>Labels</b>: " + (html.escape(", ".join(f"{k}: {v}" for k, v in by_src.items())) or "none")
                  + "<br>")
@@ -114,16 +116,19 @@ def dashboard_html(app) -> str:
                 parts.append(f"<span id='mvb-calib-flag' style='color:#ff6b6b'>⚠ likely calibration fault: "
                              f"{html.escape(', '.join(cr['flagged']))} (residual > {FAULT_FACTOR}× the rig's median "
                              f"{cr['overall']:.1f} px)</span><br>")
-        parts.append(prediction_html(app, rnd, caps[0] if caps else None))
+        pred = prediction(app, rnd, caps[0] if caps else None)
+        parts.append(prediction_html(pred))
+        parts.append(observed_html(rnd.index, observed_rates(store, rnd.id), pred))
     parts.append("</div>")
     return "".join(parts)
 
 
-def prediction_html(app, rnd, capture_id: int | None) -> str:
+def prediction(app, rnd, capture_id: int | None) -> dict | None:
+    """Section 5 for this round: {V, width, source, rows: [(PCK, {ft, tp_point, ..., fdr})], pck_known}."""
     from core.theory import predict
 
     if capture_id is None:
-        return ""
+        return None
     cap = app.capture(capture_id)
     V = len(cap.rig)
     tris = app.store.get_triangulations(rnd.id, capture_id=capture_id, passed_only=True)
@@ -140,13 +145,60 @@ def prediction_html(app, rnd, capture_id: int | None) -> str:
     prev = [r for r in app.store.rounds() if pck_of(r.metrics, "pck_after") is not None]
     pck_known = pck_of(rnd.metrics, "pck_before") or (pck_of(prev[-1].metrics, "pck_after") if prev else None)
     pcks = [pck_known] if pck_known is not None else [0.3, 0.5, 0.7]
-    rows = []
-    for p in pcks:
-        pr = predict(V, 3, p, sigma=4.0, width=width, keypoints=21).as_dict()
-        rows.append("<tr>" + f"<td>{p:.2f}</td>" + "".join(
-            f"<td>{v:.3g}</td>" for v in pr.values()) + "</tr>")
-        keys = list(pr)
-    head = "".join(f"<th>{k}</th>" for k in keys)
+    rows = [(p, predict(V, 3, p, sigma=4.0, width=width, keypoints=21).as_dict()) for p in pcks]
     src = "the round's detector" if pck_known is not None else "assumed PCK values (no evaluation yet)"
-    return (f"<b>Section 5 prediction</b> (V = {V}, n = 3, σ = 4 px, crop width {width:.0f} px, {src})"
-            f"<table style='width:100%;font-size:11px'><tr><th>PCK</th>{head}</tr>{''.join(rows)}</table>")
+    return {"V": V, "width": width, "source": src, "rows": rows, "pck_known": pck_known}
+
+
+def prediction_html(pred: dict | None) -> str:
+    if pred is None:
+        return ""
+    keys = list(pred["rows"][0][1])
+    head = "".join(f"<th>{k}</th>" for k in keys)
+    rows = "".join("<tr>" + f"<td>{p:.2f}</td>" + "".join(f"<td>{v:.3g}</td>" for v in pr.values()) + "</tr>"
+                   for p, pr in pred["rows"])
+    return (f"<b>Section 5 prediction</b> (V = {pred['V']}, n = 3, σ = 4 px, crop width {pred['width']:.0f} px, "
+            f"{pred['source']})<table style='width:100%;font-size:11px'><tr><th>PCK</th>{head}</tr>{rows}</table>")
+
+
+def observed_rates(store, round_id: int) -> dict[str, int]:
+    """What the reviewers found in the round's queue (standing verdicts; skips are not judgements): frames judged,
+    frames rejected, frames found wrong (rejected, or accepted with a finger rejected), and fingers rejected of
+    the fingers judged (a rejected frame counts all its fingers)."""
+    from core.skeleton import FINGER_NAMES
+
+    judged = store.effective_verdicts(round_id, ("accept", "reject"))
+    rejected = sum(v.decision == "reject" for v in judged)
+    part = [v for v in judged if v.decision == "accept" and v.rejected_fingers]
+    fingers = len(FINGER_NAMES)
+    return {"judged": len(judged), "rejected": rejected, "frames_wrong": rejected + len(part),
+            "fingers_rejected": rejected * fingers + sum(len(v.rejected_fingers) for v in part),
+            "fingers_judged": len(judged) * fingers}
+
+
+def _share(k: int, n: int) -> str:
+    return f"{k} of {n} ({100.0 * k / n:.0f}%)" if n else f"{k} of 0 (–)"
+
+
+def observed_html(round_index: int, obs: dict[str, int], pred: dict | None) -> str:
+    """The observed rates beside the theory's predicted FDR, each labelled with what it is."""
+    if pred is None:
+        fdr = "–"
+    elif pred["pck_known"] is not None:
+        fdr = f"{pred['rows'][0][1]['fdr']:.3g} (PCK {pred['pck_known']:.2f})"
+    else:
+        fdr = " / ".join(f"{pr['fdr']:.3g}" for _, pr in pred["rows"]) + " (PCK " + " / ".join(
+            f"{p:.1f}" for p, _ in pred["rows"]) + ", assumed)"
+    rows = [
+        ("observed: frames the reviewers rejected", _share(obs["rejected"], obs["judged"])),
+        ("observed: frames found wrong (rejected, or a finger rejected) — the reviewers' FDR",
+         _share(obs["frames_wrong"], obs["judged"])),
+        ("observed: fingers rejected (a rejected frame counts 5)",
+         _share(obs["fingers_rejected"], obs["fingers_judged"])),
+        ("predicted FDR (Section 5 theory): frames with a false keypoint", fdr),
+    ]
+    body = "".join(f"<tr><td>{html.escape(k)}</td><td style='text-align:right'>{html.escape(v)}</td></tr>"
+                   for k, v in rows)
+    return (f"<b>False discoveries, round {round_index}</b> (observed = the reviewers' standing verdicts on the "
+            "queue, skips left out; a real capture has no other truth)"
+            f"<table id='mvb-observed-fdr' style='width:100%;font-size:11px'>{body}</table>")

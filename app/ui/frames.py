@@ -29,6 +29,9 @@ TILE = 144
 INLIER_RGB = (40, 200, 70)
 OUTLIER_RGB = (90, 90, 90)
 BACKGROUND = (32, 32, 32)
+ZOOM_MIN, ZOOM_MAX = 480, 960  # side (px) of an enlarged view: its crop at native resolution, within these bounds
+# A view's residual against the round's inlier threshold σ: within σ, within 2σ, beyond; no residual.
+RESIDUAL_CSS = {"ok": "#28c846", "warn": "#f0a020", "bad": "#ff4d4d", "none": "#555"}
 
 
 _REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
@@ -119,9 +122,38 @@ def to_tile(points: np.ndarray, M: np.ndarray) -> np.ndarray:
 _KCOLS = [tuple(int(c) for c in col) for col in keypoint_colors()]
 
 
-def draw_skeleton(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+ZOOM_LABEL = "Enlarged view"  # the Verify text field a click on a tile writes the view's index into
+
+
+def _set_field_js(value_js: str) -> str:
+    """Inline JS (for an onclick attribute): write `value_js` into the `ZOOM_LABEL` text field of viser's panel
+    and fire its input event, which reaches the server as the field's on_update."""
+    return ("const l=[...document.querySelectorAll('label')].find(e=>e.textContent.trim()==='" + ZOOM_LABEL + "');"
+            "let e=l;while(e&&!e.querySelector('input'))e=e.parentElement;if(!e)return;"
+            "const i=e.querySelector('input');"
+            "Object.getOwnPropertyDescriptor(HTMLInputElement.prototype,'value').set.call(i," + value_js + ");"
+            "i.dispatchEvent(new Event('input',{bubbles:true}));")
+
+
+# one handler on the grid: the clicked tile's view index
+_ZOOM_ONCLICK = ("(function(ev){const t=ev.target.closest('[data-view]');if(!t)return;"
+                 + _set_field_js("t.dataset.view") + "})(event)")
+_UNZOOM_ONCLICK = "(function(){" + _set_field_js("''") + "})()"
+
+
+def residual_class(residual: np.ndarray, sigma: float) -> list[str]:
+    """Per view (V,) residuals (px) → 'ok' (≤ σ), 'warn' (≤ 2σ), 'bad' (> 2σ) or 'none' (no residual)."""
+    r = np.asarray(residual, np.float64)
+    with np.errstate(invalid="ignore"):
+        cls = np.where(r <= sigma, "ok", np.where(r <= 2 * sigma, "warn", "bad"))
+    return [str(c) for c in np.where(np.isfinite(r), cls, "none")]
+
+
+def draw_skeleton(image: np.ndarray, points: np.ndarray, thickness: int = 1, radius: int = 2,
+                  outline: bool = False) -> np.ndarray:
     """A lighter core.draw.draw_hand for small tiles: one anti-aliased polyline per finger, filled joints
-    (≈4× faster, same colours). NaN joints are skipped (and break their finger's line)."""
+    (≈4× faster, same colours); `outline` rings each joint in black (markers readable on any background).
+    NaN joints are skipped (and break their finger's line)."""
     pts = np.asarray(points, dtype=np.float64)
     ok = np.all(np.isfinite(pts), axis=-1) & (np.abs(np.nan_to_num(pts)).max(axis=-1) < 1e5)
     ip = np.zeros(pts.shape, np.int32)
@@ -134,10 +166,22 @@ def draw_skeleton(image: np.ndarray, points: np.ndarray) -> np.ndarray:
                 run.append(k)
                 continue
             if len(run) > 1:
-                cv2.polylines(image, [ip[run]], False, FINGER_COLORS[f], 1, cv2.LINE_AA, 4)
+                cv2.polylines(image, [ip[run]], False, FINGER_COLORS[f], thickness, cv2.LINE_AA, 4)
             run = []
     for k in np.flatnonzero(ok):
-        cv2.circle(image, (int(ip[k, 0]), int(ip[k, 1])), 2 << 4, _KCOLS[k], -1, cv2.LINE_8, 4)
+        c = (int(ip[k, 0]), int(ip[k, 1]))
+        if outline:
+            cv2.circle(image, c, (radius + 1) << 4, (0, 0, 0), -1, cv2.LINE_AA, 4)
+        cv2.circle(image, c, radius << 4, _KCOLS[k], -1, cv2.LINE_AA if outline else cv2.LINE_8, 4)
+    return image
+
+
+def draw_detections(image: np.ndarray, points: np.ndarray, size: int = 5) -> np.ndarray:
+    """Raw detections (21, 2) in image pixels as crosses in the keypoint colours, outlined in black."""
+    for k in np.flatnonzero(np.all(np.isfinite(points), axis=1)):
+        x, y = (int(round(c)) for c in points[k])
+        cv2.drawMarker(image, (x, y), (0, 0, 0), cv2.MARKER_TILTED_CROSS, size + 1, max(2, size // 2))
+        cv2.drawMarker(image, (x, y), _KCOLS[k], cv2.MARKER_TILTED_CROSS, size, max(1, size // 4))
     return image
 
 
@@ -196,6 +240,15 @@ class FrameData:
     paths: list[str | None]
     names: list[str]
     detections: np.ndarray | None = None  # (V, 21, 2)
+    verdict_id: int | None = None  # the candidate's verdict head when it was claimed: what a verdict is based on
+    sigma: float = 4.0  # the round's inlier threshold (px), for colouring residuals
+
+    @property
+    def flagged_fingers(self) -> dict[str, str]:
+        """{finger name: reason} the per-finger checks marked wrong (the 'fingers' filter record), if any."""
+        rec = self.filters.get("fingers")
+        flagged = rec.get("flagged") if isinstance(rec, dict) else None
+        return {str(k): str(v) for k, v in flagged.items()} if isinstance(flagged, dict) else {}
 
     @property
     def views(self) -> int:
@@ -224,8 +277,8 @@ class FrameData:
         return float(self.inliers[:, valid].sum(0).mean()) if valid.any() else 0.0
 
 
-def load_frame(store, cand, cap: CaptureInfo) -> FrameData:
-    """FrameData for a claimed candidate (a db.store.CandidateInfo)."""
+def load_frame(store, cand, cap: CaptureInfo, sigma: float = 4.0) -> FrameData:
+    """FrameData for a claimed candidate (a db.store.CandidateInfo); `sigma` the round's inlier threshold."""
     tri = store.get_triangulation(int(cand.triangulation_id))
     pts = np.asarray(tri.points, dtype=np.float64)
     V = len(cap.rig)
@@ -235,7 +288,8 @@ def load_frame(store, cand, cap: CaptureInfo) -> FrameData:
     return FrameData(cand.id, cand.round_id, cand.round_index, cand.capture_id, cand.frame_id, cand.frame_number,
                      cand.rank, cand.hand, int(tri.id), pts, np.asarray(tri.inliers, bool), res,
                      np.asarray(tri.reproj_error, np.float64), float(tri.score), bool(tri.passed),
-                     dict(tri.filters or {}), proj, crop_boxes(proj, cap.sizes), cap.paths[row], cap.names)
+                     dict(tri.filters or {}), proj, crop_boxes(proj, cap.sizes), cap.paths[row], cap.names,
+                     verdict_id=getattr(cand, "verdict_id", None), sigma=float(sigma))
 
 
 @dataclass
@@ -258,7 +312,7 @@ class FrameRenderer:
         self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mvboot-prefetch")
         self._decode_pool = ThreadPoolExecutor(max_workers=decode_threads, thread_name_prefix="mvboot-decode")
-        self._pending: set[int] = set()
+        self._pending: dict[int, threading.Event] = {}  # triangulation ids the prefetch is drawing
         self._rendered: OrderedDict[tuple[int, bool], RenderedFrame] = OrderedDict()
 
     def raw_crops(self, fr: FrameData) -> list[np.ndarray | None]:
@@ -289,38 +343,69 @@ class FrameRenderer:
                 self._crops.popitem(last=False)
         return out
 
+    def has(self, triangulation_id: int) -> bool:
+        """Whether this triangulation's grid (without detections) is drawn or being drawn."""
+        with self._lock:
+            return (int(triangulation_id), False) in self._rendered or int(triangulation_id) in self._pending
+
     def prefetch(self, frames: list[FrameData]) -> None:
         """Decode, crop, draw and encode these frames in the background (the next candidates of the queue), so the
         keypress only claims and sends."""
         for fr in frames:
-            with self._lock:
-                if (fr.triangulation_id, False) in self._rendered or fr.triangulation_id in self._pending:
-                    continue
-                self._pending.add(fr.triangulation_id)
-
-            def job(fr=fr):
-                try:
-                    self.render(fr)
-                finally:
-                    with self._lock:
-                        self._pending.discard(fr.triangulation_id)
-
-            self._pool.submit(job)
+            if not self.has(fr.triangulation_id):
+                self._pool.submit(self.render, fr)
 
     def render(self, fr: FrameData, *, detections: bool = False, columns: int | None = None) -> RenderedFrame:
-        """The frame's tiles and HTML grid; cached by (triangulation, detections shown)."""
+        """The frame's tiles and HTML grid; cached by (triangulation, detections shown). A grid another thread is
+        drawing right now (the prefetch) is waited for, not drawn a second time (two renders would share the
+        two cores)."""
         key = (fr.triangulation_id, bool(detections and fr.detections is not None))
-        with self._lock:
-            got = self._rendered.get(key)
-            if got is not None:
-                self._rendered.move_to_end(key)
-                return RenderedFrame(got.html, got.tiles, {"cached": 1.0, "total_ms": 0.0})
-        out = self._render(fr, detections=key[1], columns=columns)
-        with self._lock:
-            self._rendered[key] = out
-            while len(self._rendered) > self._max_crops:
-                self._rendered.popitem(last=False)
-        return out
+        while True:
+            with self._lock:
+                got = self._rendered.get(key)
+                if got is not None:
+                    self._rendered.move_to_end(key)
+                    return RenderedFrame(got.html, got.tiles, {"cached": 1.0, "total_ms": 0.0})
+                busy = self._pending.get(fr.triangulation_id) if not key[1] else None
+                if busy is None:
+                    mine = threading.Event()
+                    if not key[1]:
+                        self._pending[fr.triangulation_id] = mine
+                    break
+            if not busy.wait(timeout=10.0):
+                mine = None
+                break
+        try:
+            out = self._render(fr, detections=key[1], columns=columns)
+            with self._lock:
+                self._rendered[key] = out
+                while len(self._rendered) > self._max_crops:
+                    self._rendered.popitem(last=False)
+            return out
+        finally:
+            if mine is not None:
+                with self._lock:
+                    if self._pending.get(fr.triangulation_id) is mine:
+                        del self._pending[fr.triangulation_id]
+                mine.set()
+
+    def render_zoom(self, fr: FrameData, v: int, *, detections: bool = False) -> bytes | None:
+        """View `v` enlarged: its crop from the full-resolution image (at native scale, within ZOOM_MIN..ZOOM_MAX
+        px), with thicker bones, outlined joint markers and, if asked, the raw detections. JPEG, or None."""
+        if not np.isfinite(fr.boxes[v, 0]):
+            return None
+        im = self.images.get(fr.paths[v], 1)
+        if im is None:
+            return None
+        size = int(np.clip(round(float(fr.boxes[v, 2])), ZOOM_MIN, ZOOM_MAX))
+        M = tile_affine(fr.boxes[v], size)
+        out = cv2.warpAffine(im, M, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=BACKGROUND)
+        if detections and fr.detections is not None:
+            draw_detections(out, to_tile(fr.detections[v].astype(np.float64), M), size=max(7, size // 60))
+        draw_skeleton(out, to_tile(fr.proj[v], M), thickness=max(2, size // 240), radius=max(3, size // 120),
+                      outline=True)
+        return encode_jpeg(out, 90)
 
     def _render(self, fr: FrameData, *, detections: bool = False, columns: int | None = None) -> RenderedFrame:
         t0 = perf_counter()
@@ -329,7 +414,7 @@ class FrameRenderer:
         inl = fr.inlier_views
         res = fr.view_residual
         n_inl = fr.inliers.sum(axis=1)
-        kcols = keypoint_colors()
+        res_cls = residual_class(res, fr.sigma)
         tiles: list[bytes | None] = []
         for v in range(fr.views):
             crop = crops[v]
@@ -339,11 +424,7 @@ class FrameRenderer:
             tile = crop.copy()
             M = tile_affine(fr.boxes[v], self.tile)
             if detections and fr.detections is not None:
-                d = to_tile(fr.detections[v].astype(np.float64), M)
-                for k in np.flatnonzero(np.all(np.isfinite(d), axis=1)):
-                    x, y = (int(round(c)) for c in d[k])
-                    cv2.drawMarker(tile, (x, y), (0, 0, 0), cv2.MARKER_TILTED_CROSS, 6, 2)
-                    cv2.drawMarker(tile, (x, y), tuple(int(c) for c in kcols[k]), cv2.MARKER_TILTED_CROSS, 5, 1)
+                draw_detections(tile, to_tile(fr.detections[v].astype(np.float64), M))
             draw_skeleton(tile, to_tile(fr.proj[v], M))
             col = INLIER_RGB if inl[v] else OUTLIER_RGB
             cv2.rectangle(tile, (1, 1), (self.tile - 2, self.tile - 2), col, 3)
@@ -358,7 +439,7 @@ class FrameRenderer:
         for v in range(fr.views):
             name = html.escape(fr.names[v])
             r = "–" if not np.isfinite(res[v]) else f"{res[v]:.1f} px"
-            border = "#28c846" if inl[v] else "#555"
+            border = RESIDUAL_CSS[res_cls[v]]
             if tiles[v] is None:
                 img = f'<div style="aspect-ratio:1;background:#202020;color:#888;font-size:10px;padding:4px">{name}' \
                       '<br>no view</div>'
@@ -366,16 +447,35 @@ class FrameRenderer:
                 b64 = base64.b64encode(tiles[v]).decode("ascii")
                 img = f'<img src="data:image/jpeg;base64,{b64}" style="width:100%;display:block" alt="{name}">'
             cells.append(f'<div class="mvb-tile" data-view="{v}" data-inlier="{int(inl[v])}" '
-                         f'style="min-width:0;border-bottom:3px solid {border}" '
-                         f'title="{name}: residual {r}, {int(n_inl[v])} inlier keypoints">{img}'
-                         f'<div style="font:10px monospace;color:#ddd;background:#111;padding:1px 3px;'
+                         f'data-residual="{res_cls[v]}" style="min-width:0;border-bottom:3px solid {border};'
+                         f'cursor:zoom-in" title="{name}: residual {r} (σ = {fr.sigma:g} px), {int(n_inl[v])} '
+                         f'inlier keypoints; click to enlarge">{img}'
+                         f'<div style="font:10px monospace;color:{border};background:#111;padding:1px 3px;'
                          f'white-space:nowrap;overflow:hidden">{name} · {r}{inl_txt(v)}</div></div>')
-        body = (f'<div id="mvb-grid" data-candidate="{fr.candidate_id}" style="display:grid;'
+        body = (f'<div id="mvb-grid" data-candidate="{fr.candidate_id}" onclick="{_ZOOM_ONCLICK}" style="display:grid;'
                 f'grid-template-columns:repeat({cols},minmax(0,1fr));gap:3px;background:#111;padding:3px">'
                 + "".join(cells) + "</div>")
         t3 = perf_counter()
         return RenderedFrame(body, tiles, {"crop_ms": (t1 - t0) * 1e3, "draw_encode_ms": (t2 - t1) * 1e3,
                                            "html_ms": (t3 - t2) * 1e3, "total_ms": (t3 - t0) * 1e3})
+
+
+def zoom_html(fr: FrameData, v: int, jpeg: bytes | None) -> str:
+    """The enlarged view `v` of a frame: a caption (name, residual coloured against σ, inliers) over the image;
+    a click on it closes it."""
+    name = html.escape(fr.names[v])
+    res = fr.view_residual[v]
+    cls = residual_class(np.array([res]), fr.sigma)[0]
+    r = "–" if not np.isfinite(res) else f"{res:.1f} px"
+    head = (f'<div style="font:12px monospace;color:#ddd;padding:2px 4px">view {v}: {name} · residual '
+            f'<span style="color:{RESIDUAL_CSS[cls]}">{r}</span> (σ = {fr.sigma:g} px) · '
+            f'{int(fr.inliers[v].sum())} inlier keypoints · click the image or V to go on</div>')
+    img = ('<div style="color:#888;padding:8px">no image for this view</div>' if jpeg is None else
+           f'<img src="data:image/jpeg;base64,{base64.b64encode(jpeg).decode("ascii")}" '
+           f'style="display:block;max-width:100%;max-height:60vh;margin:auto;cursor:zoom-out" alt="{name}">')
+    return (f'<div id="mvb-zoom" data-candidate="{fr.candidate_id}" data-view="{v}" data-residual="{cls}" '
+            f'onclick="{_UNZOOM_ONCLICK}" style="border:2px solid {RESIDUAL_CSS[cls]};background:#111;'
+            f'margin-bottom:4px">{head}{img}</div>')
 
 
 def naive_render(fr: FrameData, tile: int = TILE) -> list[bytes]:

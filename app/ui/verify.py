@@ -1,21 +1,26 @@
 """The Verify view of one browser: the reviewer's claimed candidate as a grid of view crops (left panel) and a 3D
 hand among the camera frustums (scene), with Accept / Reject / Skip / Undo and per-finger rejects.
 
-Each verdict is committed (store.add_verdict returns after the commit) before the next frame is claimed and shown.
+Each verdict is committed (store.add_verdict returns after the commit) before the next frame is claimed and shown,
+and names the state it was made on (`based_on`: the candidate's verdict head when it was shown): a verdict on a
+frame that another tab or reviewer decided meanwhile is refused, the reviewer is told, and the next frame comes.
+While a browser is connected, a background heartbeat renews the claim on the frame it shows every quarter lease.
 """
 
 from __future__ import annotations
 
+import html
 import threading
 import time
+import traceback
 
 import numpy as np
 import viser
 import viser.transforms as tf
 
-from app.ui.frames import FrameData
+from app.ui.frames import ZOOM_LABEL, FrameData, zoom_html
 from core.skeleton import BONES, FINGER_COLORS, FINGER_NAMES, FINGERS, bone_colors, keypoint_colors
-from db.store import LeaseError, StoreError
+from db.store import LeaseError, StaleVerdictError, StoreError
 
 ROOT = "/verify"
 
@@ -48,23 +53,33 @@ class VerifyView:
         with gui.add_folder("Reject fingers (1–5)", expand_by_default=True):
             # The drawn skeleton's colours, tied to each finger's key and checkbox.
             self.legend = gui.add_html(finger_legend_html())
-            self.fingers = [gui.add_checkbox(f"{i + 1} {name}", False) for i, name in enumerate(FINGER_NAMES)]
+            self.fingers = [gui.add_checkbox(finger_label(i), False) for i in range(len(FINGER_NAMES))]
+            self.premarked_html = gui.add_html("")
             self.reason = gui.add_text("Reason", "")
         self.show_dets = gui.add_checkbox("Raw detections (R)", False)
+        self.zoom_field = gui.add_text(ZOOM_LABEL, "", hint="a view's index or camera name: that view at full "
+                                       "resolution (click a tile, or V for the next view)")
         self.info_md = gui.add_markdown("")
         self.b_accept.on_click(lambda _: self.verdict("accept"))
         self.b_reject.on_click(lambda _: self.verdict("reject"))
         self.b_skip.on_click(lambda _: self.verdict("skip"))
         self.b_undo.on_click(lambda _: self.undo())
         self.show_dets.on_update(lambda _: self.redraw())
+        self.zoom_field.on_update(lambda _: self._zoom_from_field())
+        self.zoom_view: int | None = None
+        self.premarked: dict[str, str] = {}  # the shown frame's fingers flagged by the checks: {name: reason}
 
         self.panel = gui.add_panel()
         with self.panel.add_tab("Views", viser.Icon.LAYOUT_GRID):
+            self.zoom = gui.add_html("")
             self.grid = gui.add_html("<div>no frame</div>")
         self.panel.dock_left()
         self.panel.set_width(720)
         self.scene_root = client.scene.add_frame(ROOT, show_axes=False)
         self.frustums: list = []
+        self._stop = threading.Event()
+        self._beat = threading.Thread(target=self._heartbeat_loop, name=f"mvboot-lease-{reviewer}", daemon=True)
+        self._beat.start()
 
     # -- actions ----------------------------------------------------------------------------------------------------
     def toggle_finger(self, i: int) -> None:
@@ -87,24 +102,153 @@ class VerifyView:
             if rnd is None or rnd.id != fr.round_id or rnd.status in ("training", "finished"):
                 self._load_next()  # the round moved on (retrain in another browser): show where it stands
                 return
-            rejected = {FINGER_NAMES[i]: self.reason.value for i, cb in enumerate(self.fingers) if cb.value}
+            rejected = self._rejected_fingers()
             if decision == "reject" and rejected:
                 rejected = {}  # the whole hand is rejected anyway
             secs = time.time() - self.session.shown_at
             try:
                 self.app.store.add_verdict(fr.candidate_id, self.reviewer, decision, rejected_fingers=rejected or None,
-                                           reason=self.reason.value or None, seconds=secs)
-            except LeaseError as exc:
-                self.client.add_notification("Not recorded", str(exc), color="red", auto_close_seconds=5)
+                                           reason=self.reason.value or None, seconds=secs, based_on=fr.verdict_id)
+            except (StaleVerdictError, LeaseError):
+                self.client.add_notification("Verdict not stored", f"frame {fr.frame_number} {self._why_gone(fr)}; "
+                                             "your verdict was not stored. Showing the next frame.",
+                                             color="red", auto_close_seconds=8)
             except StoreError as exc:
                 self.client.add_notification("Not recorded", str(exc), color="red", auto_close_seconds=5)
                 return
             else:
                 self.session.verdict_times.append(time.time())
-            for cb in self.fingers:
-                cb.value = False
-            self.reason.value = ""
             self._load_next()
+
+    def _rejected_fingers(self) -> dict[str, str]:
+        """The fingers ticked now, with the reviewer's reason, else the checks' reason for a pre-marked one."""
+        out = {}
+        for i, cb in enumerate(self.fingers):
+            if cb.value:
+                name = FINGER_NAMES[i]
+                pre = self.premarked.get(name)
+                out[name] = self.reason.value or (f"checks: {pre}" if pre is not None else "")
+        return out
+
+    def _why_gone(self, fr: FrameData) -> str:
+        """Why this browser's frame is no longer its to judge: who decided it meanwhile, or who holds it now."""
+        cur = self.app.store.get_candidate(fr.candidate_id)
+        if cur is None:
+            return "is gone from the store"
+        if cur.verdict_id != fr.verdict_id:
+            hist = self.app.store.verdict_history(fr.candidate_id)
+            last = hist[-1] if hist else None
+            if last is None:
+                return "had its verdict withdrawn meanwhile"
+            who = "in another tab" if last.reviewer == self.reviewer else f"by {last.reviewer}"
+            return f"was decided ({last.decision}) {who} meanwhile"
+        if cur.lease_reviewer not in (None, self.reviewer):
+            return f"is now claimed by {cur.lease_reviewer} (your claim lapsed)"
+        return "is no longer claimed by you (your claim lapsed)"
+
+    # -- lease heartbeat --------------------------------------------------------------------------------------------
+    def _heartbeat_loop(self) -> None:
+        interval = max(self.app.lease_seconds / 4.0, 0.05)
+        while not self._stop.wait(interval):
+            try:
+                self.heartbeat()
+            except Exception:  # noqa: BLE001 - a failed renewal must not end the heartbeat
+                traceback.print_exc()
+
+    def heartbeat(self) -> bool:
+        """Renew the claim on the shown frame. When it is gone (expired and taken, or decided in another tab),
+        tell the reviewer and show the next frame. False when the claim was lost."""
+        with self.lock:
+            fr = self.frame
+            if fr is None or self._stop.is_set():
+                return True
+            if self.app.store.renew_lease(fr.candidate_id, self.reviewer, self.app.lease_seconds):
+                return True
+            why = self._why_gone(fr)
+            self._load_next()
+            nxt = self.frame
+            if nxt is not None and nxt.candidate_id == fr.candidate_id and nxt.verdict_id == fr.verdict_id:
+                return True  # released by a closed tab of this reviewer and claimed again: nothing changed
+            self.client.add_notification("Frame taken back", f"frame {fr.frame_number} {why}. Showing the next "
+                                         "frame.", color="yellow", auto_close_seconds=8)
+            return False
+
+    def stop(self) -> None:
+        """End the heartbeat (the browser disconnected); the caller then releases the claim."""
+        self._stop.set()
+        if self._beat.is_alive() and self._beat is not threading.current_thread():
+            self._beat.join(timeout=10.0)
+
+    # -- enlarged view ----------------------------------------------------------------------------------------------
+    def enlarge(self, view: int | None) -> None:
+        """Show `view` of the current frame at full resolution above the grid (None: close it)."""
+        with self.lock:
+            fr = self.frame
+            self.zoom_view = view if fr is not None and view is not None and 0 <= view < fr.views else None
+            self._show_zoom()
+
+    def next_zoom(self) -> None:
+        """Key V: enlarge the next view that has a crop; after the last one, close."""
+        with self.lock:
+            fr = self.frame
+            if fr is None:
+                return
+            have = [v for v in range(fr.views) if np.isfinite(fr.boxes[v, 0])]
+            later = [v for v in have if self.zoom_view is None or v > self.zoom_view]
+            self.zoom_view = later[0] if later else None
+            self._show_zoom()
+
+    def _zoom_from_field(self) -> None:
+        text = self.zoom_field.value.strip()
+        fr = self.frame
+        if fr is None:
+            return
+        if not text:
+            view = None
+        elif text.isdigit():
+            view = int(text)
+        else:
+            hits = [v for v, n in enumerate(fr.names) if n == text] or \
+                   [v for v, n in enumerate(fr.names) if text.lower() in n.lower()]
+            view = hits[0] if len(hits) == 1 else -1
+        if view is not None and not 0 <= view < fr.views:
+            self.client.add_notification("No such view", f"{text!r}: give a view index 0–{fr.views - 1} or a "
+                                         "camera name", color="yellow", auto_close_seconds=4)
+            return
+        if view != self.zoom_view:
+            self.enlarge(view)
+
+    def _show_zoom(self) -> None:
+        fr, v = self.frame, self.zoom_view
+        if fr is None or v is None:
+            if self.zoom.content:
+                self.zoom.content = ""
+            if self.zoom_field.value:
+                self.zoom_field.value = ""
+            return
+        jpeg = self.app.renderer.render_zoom(fr, v, detections=self.show_dets.value)
+        self.zoom.content = zoom_html(fr, v, jpeg)
+        if self.zoom_field.value != str(v):
+            self.zoom_field.value = str(v)
+
+    # -- pre-marked fingers -----------------------------------------------------------------------------------------
+    def _set_fingers_for(self, fr: FrameData | None) -> None:
+        """A new frame: tick the fingers the per-finger checks flagged (the reviewer confirms with accept or clears
+        a box), clear the others and the reason, and mark the flagged ones as pre-marked."""
+        self.premarked = {} if fr is None else {k: v for k, v in fr.flagged_fingers.items() if k in FINGER_NAMES}
+        # only what changes is sent: every message costs the browser a re-render on the keypress path
+        for i, cb in enumerate(self.fingers):
+            name = FINGER_NAMES[i]
+            if cb.value != (name in self.premarked):
+                cb.value = name in self.premarked
+            label = finger_label(i, name in self.premarked)
+            if cb.label != label:
+                cb.label = label
+        if self.reason.value:
+            self.reason.value = ""
+        text = premarked_html(self.premarked)
+        if self.premarked_html.content != text:
+            self.premarked_html.content = text
 
     def undo(self) -> None:
         with self.lock:
@@ -134,34 +278,44 @@ class VerifyView:
 
     # -- loading and showing ----------------------------------------------------------------------------------------
     def _load_next(self) -> None:
+        """Claim the reviewer's next frame and show it (or say where the round stands)."""
         t0 = time.perf_counter()
+        shown = self.frame
+        fr = self._claim_next()
+        t1 = time.perf_counter()
+        if fr is None or shown is None or fr.candidate_id != shown.candidate_id or fr.verdict_id != shown.verdict_id:
+            self._set_fingers_for(fr)  # a new frame (or a new state of it): the checks' marks, no enlarged view
+            self.zoom_view = None
+            self._show_zoom()
+        if fr is None:
+            self.frame = None
+            return
+        self._show(fr, reclaimed=True, t_load=(t1 - t0) * 1e3)
+        self.app.prefetch_after(fr.round_id, fr.candidate_id)
+
+    def _claim_next(self) -> FrameData | None:
+        """The next frame claimed for this reviewer, or None after showing why there is none."""
         self.round = rnd = self.app.current_round()
         if rnd is None:
-            self.frame = None
             self.header.content = "**No round yet.** Run `mvboot round start` (or `mvboot demo`)."
             self.grid.content = "<div id='mvb-grid' data-candidate='none'>no round</div>"
-            return
+            return None
         if rnd.status in ("finished", "training"):
-            self.frame = None
             what = "is training d_{i+1}" if rnd.status == "training" else "is finished"
             self.header.content = (f"**Round {rnd.index} {what}**: new verdicts would not change its labels. "
                                    "Start the next round below.")
             self.grid.content = f"<div id='mvb-grid' data-candidate='none'>round {rnd.status}</div>"
             self._progress(rnd)
-            return
+            return None
         cand = self.app.store.next_candidate(rnd.id, self.reviewer, lease_seconds=self.app.lease_seconds)
         if cand is None or cand.triangulation_id is None:
-            self.frame = None
             counts = self.app.queue_counts(rnd.id)
             self.header.content = (f"**Round {rnd.index}: queue done** ({counts['done']} of {counts['total']} "
                                    "reviewed). Retrain below, or wait for other reviewers.")
             self.grid.content = "<div id='mvb-grid' data-candidate='none'>queue done</div>"
             self._progress(rnd)
-            return
-        fr = self.app.frame(cand)
-        t1 = time.perf_counter()
-        self._show(fr, reclaimed=True, t_load=(t1 - t0) * 1e3)
-        self.app.prefetch_after(rnd.id, cand.id)
+            return None
+        return self.app.frame(cand)
 
     def _show(self, fr: FrameData, reclaimed: bool, t_load: float = 0.0) -> None:
         t0 = time.perf_counter()
@@ -169,13 +323,14 @@ class VerifyView:
             fr.detections = self.app.detections(fr, self.round.model_in_id if self.round else None)
         out = self.app.renderer.render(fr, detections=self.show_dets.value)
         t1 = time.perf_counter()
-        with self.client.atomic():
-            self._update_scene(fr)
+        with self.client.atomic():  # the views first: the browser shows them before it redraws the 3D scene
             self.grid.content = out.html
             self.header.content = (f"**Round {fr.round_index} · frame {fr.frame_number}** · rank {fr.rank + 1} · "
                                    f"candidate #{fr.candidate_id}  \nscore {fr.score:.1f} · "
                                    f"{int(fr.inlier_views.sum())}/{fr.views} inlier views · mean inliers "
                                    f"{fr.mean_inliers:.1f} · mean error {_fmt(fr.mean_error, 2)} px")
+        with self.client.atomic():
+            self._update_scene(fr)
             failed = [f"{k}: {v.get('reason')}" for k, v in fr.filters.items()
                       if isinstance(v, dict) and not v.get("ok", True)]
             missing = untriangulated_fingers(fr.points)
@@ -185,6 +340,8 @@ class VerifyView:
         t2 = time.perf_counter()
         self._pushed_at = time.time()
         self.frame = fr
+        if self.zoom_view is not None and not reclaimed:
+            self._show_zoom()  # a redraw (detections toggled): the enlarged view follows
         if reclaimed:
             self.session.shown_at = time.time()
         self.last_ms = {"load_ms": t_load, "render_ms": (t1 - t0) * 1e3, "push_ms": (t2 - t1) * 1e3,
@@ -222,7 +379,9 @@ class VerifyView:
             self._spread = spread
         inl = fr.inlier_views
         for v, h in enumerate(self.frustums):
-            h.color = (40, 200, 70) if inl[v] else (150, 150, 150)
+            col = (40, 200, 70) if inl[v] else (150, 150, 150)
+            if tuple(h.color) != col:
+                h.color = col
         pts = fr.points
         ok = np.all(np.isfinite(pts), axis=1)
         segs = [(a, b) for a, b in BONES if ok[a] and ok[b]]
@@ -256,6 +415,23 @@ def finger_legend_html() -> str:
                     f"height:10px;background:rgb{tuple(c)};margin-right:3px'></span>{i + 1} {name}</span>"
                     for i, (name, c) in enumerate(zip(FINGER_NAMES, FINGER_COLORS, strict=True)))
     return f"<div id='mvb-finger-legend' style='font-size:11px'>{items}</div>"
+
+
+def finger_label(i: int, premarked: bool = False) -> str:
+    """The checkbox label of finger i: its key and name, and a mark when the per-finger checks ticked it."""
+    return f"{i + 1} {FINGER_NAMES[i]}" + (" ⚑ pre-marked" if premarked else "")
+
+
+def premarked_html(flagged: dict[str, str]) -> str:
+    """What the per-finger checks flagged on this frame, with their reasons (escaped), and what to do about it."""
+    if not flagged:
+        return "<div id='mvb-premarked' data-fingers=''></div>"
+    rows = "".join(f"<li><b>{html.escape(name)}</b>: {html.escape(reason) or 'no reason given'}</li>"
+                   for name, reason in flagged.items())
+    return (f"<div id='mvb-premarked' data-fingers='{html.escape(','.join(flagged), quote=True)}' "
+            "style='font-size:11px;border-left:3px solid #f0a020;padding-left:6px;margin:2px 0'>"
+            f"⚑ <b>Pre-marked by the checks</b> (ticked above):<ul style='margin:2px 0;padding-left:16px'>{rows}"
+            "</ul>Accept (Y) stores them as rejected fingers; clear a box (1–5) to keep that finger.</div>")
 
 
 def untriangulated_fingers(points: np.ndarray) -> list[str]:

@@ -1,23 +1,79 @@
 """The Annotate view of one browser: click the 21 keypoints of a hand on an image (T0 labels, source 'manual').
 
-The image is a clickable scene image; viser reports a click as a ray, so the pixel is the ray's intersection with
+The image is a scene image; viser reports a click in the scene as a ray, so the pixel is the ray's intersection with
 the image plane (shared/notes/viser.md §2). Images are chosen from the store by id (never by a browser-sent path).
+
+Every action (a click, a key, a button, a joint picked in the list, loading, saving) runs on one worker in the order
+it arrived, so a click always sets the joint the panel named when it was made. Clicks are taken on viser's event loop
+(an async callback with no await, so in arrival order) and queued there; the worker applies a burst of them together
+and then sends only the markers (points and bones above the image), never the image again. In the browser, a small
+script spaces the releases viser's throttled click sender sees (POINTER_SPACER_JS), so none is dropped.
 """
 
 from __future__ import annotations
 
 import threading
+import time
+import traceback
+from collections import deque
+from concurrent.futures import Future
+from html import escape
 
-import cv2
 import numpy as np
 import viser
 import viser.transforms as tf
+from viser._messages import RunJavascriptMessage
 
-from app.ui.frames import draw_skeleton
-from core.skeleton import KEYPOINT_NAMES, NUM_KEYPOINTS
+from core.skeleton import BONES, KEYPOINT_NAMES, NUM_KEYPOINTS, bone_colors, keypoint_colors
 
 ROOT = "/annotate"
-IMAGE_HEIGHT = 100.0  # scene units of the displayed image's height
+IMAGE_HEIGHT = 100.0  # scene units of the displayed image's height (every image: one on-screen size per aspect)
+FILL = 0.92  # share of the free canvas (left of the docked panel) the image may fill
+MARKER_SIZE = 0.014 * IMAGE_HEIGHT  # joint marker side, scene units
+OUT_OF_VIEW = (0.0, 0.0, 1e5)  # where markers of unset joints wait: far behind the image, past the far plane
+UNSET, PLACED, ABSENT = 0, 1, 2  # per-joint state
+# viser's browser client sends at most one scene click per 20 ms and keeps only the latest (WebsocketUtils.ts); when
+# the page is busy, releases are handled before that throttle's timer has run and all but the last are lost. This
+# script (run once per page) replays every release on the canvas from a timer GAP ms after the one before, so the
+# throttle's timer (due earlier) always runs between two releases; other pointer events wait behind a held release.
+POINTER_SPACER_JS = """
+(() => {
+  if (window.mvbPointerSpacer) return;
+  window.mvbPointerSpacer = true;
+  const GAP = 40, queue = [];
+  let lastUp = -1e9, timer = null;
+  const copy = (e) => {
+    const ev = new PointerEvent(e.type, {bubbles: true, cancelable: true, composed: true, clientX: e.clientX,
+      clientY: e.clientY, screenX: e.screenX, screenY: e.screenY, button: e.button, buttons: e.buttons,
+      pointerId: e.pointerId, pointerType: e.pointerType, isPrimary: e.isPrimary, ctrlKey: e.ctrlKey,
+      shiftKey: e.shiftKey, altKey: e.altKey, metaKey: e.metaKey, width: e.width, height: e.height,
+      pressure: e.pressure});
+    ev.mvbReplay = true;
+    return ev;
+  };
+  const pump = () => {
+    timer = null;
+    while (queue.length) {
+      const [target, ev] = queue[0];
+      if (ev.type === "pointerup") {
+        const wait = lastUp + GAP - performance.now();
+        if (wait > 0 || !ev.mvbTimed) { ev.mvbTimed = true; timer = setTimeout(pump, Math.max(wait, 0)); return; }
+        lastUp = performance.now();
+      }
+      queue.shift();
+      target.dispatchEvent(ev);
+    }
+  };
+  const hold = (e) => {
+    if (e.mvbReplay || !(e.target instanceof HTMLCanvasElement)) return;
+    if (!queue.length && e.type !== "pointerup") return;
+    e.stopImmediatePropagation();
+    queue.push([e.target, copy(e)]);
+    if (timer === null) pump();
+  };
+  for (const t of ["pointerdown", "pointermove", "pointerup", "pointercancel"]) window.addEventListener(t, hold, true);
+})();
+"""
 
 
 def ray_to_pixel(ray_origin, ray_direction, wxyz, position, render_wh, image_wh) -> tuple[float, float] | None:
@@ -34,11 +90,114 @@ def ray_to_pixel(ray_origin, ray_direction, wxyz, position, render_wh, image_wh)
     return float((x / rw + 0.5) * W - 0.5), float((y / rh + 0.5) * H - 0.5)
 
 
-def pixel_to_world(px: float, py: float, render_wh, image_wh) -> np.ndarray:
-    """Inverse of ray_to_pixel for the identity-placed image at the origin (used by tests to aim clicks)."""
+def pixel_to_world(px, py, render_wh, image_wh, z: float = 0.0) -> np.ndarray:
+    """Inverse of ray_to_pixel for the identity-placed image at the origin: (..., 3) scene points of pixels (px, py)
+    (scalars or arrays), `z` in front of (< 0) or behind the image plane. Tests aim clicks with it."""
     rw, rh = render_wh
     W, H = image_wh
-    return np.array([((px + 0.5) / W - 0.5) * rw, ((py + 0.5) / H - 0.5) * rh, 0.0])
+    px, py = np.asarray(px, dtype=np.float64), np.asarray(py, dtype=np.float64)
+    return np.stack([((px + 0.5) / W - 0.5) * rw, ((py + 0.5) / H - 0.5) * rh, np.full(px.shape, float(z))], -1)
+
+
+def fit_distance(render_wh, fov: float, aspect: float, fill: float = FILL) -> float:
+    """Camera distance at which an image of `render_wh` scene units fills `fill` of the view (vertical `fov`, width /
+    height `aspect`) along its binding side."""
+    rw, rh = render_wh
+    return max(rh, rw / max(aspect, 1e-3)) / (2.0 * fill * np.tan(fov / 2.0))
+
+
+class OrderedWorker:
+    """Runs submitted calls one at a time in submission order, on a thread that exists only while work is pending.
+    `after_batch` runs once after each burst of calls (to send one update for several clicks)."""
+
+    def __init__(self, after_batch=None):
+        self._items: deque = deque()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self.after_batch = after_batch
+
+    def submit(self, fn, *args) -> Future:
+        fut: Future = Future()
+        with self._lock:  # held for an append only: safe to call from viser's event loop
+            self._items.append((fn, args, fut))
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._drain, name="annotate-actions", daemon=True)
+                self._thread.start()
+        return fut
+
+    def on_worker(self) -> bool:
+        return threading.current_thread() is self._thread
+
+    def _drain(self) -> None:
+        while True:
+            with self._lock:
+                if not self._items:
+                    self._thread = None
+                    return
+                batch = list(self._items)
+                self._items.clear()
+            for fn, args, fut in batch:
+                try:
+                    fut.set_result(fn(*args))
+                except Exception as exc:  # noqa: BLE001 - reported, and the next actions still run
+                    traceback.print_exc()
+                    fut.set_exception(exc)
+            if self.after_batch is not None:
+                try:
+                    self.after_batch()
+                except Exception:  # noqa: BLE001
+                    traceback.print_exc()
+
+
+# -- the reference hand ---------------------------------------------------------------------------------------------
+# A right hand seen from the palm, fingers up (thumb on the viewer's right), in a 120 × 140 box; a left hand mirrors it.
+_HAND_XY = np.array([
+    (60, 128),
+    (78, 113), (92, 98), (102, 84), (110, 70),  # thumb: CMC, MCP, IP, tip
+    (76, 72), (80, 53), (82, 39), (84, 27),  # index: MCP, PIP, DIP, tip
+    (62, 68), (62, 47), (62, 32), (62, 19),  # middle
+    (48, 71), (45, 52), (43, 38), (41, 27),  # ring
+    (36, 78), (31, 64), (28, 53), (25, 43),  # little
+], dtype=np.float64)
+
+
+def reference_hand_svg(hand: str, state: np.ndarray, next_joint: int | None, visible: np.ndarray | None = None) -> str:
+    """A small schematic hand (HTML): placed joints filled in their finger's colour, joints still to place hollow,
+    joints marked not visible crossed, the joint the next click sets ringed and named; 'right' / 'left' written and
+    the drawing mirrored for a left hand."""
+    xy = _HAND_XY.copy()
+    if hand == "left":
+        xy[:, 0] = 120 - xy[:, 0]
+    cols = keypoint_colors()
+    bcols = bone_colors()
+    vis = np.ones(NUM_KEYPOINTS, bool) if visible is None else np.asarray(visible, bool)
+    parts = []
+    for (a, b), c in zip(BONES, bcols, strict=True):
+        done = state[a] == PLACED and state[b] == PLACED
+        parts.append(f"<line x1='{xy[a, 0]:.0f}' y1='{xy[a, 1]:.0f}' x2='{xy[b, 0]:.0f}' y2='{xy[b, 1]:.0f}' "
+                     f"stroke='rgb{tuple(int(v) for v in c)}' stroke-width='{2.5 if done else 1.2}' "
+                     f"stroke-opacity='{1.0 if done else 0.45}'/>")
+    for k in range(NUM_KEYPOINTS):
+        x, y = xy[k]
+        c = f"rgb{tuple(int(v) for v in cols[k])}"
+        st = {UNSET: "unset", PLACED: "placed" if vis[k] else "occluded", ABSENT: "absent"}[int(state[k])]
+        if k == next_joint:
+            parts.append(f"<circle cx='{x:.0f}' cy='{y:.0f}' r='7' fill='none' stroke='#ffffff' stroke-width='2.5'/>")
+        fill = c if state[k] == PLACED else "#222"
+        parts.append(f"<circle data-joint='{escape(KEYPOINT_NAMES[k])}' data-state='{st}' cx='{x:.0f}' "
+                     f"cy='{y:.0f}' r='{4 if k == next_joint else 3}' fill='{fill}' stroke='{c}' stroke-width='1.2'/>")
+        if state[k] == ABSENT:
+            parts.append(f"<path d='M{x - 4:.0f} {y - 4:.0f}L{x + 4:.0f} {y + 4:.0f}M{x - 4:.0f} {y + 4:.0f}"
+                         f"L{x + 4:.0f} {y - 4:.0f}' stroke='#aaa' stroke-width='1.2'/>")
+    name = "all set: Save" if next_joint is None else KEYPOINT_NAMES[next_joint].replace("_", " ")
+    side = "left" if hand == "left" else "right"
+    nxt = "" if next_joint is None else escape(KEYPOINT_NAMES[next_joint])
+    return (f"<div id='mvb-hand-ref' data-hand='{side}' data-next='{nxt}' style='display:flex;align-items:center;"
+            f"gap:10px'><svg viewBox='0 0 120 140' width='96' height='112' role='img' "
+            f"aria-label='{side} hand, next joint {escape(name)}'>{''.join(parts)}</svg>"
+            f"<div style='line-height:1.4'><div style='font-size:1.25em;font-weight:700'>{side.upper()} hand</div>"
+            f"<div style='opacity:.7'>palm side</div><div>next: <b id='mvb-hand-next'>{escape(name)}</b></div>"
+            f"</div></div>")
 
 
 class AnnotateView:
@@ -46,18 +205,26 @@ class AnnotateView:
         self.app = app
         self.client = client
         self.reviewer = reviewer
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()  # the label state; changed only on the worker
+        self.worker = OrderedWorker(after_batch=self._show)
         self.image_id: int | None = None
         self.image: np.ndarray | None = None
         self.handle = None
+        self.render_wh = (IMAGE_HEIGHT, IMAGE_HEIGHT)
+        self._geometry: tuple | None = None  # (image id, wxyz, position, render_wh, (W, H)) of the shown image
+        self._framed_aspect: float | None = None
+        self._docked = False
+        self._dock_started: tuple[float, float] | None = None  # (when, canvas aspect before) of a new dock
         self.points = np.full((NUM_KEYPOINTS, 2), np.nan)
         self.visible = np.ones(NUM_KEYPOINTS, bool)
-        self.state = np.zeros(NUM_KEYPOINTS, np.int8)  # 0 unset, 1 placed, 2 absent
+        self.state = np.zeros(NUM_KEYPOINTS, np.int8)
+        self.pointer: int | None = 0  # the joint the next click sets (None: every joint decided)
         self.history: list[tuple[int, np.ndarray, bool, int]] = []
         self.occluded_next = False
+        self.note = ""  # the outcome of the last save or load, shown under the status until the next change
+        self._markers: dict[str, object] = {}  # the marker nodes of the shown image
         gui = client.gui
-        caps = [c for c in app.store.captures()]
-        self.capture_ids = [c.id for c in caps]
+        caps = list(app.store.captures())
         opts = [f"{c.id}: {c.name}" for c in caps] or ["(no capture)"]
         self.capture_dd = gui.add_dropdown("Capture", opts, initial_value=opts[0])
         self.frame_txt = gui.add_text("Find: frame", "", hint="a frame number (empty: all)")
@@ -67,24 +234,36 @@ class AnnotateView:
         self.b_load = gui.add_button("Load image", icon=viser.Icon.PHOTO)
         self.b_next = gui.add_button("Next unlabelled image", icon=viser.Icon.PLAYER_TRACK_NEXT)
         self.hand_dd = gui.add_dropdown("Hand", ["right", "left"], initial_value="right")
+        self.ref_html = gui.add_html(reference_hand_svg("right", self.state, None))
         self.status = gui.add_markdown("Choose an image.")
         self.joint_dd = gui.add_dropdown("Joint to place", list(KEYPOINT_NAMES), initial_value=KEYPOINT_NAMES[0])
         self.b_occ = gui.add_button("Next click occluded (O)")
-        self.b_absent = gui.add_button("Joint absent (X)")
+        self.b_absent = gui.add_button("Not visible, no position (X)")
         self.b_undo = gui.add_button("Undo click (U)", icon=viser.Icon.ARROW_BACK_UP)
         self.b_save = gui.add_button("Save label", color="green", icon=viser.Icon.DEVICE_FLOPPY)
         self.capture_dd.on_update(lambda _: self._fill_images())
         self.frame_txt.on_update(lambda _: self._fill_images())
         self.camera_txt.on_update(lambda _: self._fill_images())
+        self.hand_dd.on_update(lambda _: self.worker.submit(lambda: None))  # redraw the reference hand
+        self.joint_dd.on_update(lambda _: self._on_joint_picked())
         self.b_load.on_click(lambda _: self.load_selected())
         self.b_next.on_click(lambda _: self.next_image())
         self.b_occ.on_click(lambda _: self.mark_occluded())
         self.b_absent.on_click(lambda _: self.mark_absent())
         self.b_undo.on_click(lambda _: self.undo())
         self.b_save.on_click(lambda _: self.save())
+        client.camera.on_update(self._on_camera)
+        client.scene.on_click()(self._on_click)
         self.root = client.scene.add_frame(ROOT, show_axes=False, visible=False)
         self._options: dict[str, int] = {}
         self._fill_images()
+
+    # -- running actions in order -----------------------------------------------------------------------------------
+    def _run(self, fn, *args, timeout: float = 60.0):
+        """Queue `fn` behind every earlier action and wait for it (run at once when already on the worker)."""
+        if self.worker.on_worker():
+            return fn(*args)
+        return self.worker.submit(fn, *args).result(timeout)
 
     # -- choosing an image ------------------------------------------------------------------------------------------
     def _capture_id(self) -> int | None:
@@ -122,139 +301,239 @@ class AnnotateView:
         self.load_selected()
 
     def load(self, image_id: int) -> None:
-        """Show image `image_id` (looked up in the store) and reset the clicks."""
-        rows = self.app.store.images(image_ids=[int(image_id)])
-        if not rows:
-            self.status.content = f"no image #{image_id}"
-            return
-        im = self.app.images.get(rows[0].path)
+        """Show image `image_id` (looked up in the store) and reset the clicks; the pointer goes to the wrist."""
+        self._run(self._load, int(image_id))
+
+    def _load(self, image_id: int) -> None:
+        rows = self.app.store.images(image_ids=[image_id])
+        im = self.app.images.get(rows[0].path) if rows else None
         if im is None:
-            self.status.content = f"image #{image_id} cannot be read"
+            self.note = f"Image #{image_id} " + ("cannot be read." if rows else "is not in the store.")
             return
         with self.lock:
-            self.image_id, self.image = int(image_id), im
+            self.note = ""
+            self.image_id, self.image = image_id, im
             self.points[:] = np.nan
             self.visible[:] = True
-            self.state[:] = 0
+            self.state[:] = UNSET
+            self.pointer = 0  # every image starts at the wrist
             self.history.clear()
             self.occluded_next = False
-            self.joint_dd.value = KEYPOINT_NAMES[0]  # every image starts at the wrist
             H, W = im.shape[:2]
             self.render_wh = (IMAGE_HEIGHT * W / H, IMAGE_HEIGHT)
             self.handle = self.client.scene.add_image(f"{ROOT}/image", im, self.render_wh[0], self.render_wh[1],
                                                       format="jpeg", jpeg_quality=90)
-            self.handle.on_click(self._on_click)
+            self._add_markers()
+            self._geometry = (image_id, self.handle.wxyz, self.handle.position, self.render_wh, (W, H))
+            self._frame_camera()
+
+    # -- where the image sits ---------------------------------------------------------------------------------------
+    def _frame_camera(self) -> None:
+        """Aim this browser's camera so the image, centred, fills FILL of the free canvas along its binding side:
+        images of one aspect get one on-screen size whatever their resolution."""
+        cam = self.client.camera
+        self._wait_for_dock(cam)
+        fov = float(cam.fov or 1.3)
+        aspect = cam.image_width / cam.image_height if cam.image_height else 1.6
+        self._framed_aspect = aspect
+        dist = fit_distance(self.render_wh, fov, aspect)
+        cam.up_direction = (0.0, -1.0, 0.0)
+        cam.position = (0.0, 0.0, -dist)  # position first, then look_at (viser moves look_at with position)
+        cam.look_at = (0.0, 0.0, 0.0)
+
+    def _wait_for_dock(self, cam, timeout_s: float = 3.0) -> None:
+        """Right after the panel docked, wait (on the worker, so the status shows the image only once it is framed)
+        until the browser reports the narrower canvas, or `timeout_s`."""
+        if self._dock_started is None:
+            return
+        t0, before = self._dock_started
+        self._dock_started = None
+        while time.monotonic() < t0 + timeout_s:
+            if cam.image_height and abs(cam.image_width / cam.image_height / before - 1.0) > 0.02:
+                return
+            time.sleep(0.05)
+
+    async def _on_camera(self, cam) -> None:
+        """The canvas changed shape (the panel docked, the window resized): frame the image again. Zoom and pan by
+        the user keep the shape and are left alone."""
+        if self.image is None or not self._docked or not cam.image_height or self._framed_aspect is None:
+            return
+        if abs(cam.image_width / cam.image_height / self._framed_aspect - 1.0) > 0.02:
+            self._framed_aspect = cam.image_width / cam.image_height  # once per change, not once per report
+            self.worker.submit(self._frame_camera)
+
+    def set_visible(self, visible: bool) -> None:
+        """Annotate docks the control panel to the right edge, so the canvas (and the image in it) never lies
+        under it; leaving Annotate floats it back to viser's default top-right corner."""
+        self.root.visible = visible
+        if visible and not self._docked:
             cam = self.client.camera
-            fov = float(cam.fov or 1.3)
-            aspect = cam.image_width / cam.image_height if cam.image_height else 1.6
-            dist = 0.55 * IMAGE_HEIGHT / np.tan(fov / 2) * max(1.0, (W / H) / max(aspect, 0.1))
-            cam.up_direction = (0.0, -1.0, 0.0)
-            cam.position = (0.0, 0.0, -dist)  # position first, then look_at (viser moves look_at with position)
-            cam.look_at = (0.0, 0.0, 0.0)
-            self._redraw()
+            aspect = cam.image_width / cam.image_height if cam.image_height else 0.0
+            self._dock_started = (time.monotonic(), aspect) if aspect else None
+            self.client.gui._websock_interface.queue_message(RunJavascriptMessage(source=POINTER_SPACER_JS))
+            self.client.gui.main_panel.dock_right()
+            self._docked = True
+        elif not visible and self._docked:
+            self.client.gui.main_panel.float(x=-15, y=15)
+            self._docked = False
 
-    # -- clicking ---------------------------------------------------------------------------------------------------
-    def _next_index(self) -> int | None:
-        unset = np.flatnonzero(self.state == 0)
-        return int(unset[0]) if len(unset) else None
-
-    def _target(self) -> int:
-        return KEYPOINT_NAMES.index(self.joint_dd.value)
-
-    def _on_click(self, event) -> None:
-        if self.image is None or self.handle is None:
+    # -- clicks and keys --------------------------------------------------------------------------------------------
+    async def _on_click(self, event) -> None:
+        """A click anywhere in this browser's scene, on viser's event loop in arrival order: where its ray meets the
+        image goes to the worker's queue (no await here). A scene-wide click, not the image node's own: in the
+        browser test node clicks were lost more often (docs/ui.md, Annotate)."""
+        geo = self._geometry
+        if geo is None or not self._docked:
             return
-        px = ray_to_pixel(event.ray_origin, event.ray_direction, self.handle.wxyz, self.handle.position,
-                          self.render_wh, (self.image.shape[1], self.image.shape[0]))
-        if px is None:
-            return
-        self.place(*px)
+        image_id, wxyz, position, render_wh, image_wh = geo
+        px = ray_to_pixel(event.ray_origin, event.ray_direction, wxyz, position, render_wh, image_wh)
+        if px is not None:
+            self.worker.submit(self._place, image_id, px[0], px[1], None)
+
+    def _on_joint_picked(self) -> None:
+        """The joint list changed: from the browser (or a script), the next click sets that joint; the worker's own
+        updates of the list match the pointer already and do nothing."""
+        k = KEYPOINT_NAMES.index(self.joint_dd.value)
+        if k != self.pointer:
+            self.worker.submit(self._pick, k)
 
     def place(self, x: float, y: float, joint: int | None = None) -> None:
-        """Put `joint` (default: the one selected in 'Joint to place') at pixel (x, y); re-placing moves it."""
-        with self.lock:
-            if self.image is None:
-                return
-            H, W = self.image.shape[:2]
-            if not (-0.5 <= x <= W - 0.5 and -0.5 <= y <= H - 0.5):
-                return
-            k = self._target() if joint is None else int(joint)
-            self.history.append((k, self.points[k].copy(), bool(self.visible[k]), int(self.state[k])))
-            self.points[k] = (x, y)
-            self.visible[k] = not self.occluded_next
-            self.state[k] = 1
-            self.occluded_next = False
-            self._advance()
-            self._redraw()
+        """Set `joint` (default: the one the pointer names) at pixel (x, y); re-placing moves it."""
+        self._run(self._place, self.image_id, x, y, joint)
 
     def mark_occluded(self) -> None:
-        with self.lock:
-            self.occluded_next = True
-            self._redraw()
+        self._run(self._occluded)
 
     def mark_absent(self) -> None:
-        with self.lock:
-            if self.image is None:
-                return
-            k = self._target()
-            self.history.append((k, self.points[k].copy(), bool(self.visible[k]), int(self.state[k])))
-            self.points[k] = np.nan
-            self.visible[k] = False
-            self.state[k] = 2
-            self._advance()
-            self._redraw()
+        self._run(self._absent)
 
     def undo(self) -> None:
+        self._run(self._undo)
+
+    def _pick(self, k: int) -> None:
+        with self.lock:
+            self.pointer = int(k)
+            self.note = ""
+
+    def _place(self, image_id, x: float, y: float, joint: int | None) -> None:
+        with self.lock:
+            if self.image is None or image_id != self.image_id:
+                return  # a click on an image no longer shown
+            k = self.pointer if joint is None else int(joint)
+            H, W = self.image.shape[:2]
+            if k is None or not (-0.5 <= x <= W - 0.5 and -0.5 <= y <= H - 0.5):
+                return  # every joint decided (pick one to move it), or off the image
+            self._remember(k)
+            self.note = ""
+            self.points[k] = (x, y)
+            self.visible[k] = not self.occluded_next
+            self.state[k] = PLACED
+            self.occluded_next = False
+            self.pointer = self._first_unset()
+
+    def _occluded(self) -> None:
+        with self.lock:
+            self.occluded_next = not self.occluded_next if self.image is not None else False
+
+    def _absent(self) -> None:
+        """The pointer's joint is not visible and its position unknown: stored without a position, weight 0."""
+        with self.lock:
+            k = self.pointer
+            if self.image is None or k is None:
+                return
+            self._remember(k)
+            self.note = ""
+            self.points[k] = np.nan
+            self.visible[k] = False
+            self.state[k] = ABSENT
+            self.occluded_next = False
+            self.pointer = self._first_unset()
+
+    def _undo(self) -> None:
         with self.lock:
             if not self.history:
                 return
             k, p, vis, st = self.history.pop()
+            self.note = ""
             self.points[k], self.visible[k], self.state[k] = p, vis, st
-            self.joint_dd.value = KEYPOINT_NAMES[k]
-            self._redraw()
+            self.pointer = k
 
-    def _advance(self) -> None:
-        nxt = self._next_index()
-        if nxt is not None:
-            self.joint_dd.value = KEYPOINT_NAMES[nxt]
+    def _remember(self, k: int) -> None:
+        self.history.append((k, self.points[k].copy(), bool(self.visible[k]), int(self.state[k])))
 
-    def _redraw(self) -> None:
-        if self.image is None or self.handle is None:
-            return
-        im = self.image.copy()
-        draw_skeleton(im, self.points)
-        for k in np.flatnonzero((self.state == 1) & ~self.visible):
-            cv2.circle(im, (int(round(self.points[k, 0])), int(round(self.points[k, 1]))), 5, (255, 255, 255), 1)
-        self.handle.image = im
-        placed, absent = int((self.state == 1).sum()), int((self.state == 2).sum())
-        nxt = self._next_index()
-        nxt_txt = f"next: **{self.joint_dd.value}**" if nxt is not None else "all joints set: **Save**"
-        occ = " (occluded)" if self.occluded_next else ""
-        self.status.content = (f"Image #{self.image_id}: {placed} placed, {absent} absent of {NUM_KEYPOINTS} · "
-                               f"{nxt_txt}{occ}")
+    def _first_unset(self) -> int | None:
+        unset = np.flatnonzero(self.state == UNSET)
+        return int(unset[0]) if len(unset) else None
+
+    # -- what the browser shows -------------------------------------------------------------------------------------
+    def _show(self) -> None:
+        """After a burst of actions: the markers, the joint list, the status and the reference hand."""
+        with self.lock:
+            if self.pointer is not None and self.joint_dd.value != KEYPOINT_NAMES[self.pointer]:
+                self.joint_dd.value = KEYPOINT_NAMES[self.pointer]
+            self.ref_html.content = reference_hand_svg(self.hand_dd.value, self.state, self.pointer, self.visible)
+            if self.image is None:
+                self.status.content = self.note or "Choose an image."
+                return
+            self._draw_markers()
+            placed, absent = int((self.state == PLACED).sum()), int((self.state == ABSENT).sum())
+            nxt = (f"next: **{KEYPOINT_NAMES[self.pointer]}**" if self.pointer is not None
+                   else "all joints set: **Save**")
+            occ = " (occluded)" if self.occluded_next else ""
+            self.status.content = (f"Image #{self.image_id}: {placed} placed, {absent} absent of {NUM_KEYPOINTS} · "
+                                   f"{nxt}{occ}" + (f"  \n{self.note}" if self.note else ""))
+
+    def _add_markers(self) -> None:
+        """The marker nodes of a new image, each of fixed size: later clicks only update their points (adding
+        scene nodes on every click lost more clicks in the browser test)."""
+        far = np.full((NUM_KEYPOINTS, 3), OUT_OF_VIEW, np.float32)
+        scene = self.client.scene
+        self._markers = {
+            "occluded": scene.add_point_cloud(f"{ROOT}/occluded", far, np.full((NUM_KEYPOINTS, 3), 255, np.uint8),
+                                              point_size=2.0 * MARKER_SIZE, point_shape="circle", precision="float32"),
+            "joints": scene.add_point_cloud(f"{ROOT}/joints", far, keypoint_colors(), point_size=MARKER_SIZE,
+                                            point_shape="circle", precision="float32"),
+            "bones": scene.add_line_segments(f"{ROOT}/bones", np.repeat(far[:len(BONES), None], 2, axis=1),
+                                             np.repeat(bone_colors()[:, None], 2, axis=1), thickness=2.0,
+                                             thickness_units="screen"),
+        }
+
+    def _draw_markers(self) -> None:
+        """Placed joints as points just above the image (a white halo behind an occluded one), bones between placed
+        joints; everything else is parked out of view. The image itself is not sent again, and markers are not
+        clickable, so clicks on them reach the image."""
+        H, W = self.image.shape[:2]
+        placed = self.state == PLACED
+        xyz = pixel_to_world(self.points[:, 0], self.points[:, 1], self.render_wh, (W, H)).astype(np.float32)
+        far = np.float32(OUT_OF_VIEW)
+        self._markers["joints"].points = np.where(placed[:, None], xyz + (0, 0, -0.6), far)
+        self._markers["occluded"].points = np.where((placed & ~self.visible)[:, None], xyz + (0, 0, -0.3), far)
+        a, b = np.array(BONES).T
+        both = (placed[a] & placed[b])[:, None, None]
+        self._markers["bones"].points = np.where(both, np.stack([xyz[a], xyz[b]], 1) + (0, 0, -0.5), far)
 
     # -- saving -----------------------------------------------------------------------------------------------------
     def save(self) -> int | None:
+        """Store the label once every joint is placed or marked not visible (after every earlier click)."""
+        return self._run(self._save)
+
+    def _save(self) -> int | None:
+        """The outcome goes to the status line, not a notification: viser's notifications sit over the canvas's
+        top-left corner, where the image is."""
         with self.lock:
-            if self.image_id is None or not (self.state == 1).any():
-                self.client.add_notification("Nothing to save", "place some keypoints first", auto_close_seconds=3)
+            if self.image_id is None or not (self.state == PLACED).any():
+                self.note = "Nothing to save: place some keypoints first."
                 return None
-            unset = [KEYPOINT_NAMES[k] for k in np.flatnonzero(self.state == 0)]
-            if unset:  # a label never stores a joint nobody decided on: place it or mark it absent (X)
-                self.client.add_notification("Not saved", f"{len(unset)} joint(s) not set, next: {unset[0]} "
-                                             "(place them, or press X for a joint that is not visible)",
-                                             color="red", auto_close_seconds=5)
-                self.status.content = f"Not saved: {len(unset)} joint(s) not set (next: **{unset[0]}**)."
+            unset = [KEYPOINT_NAMES[k] for k in np.flatnonzero(self.state == UNSET)]
+            if unset:  # a label never stores a joint nobody decided on: place it or mark it not visible (X)
+                self.note = (f"Not saved: {len(unset)} joint(s) not set (next: **{unset[0]}**; place them, or press X "
+                             "for a joint that is not visible).")
                 return None
-            w = (self.state == 1).astype(np.float32)
-            kp = np.where((self.state == 1)[:, None], self.points, np.nan).astype(np.float32)
-            vis = (self.visible & (self.state == 1))[None]
+            placed = self.state == PLACED
+            w = placed.astype(np.float32)  # a joint marked not visible (X): no position, weight 0
+            kp = np.where(placed[:, None], self.points, np.nan).astype(np.float32)
+            vis = (self.visible & placed)[None]
             ids = self.app.store.add_labels([self.image_id], kp[None], w[None], vis, source="manual",
                                             created_by=self.reviewer, hands=0 if self.hand_dd.value == "right" else 1)
-            saved = self.image_id
-        self.client.add_notification("Saved", f"label #{ids[0]} for image #{saved}", auto_close_seconds=2)
-        self.status.content = f"Saved label #{ids[0]} for image #{saved}."
+            self.note = f"Saved label #{ids[0]} for image #{self.image_id}."
         return ids[0]
-
-    def set_visible(self, visible: bool) -> None:
-        self.root.visible = visible

@@ -1,7 +1,7 @@
 """The viser server: one App (shared state) and, per browser, its own GUI and scene (Verify, Annotate, Dashboard,
 Retrain). Hotkeys are per-client commands (gui.add_command): Y accept, N reject, K skip, U undo, 1–5 finger
-rejects, R raw detections; in Annotate O (next click occluded), X (joint absent), U (undo click).
-W A S D Q E and the arrows are left to viser's camera."""
+rejects, R raw detections, V enlarge the next view; in Annotate O (next click occluded), X (joint absent),
+U (undo click). W A S D Q E and the arrows are left to viser's camera."""
 
 from __future__ import annotations
 
@@ -90,6 +90,7 @@ class ClientUI:
             ("Undo", "U", lambda: self.verify.undo() if self.mode == "Verify" else self.annotate.undo()
              if self.mode == "Annotate" else None),
             ("Raw detections", "R", lambda: self.verify.toggle_detections() if self.mode == "Verify" else None),
+            ("Enlarge next view", "V", lambda: self.verify.next_zoom() if self.mode == "Verify" else None),
             ("Next click occluded", "O", lambda: self.annotate.mark_occluded() if self.mode == "Annotate" else None),
             ("Joint absent", "X", lambda: self.annotate.mark_absent() if self.mode == "Annotate" else None),
         ]
@@ -162,6 +163,7 @@ class ClientUI:
         for lst, fn in ((self.app.jobs.listeners, self.on_job), (self.app.jobs.on_done, self.on_job_done)):
             if fn in lst:
                 lst.remove(fn)
+        self.verify.stop()  # no heartbeat after the release below
         fr = self.verify.frame
         if fr is not None:  # a closed tab keeps no claim: the frame goes back to the queue at once
             try:
@@ -214,5 +216,9 @@ class UIServer:
         return f"http://{host}:{port}/"
 
     def stop(self) -> None:
+        with self._lock:
+            uis = list(self.clients.values())
+        for ui in uis:  # no lease heartbeats against a store that closes after the server
+            ui.verify.stop()
         if self.server is not None:
             self.server.stop()

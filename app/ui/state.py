@@ -15,6 +15,7 @@ import numpy as np
 
 from app.ui.frames import CaptureInfo, FrameData, FrameRenderer, ImageCache, load_capture, load_frame
 from app.ui.retrain import JobRunner
+from db.store import LEASE_SECONDS
 
 
 @dataclass
@@ -33,18 +34,23 @@ class ReviewerSession:
 
 
 class App:
-    def __init__(self, store, *, lease_seconds: float = 900.0, prefetch: int = 3, finish_kwargs: dict | None = None,
-                 start_kwargs: dict | None = None, image_cache_bytes: int = 512 << 20, min_dwell_s: float = 0.15):
+    def __init__(self, store, *, lease_seconds: float = LEASE_SECONDS, prefetch: int = 3,
+                 finish_kwargs: dict | None = None, start_kwargs: dict | None = None,
+                 image_cache_bytes: int = 512 << 20, min_dwell_s: float = 0.15):
         self.store = store
         self.min_dwell_s = float(min_dwell_s)  # verdicts sooner than this after a frame was sent are ignored
-        self.lease_seconds = float(lease_seconds)
+        self.lease_seconds = float(lease_seconds)  # a shown frame's claim is renewed every quarter of this
+        if self.lease_seconds <= 0:
+            raise ValueError(f"lease_seconds must be positive, got {lease_seconds!r}")
         self.n_prefetch = int(prefetch)
+        self.prefetch_delay_s = 0.2
         self.images = ImageCache(image_cache_bytes)
         self.renderer = FrameRenderer(self.images)
         self.jobs = JobRunner(store, finish_kwargs=finish_kwargs, start_kwargs=start_kwargs)
         self._caps: dict[int, CaptureInfo] = {}
         self._dets: dict[tuple[int, int, int], tuple[dict[int, int], np.ndarray]] = {}
         self._sessions: dict[str, ReviewerSession] = {}
+        self._sigma: dict[int, float] = {}  # round id -> its inlier threshold
         self._lock = threading.RLock()
         self.timings: list[dict[str, float]] = []  # server-side frame preparation, for the benchmark and tests
 
@@ -66,8 +72,20 @@ class App:
         """The latest round (the one under review), or None."""
         return self.store.get_round()
 
+    def round_sigma(self, round_id: int) -> float:
+        """The round's inlier threshold σ (px) from its parameters (the residual colours are relative to it)."""
+        with self._lock:
+            got = self._sigma.get(int(round_id))
+        if got is None:
+            rnd = self.store.get_round(id=int(round_id))
+            val = (rnd.params or {}).get("sigma") if rnd is not None else None
+            got = float(val) if isinstance(val, int | float) and val > 0 else 4.0
+            with self._lock:
+                self._sigma[int(round_id)] = got
+        return got
+
     def frame(self, cand) -> FrameData:
-        return load_frame(self.store, cand, self.capture(cand.capture_id))
+        return load_frame(self.store, cand, self.capture(cand.capture_id), sigma=self.round_sigma(cand.round_id))
 
     def detections(self, fr: FrameData, model_id: int | None) -> np.ndarray | None:
         """Raw detections (V, 21, 2) of the round's input model for this frame (the capture's loaded once)."""
@@ -93,15 +111,32 @@ class App:
         threading.Thread(target=self._prefetch, args=(round_id, current_id), daemon=True).start()
 
     def _prefetch(self, round_id: int, current_id: int | None) -> None:
+        # let the browser take the frame just sent first: decoding now would share the cores with it
+        time.sleep(self.prefetch_delay_s)
         try:
-            from db.models import utcnow
-
-            now = utcnow()
-            nxt = [c for c in self.store.candidates(round_id) if c.decision is None and c.id != current_id
-                   and (c.lease_reviewer is None or c.lease_expires_at is None or c.lease_expires_at <= now)]
-            self.renderer.prefetch([self.frame(c) for c in nxt[:self.n_prefetch] if c.triangulation_id])
+            todo = [cid for cid, tri in self._next_open(round_id, current_id, self.n_prefetch)
+                    if not self.renderer.has(tri)]
+            cands = [self.store.get_candidate(cid) for cid in todo]
+            self.renderer.prefetch([self.frame(c) for c in cands if c is not None and c.triangulation_id])
         except Exception:  # prefetching is an optimisation only
             pass
+
+    def _next_open(self, round_id: int, current_id: int | None, n: int) -> list[tuple[int, int]]:
+        """(candidate id, triangulation id) of the next `n` unreviewed candidates nobody holds, in rank order (one
+        small query: listing the whole queue would compete with the keypress for the cores)."""
+        from sqlalchemy import select
+
+        from db.models import Candidate, utcnow
+
+        now = utcnow()
+        free = (Candidate.lease_reviewer.is_(None) | Candidate.lease_expires_at.is_(None)
+                | (Candidate.lease_expires_at <= now))
+        q = (select(Candidate.id, Candidate.triangulation_id)
+             .where(Candidate.round_id == round_id, Candidate.active.is_(True), Candidate.decision.is_(None),
+                    Candidate.triangulation_id.is_not(None), Candidate.id != (current_id or -1), free)
+             .order_by(Candidate.rank, Candidate.id).limit(int(n)))
+        with self.store.session() as s:
+            return [(int(a), int(b)) for a, b in s.execute(q).all()]
 
     def queue_counts(self, round_id: int) -> dict[str, int]:
         """Active candidates of the round by decision (one grouped query)."""

@@ -39,6 +39,7 @@ from core.bootstrap import (
     triangulate_and_rank,
     usable_boxes,
 )
+from core.detector.blend import blend_checkpoints
 from core.detector.palm_boxes import with_palm_retry
 from core.skeleton import FINGER_NAMES
 from core.train import ImageReadError, Sample, TrainConfig, image_problem, train, train_config_for
@@ -596,9 +597,14 @@ def default_train_config(epochs: int = 4, arch: str | None = None, **kw) -> Trai
 
 def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 4, out_dir: str | Path | None = None,
                  config: TrainConfig | None = None, progress: Progress | None = None,
-                 eval_capture_ids: Sequence[int] | None = None, max_samples: int | None = None):
+                 eval_capture_ids: Sequence[int] | None = None, max_samples: int | None = None,
+                 blend: float | None | str = "auto"):
     """Step e: build T_{i+1} and train d_{i+1} on T0 ∪ T_{i+1}, fine-tuning from d_i. The round is finished only
     when training succeeded; a failure leaves it in review with the error recorded and d_i still in use.
+
+    `blend` α ∈ (0, 1]: d_{i+1} = (1 − α) · d_i + α · the fine-tuned weights (core.detector.blend; the fine-tuned
+    checkpoint is kept beside it as `…-tuned.pt`); None or 1: the fine-tuned network itself; "auto": the
+    architecture's default (`BLEND_DEFAULTS`).
 
     One finish per round at a time (a lock row in the store; a second is refused). Training images that are missing
     or cannot be decoded are marked in the store, counted in the round's `counts` and left out."""
@@ -606,14 +612,29 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
     rnd = _open_round(store, round_index)
     if rnd.status == "finished":
         return rnd
+    if blend == "auto":
+        blend = BLEND_DEFAULTS.get(store.get_model(int(rnd.model_in_id)).architecture or "")
+    check_blend(blend)
     from app.locks import LockHeld, store_lock
 
     try:
         with store_lock(store, f"round_finish:{rnd.index}", f"`round finish` of round {rnd.index}"):
             return _finish_locked(store, rnd.index, epochs=epochs, out_dir=out_dir, config=config,
-                                  progress=progress, eval_capture_ids=eval_capture_ids, max_samples=max_samples)
+                                  progress=progress, eval_capture_ids=eval_capture_ids, max_samples=max_samples,
+                                  blend=None if blend == 1 else blend)
     except LockHeld as exc:
         raise PipelineError(str(exc)) from None
+
+
+# Fine-tuned pretrained networks are blended with their input (measured in docs/bootstrap.md, "Blending"); a CPM
+# trained from scratch on synthetic data has no robustness of its own to keep.
+BLEND_DEFAULTS: dict[str, float] = {"mediapipe": 0.5, "mediapipe-lite": 0.5}
+
+
+def check_blend(blend) -> None:
+    if blend is not None and (isinstance(blend, bool) or not isinstance(blend, int | float)
+                              or not 0.0 < float(blend) <= 1.0):
+        raise PipelineError(f"--blend {blend}: must be a number in (0, 1] (1 = the fine-tuned network alone)")
 
 
 def _check_epochs(epochs) -> None:
@@ -623,7 +644,7 @@ def _check_epochs(epochs) -> None:
 
 def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str | Path | None,
                    config: TrainConfig | None, progress: Progress | None, eval_capture_ids: Sequence[int] | None,
-                   max_samples: int | None):
+                   max_samples: int | None, blend: float | None):
     rnd = _open_round(store, round_index)
     if rnd.status == "finished":  # finished by another process while this one waited
         return rnd
@@ -643,11 +664,12 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str 
     # Named after the store too: a checkpoint left by another store's round must never be resumed as ours.
     tag = Path(store.url.split(":///", 1)[-1]).stem if store.url.startswith("sqlite:///") else "store"
     out = out_dir / f"{tag}-d{rnd.index + 1}.pt"
+    tuned = out if blend is None else out.with_name(f"{out.stem}-tuned.pt")  # what training writes and resumes
     cfg = config or default_train_config(epochs, arch=model_in.architecture)
     store.update_round(rnd.id, status="training", counts={"labels": n_labels, "train_samples": len(samples),
                                                            "open_candidates": len(open_c),
                                                            "unreadable_images": n_unreadable})
-    resume = out.exists() and _resumable(out, cfg, len(samples))
+    resume = tuned.exists() and _resumable(tuned, cfg, len(samples))
 
     def on_train(info: dict) -> None:
         if progress and info.get("kind") == "step":
@@ -657,8 +679,10 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str 
 
     t0 = time.time()
     try:
-        summary = train(samples, out, cfg, init=model_in.path, resume=resume, progress=on_train,
+        summary = train(samples, tuned, cfg, init=model_in.path, resume=resume, progress=on_train,
                         overwrite=not resume)
+        if blend is not None:
+            blend_checkpoints(model_in.path, tuned, blend, out)
     except Exception as exc:
         if isinstance(exc, ImageReadError):  # unreadable since the check: marked, so a rerun leaves it out
             _mark_unreadable(store, labels, exc.path, "missing" if exc.missing else "corrupt", str(exc))
@@ -667,7 +691,10 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str 
     model_out = store.add_model(f"{Path(out).stem}-r{rnd.index}", path=str(out.resolve()),
                                 architecture=model_in.architecture, parent_id=model_in.id,
                                 training_set={"T0": "manual labels", "bootstrap_round": rnd.index,
-                                              "samples": len(samples)},
+                                              "samples": len(samples),
+                                              **({} if blend is None else
+                                                 {"blend": {"alpha": blend, "with": model_in.name,
+                                                            "tuned": str(tuned.resolve())}})},
                                 metrics={"train": _small(summary)})
     metrics: dict[str, Any] = {"train_seconds": round(time.time() - t0, 1)}
     if eval_capture_ids:

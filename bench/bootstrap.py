@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app import pipeline, shadow  # noqa: E402
 from app.models import MEDIAPIPE  # noqa: E402
 from bench.bootstrap_ceiling import truth_samples  # noqa: E402
+from core.detector.blend import blend_checkpoints  # noqa: E402
 from core.synth.capture import write_capture, write_singles  # noqa: E402
 from core.synth.looks import DEFAULT, training_looks  # noqa: E402
 from core.train import TrainConfig, load_singles, train  # noqa: E402
@@ -82,6 +83,9 @@ def main() -> None:
     ap.add_argument("--d0-epochs", type=int, default=12)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--blend", type=float, default=None,
+                    help="d_{i+1} = (1 - A) d_i + A (fine-tuned), for the bootstrapped and the ceiling chain alike "
+                         "(default: the pipeline's, 0.5 for MediaPipe's networks; 1: no blend)")
     ap.add_argument("--window", type=int, default=5)
     ap.add_argument("--n-best", type=int, default=30)
     ap.add_argument("--sigma", type=float, default=4.0, help="RANSAC inlier threshold in px (paper: 4)")
@@ -148,6 +152,8 @@ def main() -> None:
     rows = [{"round": "d0", "eval": evaluate(model)}]
     ceiling = model
     cfg = pipeline.default_train_config(args.epochs, arch=model.architecture)
+    blend = pipeline.BLEND_DEFAULTS.get(model.architecture or "") if args.blend is None else args.blend
+    blend = None if blend == 1 else blend
     base = pipeline.samples_from_labels(store.training_labels(rounds=[], manual=True))  # T0
     for k in range(args.rounds):
         log(f"round {k}: detect, triangulate, rank")
@@ -159,7 +165,7 @@ def main() -> None:
         n_lab = pipeline.build_labels(store, rnd.index)
         rep = shadow.shadow_report(store, rnd.index, sigma=args.sigma)
         log(f"round {k}: {n_lab} labels; training d{k + 1}")
-        rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, out_dir=work)
+        rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, out_dir=work, blend=blend)
         after = store.get_model(rnd.model_out_id)
         accepted = len(store.effective_verdicts(rnd.id, decisions=["accept"]))
         row = {"round": f"d{k + 1}", "eval": evaluate(after), "report": rep, "accepted": accepted,
@@ -168,7 +174,10 @@ def main() -> None:
             truth = truth_samples(store, cid, rnd.index, "accepted")
             out = work / f"ceiling-d{k + 1}.pt"
             log(f"ceiling c{k + 1}: {len(truth)} true-labelled views of the accepted frames + T0")
-            train(base + truth, out, cfg, init=ceiling.path, overwrite=True)
+            tuned = out if blend is None else work / f"ceiling-d{k + 1}-tuned.pt"
+            train(base + truth, tuned, cfg, init=ceiling.path, overwrite=True)
+            if blend is not None:
+                blend_checkpoints(ceiling.path, tuned, blend, out)
             ceiling = pipeline.resolve_model(store, str(out))
             row["ceiling"] = evaluate(ceiling)
         rows.append(row)
@@ -179,6 +188,7 @@ def main() -> None:
           f"W = {args.window}, N = {args.n_best}, σ = {args.sigma:g} px, min average inliers "
           f"{args.min_avg_inliers:g}, review {args.review}"
           f"{f' ({args.reviewer_px:g} px)' if args.review == 'simulated' else ''}, {args.epochs} epochs a round, "
+          f"blend {blend if blend is not None else 'none'}, "
           f"{time.time() - t_start:.0f} s in all\n")
     print_table(rows, "held")
     if extra:

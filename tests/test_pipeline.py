@@ -264,6 +264,15 @@ def test_a_mediapipe_round_detects_fine_tunes_and_survives_a_diverged_fine_tune(
         assert isinstance(det, LandmarkDetector)
         assert any((a != b).any() for a, b in zip(det.model.net.parameters(),
                                                    pipeline.load_detector(d0).model.net.parameters(), strict=True))
+        # d1 is the default blend of the fine-tuned weights with d0's; the fine-tuned checkpoint is kept beside it
+        from core.detector.blend import effective_weights
+        from core.detector.checkpoint import load_raw
+
+        blend = d1.training_set["blend"]
+        assert blend["alpha"] == 0.5 and blend["with"] == d0.name
+        w0, w1, wt = (effective_weights(load_raw(p), p) for p in (d0.path, d1.path, blend["tuned"]))
+        moved = [k for k in w1 if w1[k].is_floating_point() and not torch.equal(w0[k].float(), wt[k].float())]
+        assert moved and all(torch.allclose(w1[k], (w0[k].float() + wt[k].float()) / 2, atol=1e-6) for k in moved)
 
 
 def _auto_review_in_process(db: str) -> None:

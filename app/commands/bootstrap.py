@@ -10,6 +10,10 @@ from contextlib import contextmanager
 from app.commands.store import EPOCHS, ID, PIXELS, ROUND, add_db_argument, bound_type, number, open_store
 from core.bootstrap import PARAM_BOUNDS, param_flag
 
+BLEND = number(float, 0.0, 1.0, lo_open=True)
+BLEND_HELP = ("d_{i+1} = (1 - A) d_i + A (the fine-tuned weights), A in (0, 1]; 1: the fine-tuned network alone "
+              "(default: 0.5 for MediaPipe's networks, 1 for the CPM)")
+
 _PARAM_FLAGS = tuple(PARAM_BOUNDS)  # every numeric BootstrapParams field is a flag, checked by its bound
 ROUNDS = number(int, 1, 1000)
 
@@ -82,6 +86,7 @@ def register(subparsers) -> None:
     add_db_argument(q)
     q.add_argument("--round", type=ROUND, default=None)
     q.add_argument("--epochs", type=EPOCHS, default=4)
+    q.add_argument("--blend", type=BLEND, default="auto", metavar="A", help=BLEND_HELP)
     q.add_argument("--eval-capture", type=ID, action="append", default=None,
                    help="synthetic capture id to measure PCK before/after on (repeat)")
     q.add_argument("--no-progress", action="store_true")
@@ -109,6 +114,7 @@ def register(subparsers) -> None:
                    help="shadow mode: review by the simulated reviewer instead (synthetic captures; see `review`)")
     p.add_argument("--model", default=None, help="d0 for the first round (model id, name or checkpoint path)")
     p.add_argument("--epochs", type=EPOCHS, default=4)
+    p.add_argument("--blend", type=BLEND, default="auto", metavar="A", help=BLEND_HELP)
     p.add_argument("--eval-capture", type=ID, action="append", default=None)
     _add_params(p)
     p.set_defaults(func=cmd_bootstrap)
@@ -144,7 +150,7 @@ def cmd_round_finish(args) -> int:
     prog = TqdmProgress(not args.no_progress)
     with open_store(args) as store, _pipeline_errors(prog):
         rnd = pipeline.finish_round(store, args.round, epochs=args.epochs, progress=prog,
-                                    eval_capture_ids=args.eval_capture)
+                                    eval_capture_ids=args.eval_capture, blend=args.blend)
     _print_round(rnd)
     return 0
 
@@ -200,7 +206,7 @@ def cmd_bootstrap(args) -> int:
                                        params=_params(args), hands=_hands(args), progress=prog)
             review(store, rnd.index)
             rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, progress=prog,
-                                        eval_capture_ids=args.eval_capture)
+                                        eval_capture_ids=args.eval_capture, blend=args.blend)
             prog.close()
             _print_round(rnd)
     return 0

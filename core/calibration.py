@@ -83,9 +83,14 @@ def _checked_size(path: Path, where: str, key: str, w: float, h: float) -> tuple
 
 
 def _unique_names(path: Path, cameras: list[Camera]) -> list[Camera]:
-    """The cameras, or CalibrationError naming the first name given to two cameras (views are keyed by name)."""
+    """The cameras, or CalibrationError naming the first name given to two cameras (views are keyed by name) or
+    the first name that is not one plain folder name (names become image and export folders: `../../x` must not
+    reach outside them)."""
     seen: set[str] = set()
     for cam in cameras:
+        if cam.name in ("", ".", "..") or any(c in cam.name for c in "/\\\0"):
+            raise CalibrationError(f"{path}: camera name {cam.name!r} is not a plain folder name (camera names name "
+                                   "image folders: no '/', '\\', '..' or empty names)")
         if cam.name in seen:
             raise CalibrationError(f"{path}: two cameras are named {cam.name!r}; camera names must be unique")
         seen.add(cam.name)

@@ -12,7 +12,7 @@ import numpy as np
 
 from core.formats.atomic import write_bytes
 from core.formats.coco import CocoItem, read_coco, write_coco
-from db.panoptic import CaptureImportError, probe_image
+from db.panoptic import CaptureImportError, image_inside, probe_image
 from db.store import Store
 
 HANDS = ("right", "left")
@@ -124,6 +124,7 @@ def import_coco(store: Store, path: str | Path, *, images_dir: str | Path | None
     for it in items:
         if it.file_name in per_image:
             continue
+        image_inside(path, "an image's file_name", it.file_name, absolute_ok=True)
         per_image[it.file_name] = len(rel)
         status, w, h, msg = probe_image(root / it.file_name)
         if status == "ok" and it.width and it.height and (w, h) != (it.width, it.height):

@@ -15,6 +15,7 @@ nothing is duplicated, image status is re-checked, a changed calibration is refu
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -75,6 +76,20 @@ def probe_image(path: Path) -> tuple[str, int | None, int | None, str | None]:
     except OSError as exc:
         return "corrupt", None, None, f"unreadable: {exc}"
     return probe_image_bytes(data)
+
+
+def image_inside(source: Path, where: str, name: Any, *, absolute_ok: bool = False) -> str:
+    """`name`, an image path a label file gives relative to its images folder, if it stays inside that folder;
+    else CaptureImportError naming `source` and `where` (a label file must not reach `../../etc/passwd`). An
+    absolute path is refused too unless `absolute_ok` (formats that write absolute paths, as COCO export does)."""
+    text = str(name)
+    norm = os.path.normpath(text) if text else ""
+    if not absolute_ok and os.path.isabs(text):
+        raise CaptureImportError(f"{source}: {where} is {text!r:.80}, an absolute path; image paths are relative "
+                                 "to the images folder")
+    if not text or "\0" in text or (not os.path.isabs(text) and (norm == ".." or norm.startswith(".." + os.sep))):
+        raise CaptureImportError(f"{source}: {where} is {text!r:.80}, which points outside the images folder")
+    return text
 
 
 # -- reading ----------------------------------------------------------------------------------------------

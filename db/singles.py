@@ -18,7 +18,7 @@ import numpy as np
 from sqlalchemy import update
 
 from db.models import Image, P
-from db.panoptic import CaptureImportError, _load_json, probe_image
+from db.panoptic import CaptureImportError, _load_json, image_inside, probe_image
 from db.store import Store, _jsonable
 
 
@@ -49,10 +49,11 @@ def import_singles(store: Store, directory: str | Path, *, created_by: str = "im
         hand = it.get("hand", "right")
         if hand not in ("right", "left"):
             raise CaptureImportError(f"{path}: {where}.hand is {hand!r}, expected 'right' or 'left'")
-        status, w, h, msg = probe_image(root / it["image"])
+        image = image_inside(path, f"{where}.image", it["image"])
+        status, w, h, msg = probe_image(root / image)
         if status == "ok" and "width" in it and (w, h) != (it["width"], it["height"]):
             status, msg = "size_mismatch", f"image is {w}x{h} but labels.json says {it['width']}x{it['height']}"
-        rel.append(str(it["image"]))
+        rel.append(image)
         kps.append(kp)
         vis.append(v)
         hands.append(0 if hand == "right" else 1)

@@ -244,7 +244,8 @@ def _make_engine(url: URL, path: Path | None = None) -> Engine:
         cur = dbapi_conn.cursor()
         cur.execute("PRAGMA foreign_keys=ON")
         cur.execute(f"PRAGMA busy_timeout={int(busy_s * 1000)}")
-        if not memory:
+        tables = {r[0] for r in cur.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if not memory and (not tables or "meta" in tables):  # another program's database is left as it is
             cur.execute("PRAGMA journal_mode=WAL")
             cur.execute("PRAGMA synchronous=FULL")  # a committed verdict survives power loss too
         cur.close()

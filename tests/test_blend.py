@@ -42,3 +42,14 @@ def test_blend_refuses_different_networks_and_bad_alpha(tmp_path):
     for a in (0.0, -0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match=r"\(0, 1\]"):
             blend_weights(w, w, a)
+
+
+def test_cli_blend_flag(capsys):
+    from app.cli import main
+
+    for bad in ("0", "1.5", "nan", "half"):
+        with pytest.raises(SystemExit) as exc:
+            main(["round", "finish", "--blend", bad, "--db", "none.db"])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--blend" in err[0], err

@@ -10,7 +10,14 @@ from contextlib import contextmanager
 from app.commands.store import EPOCHS, ID, PIXELS, ROUND, add_db_argument, bound_type, number, open_store
 from core.bootstrap import PARAM_BOUNDS, param_flag
 
-BLEND = number(float, 0.0, 1.0, lo_open=True)
+_BLEND_NUMBER = number(float, 0.0, 1.0, lo_open=True)
+
+
+def BLEND(text: str) -> float | str:  # noqa: N802 - an argparse type, named like the others
+    """'auto' (the default, which argparse passes through the type too) or a number in (0, 1]."""
+    return text if text == "auto" else _BLEND_NUMBER(text)
+
+
 BLEND_HELP = ("d_{i+1} = (1 - A) d_i + A (the fine-tuned weights), A in (0, 1]; 1: the fine-tuned network alone "
               "(default: 0.5 for MediaPipe's networks, 1 for the CPM)")
 

@@ -41,7 +41,9 @@ def load_raw(path: str | Path, fmt: str | tuple[str, ...] | None = None) -> dict
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - anything unreadable is a bad checkpoint
-        raise ValueError(f"{path}: not a readable detector checkpoint ({type(exc).__name__}: {exc})") from None
+        # torch's messages run to pages: the first line says what went wrong
+        first = next((line.strip() for line in str(exc).splitlines() if line.strip()), "")
+        raise ValueError(f"{path}: not a readable detector checkpoint ({type(exc).__name__}: {first:.200})") from None
     wanted = (fmt,) if isinstance(fmt, str) else (fmt or (FORMAT, GRAPH_FORMAT))
     if checkpoint_format(ckpt) not in wanted:
         raise ValueError(f"{path}: not an mvboot detector checkpoint"

@@ -7,6 +7,8 @@ import time
 
 from tqdm import tqdm
 
+from app.commands.store import COUNT, SEED, THREADS, number
+
 
 def _progress(it, total, desc):
     return tqdm(it, total=total, desc=desc, unit="frame" if desc == "render" else "it", dynamic_ncols=True)
@@ -49,21 +51,23 @@ def register(subparsers) -> None:
 
     c = sub.add_parser("capture", help="render a multiview capture in the CMU Panoptic layout (+ gt/, meta.json)")
     c.add_argument("--rig", choices=RIG_PRESETS, default="dome31")
-    c.add_argument("--frames", type=int, default=300, help="number of frames at 30 fps (default 300)")
+    c.add_argument("--frames", type=number(int, 1, 1_000_000), default=300,
+                   help="number of frames at 30 fps (default 300)")
     c.add_argument("--out", required=True, help="output folder")
-    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--seed", type=SEED, default=0)
     c.add_argument("--resolution", type=_resolution, default=None, help="WIDTHxHEIGHT (default 480x360)")
-    c.add_argument("--width", type=int, default=None)
-    c.add_argument("--height", type=int, default=None)
+    c.add_argument("--width", type=number(int, 16, 16384, unit="px"), default=None)
+    c.add_argument("--height", type=number(int, 16, 16384, unit="px"), default=None)
     c.add_argument("--focal", type=float, default=None, help="focal length in pixels (default 900 at 480 px wide, "
                                                              "scaled with the width)")
-    c.add_argument("--views", type=int, default=None, help="number of cameras (default: the preset's)")
-    c.add_argument("--distance", type=float, default=DEFAULT_DISTANCE, help="camera distance from the centre, cm")
+    c.add_argument("--views", type=number(int, 1, 1000), default=None, help="number of cameras (default: the preset's)")
+    c.add_argument("--distance", type=number(float, 0.0, 1e6, lo_open=True, unit="cm"), default=DEFAULT_DISTANCE,
+                   help="camera distance from the centre, cm")
     c.add_argument("--distortion", default="mild", help="'none', 'mild' (random small barrel) or k1,k2,p1,p2,k3")
     c.add_argument("--occluders", type=_rate, default=0.0, metavar="RATE",
                    help="fraction of 2-s segments with a held or floating ball/cylinder/box (0..1)")
     c.add_argument("--hands", type=int, choices=(1, 2), default=1, help="1 = right hand; 2 = both hands")
-    c.add_argument("--workers", type=int, default=1,
+    c.add_argument("--workers", type=THREADS, default=1,
                    help="processes rendering frames (default 1; on a loaded 2-core machine more is slower); "
                         "the output bytes do not depend on it")
     c.add_argument("--look", type=_looks, default="default", metavar="NAME[,NAME...]",
@@ -72,10 +76,10 @@ def register(subparsers) -> None:
     c.set_defaults(func=_capture)
 
     s = sub.add_parser("singles", help="render the T0 'Render' set: labelled crops of random hands")
-    s.add_argument("--count", type=int, default=2000)
+    s.add_argument("--count", type=number(int, 1, 10_000_000), default=2000)
     s.add_argument("--out", required=True)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--size", type=int, default=256, help="crop size in pixels (square)")
+    s.add_argument("--seed", type=SEED, default=0)
+    s.add_argument("--size", type=number(int, 16, 4096, unit="px"), default=256, help="crop size in pixels (square)")
     s.add_argument("--occluders", type=_rate, default=0.2, metavar="RATE")
     s.add_argument("--look", type=_looks, default="default", metavar="NAME[,NAME...]",
                    help=_LOOK_HELP.format(what="crop"))
@@ -84,10 +88,11 @@ def register(subparsers) -> None:
 
     v = sub.add_parser("preview", help="sheet of all views of one frame with the ground-truth skeleton")
     v.add_argument("capture", help="capture folder")
-    v.add_argument("--frame", type=int, default=0)
+    v.add_argument("--frame", type=COUNT, default=0)
     v.add_argument("--out", required=True, help="PNG to write")
-    v.add_argument("--tile-width", type=int, default=240)
+    v.add_argument("--tile-width", type=number(int, 16, 4096, unit="px"), default=240)
     v.set_defaults(func=_preview)
+    _register_board(sub)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
     _ = (DEFAULT_WIDTH, DEFAULT_HEIGHT)
 
@@ -123,4 +128,42 @@ def _preview(args) -> int:
 
     out = write_preview(args.capture, args.frame, args.out, tile_width=args.tile_width)
     print(f"wrote {out}")
+    return 0
+
+
+def _register_board(sub) -> None:
+    from core.synth.rigs import RIG_PRESETS
+
+    b = sub.add_parser("board", help="ChArUco calibration footage through a rig with known cameras (+ the truth)")
+    b.add_argument("--rig", choices=RIG_PRESETS, default="dome10")
+    b.add_argument("--views", type=int, default=None, help="number of cameras (default: the preset's)")
+    b.add_argument("--frames", type=int, default=200, help="frames per camera (default 200)")
+    b.add_argument("--out", required=True, help="output folder")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--resolution", type=_resolution, default=(640, 480), help="WIDTHxHEIGHT (default 640x480)")
+    b.add_argument("--focal", type=float, default=None, help="focal length in pixels (default 900 at 480 px wide)")
+    b.add_argument("--distance", type=float, default=110.0, help="camera distance from the centre, cm")
+    b.add_argument("--distortion", default="mild", help="'none', 'mild' (random small barrel) or k1,k2,p1,p2,k3")
+    b.add_argument("--squares", default="7x5", help="board squares COLUMNSxROWS (default 7x5)")
+    b.add_argument("--square-size", type=float, default=4.0, help="cm (default 4)")
+    b.add_argument("--marker-size", type=float, default=3.0, help="cm (default 3)")
+    b.add_argument("--dictionary", default="DICT_4X4_50")
+    b.add_argument("--format", choices=("mp4", "mkv", "avi", "png", "jpg"), default="mp4",
+                   help="per-camera videos (mp4: mp4v, mkv: lossless FFV1, avi: MJPG) or image folders")
+    b.add_argument("--force", action="store_true", help="overwrite a different output in --out")
+    b.set_defaults(func=_board)
+
+
+def _board(args) -> int:
+    from core.calib.charuco import BoardSpec, parse_squares
+    from core.synth.board import write_board_capture
+
+    spec = BoardSpec(parse_squares(args.squares), args.square_size, args.marker_size, args.dictionary)
+    w, h = args.resolution
+    t0 = time.perf_counter()
+    out = write_board_capture(args.out, rig=args.rig, frames=args.frames, seed=args.seed, width=w, height=h,
+                              views=args.views, focal=args.focal, distance=args.distance,
+                              distortion=args.distortion, spec=spec, fmt=args.format, force=args.force,
+                              progress=_progress)
+    print(f"wrote {out} ({args.frames} frames per camera) in {time.perf_counter() - t0:.1f} s")
     return 0

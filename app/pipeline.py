@@ -602,9 +602,9 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
     """Step e: build T_{i+1} and train d_{i+1} on T0 ∪ T_{i+1}, fine-tuning from d_i. The round is finished only
     when training succeeded; a failure leaves it in review with the error recorded and d_i still in use.
 
-    `blend` α ∈ (0, 1]: d_{i+1} = (1 − α) · d_i + α · the fine-tuned weights (core.detector.blend; the fine-tuned
-    checkpoint is kept beside it as `…-tuned.pt`); None or 1: the fine-tuned network itself; "auto": the
-    architecture's default (`BLEND_DEFAULTS`).
+    `blend` α ∈ (0, 1]: d_{i+1} = (1 − α) · d0 + α · (d_i fine-tuned), anchored to the chain's first model d0
+    (core.detector.blend; the fine-tuned checkpoint is kept beside it as `…-tuned.pt`); None or 1: the fine-tuned
+    network itself; "auto": the architecture's default (`BLEND_DEFAULTS`).
 
     One finish per round at a time (a lock row in the store; a second is refused). Training images that are missing
     or cannot be decoded are marked in the store, counted in the round's `counts` and left out."""
@@ -626,9 +626,22 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
         raise PipelineError(str(exc)) from None
 
 
-# Fine-tuned pretrained networks are blended with their input (measured in docs/bootstrap.md, "Blending"); a CPM
+# Fine-tuned pretrained networks are blended with d0 (measured in docs/bootstrap.md, "Blending"); a CPM
 # trained from scratch on synthetic data has no robustness of its own to keep.
 BLEND_DEFAULTS: dict[str, float] = {"mediapipe": 0.5, "mediapipe-lite": 0.5}
+
+
+def chain_root(store: Store, model):
+    """The first model of `model`'s lineage (parent links up to d0): what blends are anchored to, so the rounds'
+    fine-tunes do not drift ever further from the pretrained weights."""
+    seen = {model.id}
+    while model.parent_id is not None and model.parent_id not in seen:
+        parent = store.get_model(int(model.parent_id))
+        if parent is None or not parent.path or parent.architecture != model.architecture:
+            break
+        seen.add(parent.id)
+        model = parent
+    return model
 
 
 def check_blend(blend) -> None:
@@ -665,6 +678,7 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str 
     tag = Path(store.url.split(":///", 1)[-1]).stem if store.url.startswith("sqlite:///") else "store"
     out = out_dir / f"{tag}-d{rnd.index + 1}.pt"
     tuned = out if blend is None else out.with_name(f"{out.stem}-tuned.pt")  # what training writes and resumes
+    anchor = chain_root(store, model_in)
     cfg = config or default_train_config(epochs, arch=model_in.architecture)
     store.update_round(rnd.id, status="training", counts={"labels": n_labels, "train_samples": len(samples),
                                                            "open_candidates": len(open_c),
@@ -682,7 +696,7 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str 
         summary = train(samples, tuned, cfg, init=model_in.path, resume=resume, progress=on_train,
                         overwrite=not resume)
         if blend is not None:
-            blend_checkpoints(model_in.path, tuned, blend, out)
+            blend_checkpoints(anchor.path, tuned, blend, out)
     except Exception as exc:
         if isinstance(exc, ImageReadError):  # unreadable since the check: marked, so a rerun leaves it out
             _mark_unreadable(store, labels, exc.path, "missing" if exc.missing else "corrupt", str(exc))
@@ -693,7 +707,7 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str 
                                 training_set={"T0": "manual labels", "bootstrap_round": rnd.index,
                                               "samples": len(samples),
                                               **({} if blend is None else
-                                                 {"blend": {"alpha": blend, "with": model_in.name,
+                                                 {"blend": {"alpha": blend, "with": anchor.name,
                                                             "tuned": str(tuned.resolve())}})},
                                 metrics={"train": _small(summary)})
     metrics: dict[str, Any] = {"train_seconds": round(time.time() - t0, 1)}

@@ -84,7 +84,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=4)
     ap.add_argument("--blend", type=float, default=None,
-                    help="d_{i+1} = (1 - A) d_i + A (fine-tuned), for the bootstrapped and the ceiling chain alike "
+                    help="d_{i+1} = (1 - A) d0 + A (d_i fine-tuned), for the bootstrapped and the ceiling chain alike "
                          "(default: the pipeline's, 0.5 for MediaPipe's networks; 1: no blend)")
     ap.add_argument("--window", type=int, default=5)
     ap.add_argument("--n-best", type=int, default=30)
@@ -154,6 +154,7 @@ def main() -> None:
     cfg = pipeline.default_train_config(args.epochs, arch=model.architecture)
     blend = pipeline.BLEND_DEFAULTS.get(model.architecture or "") if args.blend is None else args.blend
     blend = None if blend == 1 else blend
+    d0_path = model.path
     base = pipeline.samples_from_labels(store.training_labels(rounds=[], manual=True))  # T0
     for k in range(args.rounds):
         log(f"round {k}: detect, triangulate, rank")
@@ -176,8 +177,8 @@ def main() -> None:
             log(f"ceiling c{k + 1}: {len(truth)} true-labelled views of the accepted frames + T0")
             tuned = out if blend is None else work / f"ceiling-d{k + 1}-tuned.pt"
             train(base + truth, tuned, cfg, init=ceiling.path, overwrite=True)
-            if blend is not None:
-                blend_checkpoints(ceiling.path, tuned, blend, out)
+            if blend is not None:  # anchored to d0, as the bootstrapped chain
+                blend_checkpoints(d0_path, tuned, blend, out)
             ceiling = pipeline.resolve_model(store, str(out))
             row["ceiling"] = evaluate(ceiling)
         rows.append(row)

@@ -53,3 +53,17 @@ def test_cli_blend_flag(capsys):
         assert exc.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "--blend" in err[0], err
+
+
+def test_blends_are_anchored_to_the_first_model_of_the_lineage(tmp_path):
+    from app.pipeline import chain_root
+    from db.store import Store
+
+    with Store(tmp_path / "m.db") as store:
+        d0 = store.add_model("d0", path="d0.pt", architecture="mediapipe")
+        d1 = store.add_model("d1", path="d1.pt", architecture="mediapipe", parent_id=d0.id)
+        d2 = store.add_model("d2", path="d2.pt", architecture="mediapipe", parent_id=d1.id)
+        other = store.add_model("cpm", path="c.pt", architecture="cpu")
+        mixed = store.add_model("m1", path="m.pt", architecture="mediapipe", parent_id=other.id)
+        assert chain_root(store, d2).id == d0.id and chain_root(store, d0).id == d0.id
+        assert chain_root(store, mixed).id == mixed.id  # never blended with another network

@@ -18,7 +18,7 @@ def BLEND(text: str) -> float | str:  # noqa: N802 - an argparse type, named lik
     return text if text == "auto" else _BLEND_NUMBER(text)
 
 
-BLEND_HELP = ("d_{i+1} = (1 - A) d_i + A (the fine-tuned weights), A in (0, 1]; 1: the fine-tuned network alone "
+BLEND_HELP = ("d_{i+1} = (1 - A) d0 + A (d_i fine-tuned), A in (0, 1]; 1: the fine-tuned network alone "
               "(default: 0.5 for MediaPipe's networks, 1 for the CPM)")
 
 _PARAM_FLAGS = tuple(PARAM_BOUNDS)  # every numeric BootstrapParams field is a flag, checked by its bound

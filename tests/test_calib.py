@@ -153,6 +153,24 @@ def test_cli_writes_calibration_and_report(footage, truth, tmp_path):
         img = cv2.imread(str(tmp_path / "calib_report" / f"coverage_{c['camera']}.png"))
         assert img is not None and img.shape[1] > 100
     assert "<script" not in (tmp_path / "calib_report" / "report.html").read_text()
+    # the Dashboard shows the imported report, one row per camera, store strings escaped
+    from types import SimpleNamespace
+
+    from app.ui.dashboard import dashboard_html
+
+    with Store.open(db) as store:
+        cap = store.get_capture("rig")
+        bad = dict(cap.meta)
+        bad["calibration_report"] = {**bad["calibration_report"], "cameras": [
+            {**bad["calibration_report"]["cameras"][0], "camera": "<img src=x onerror=alert(1)>",
+             "warnings": ["sees too little <b>"]}, *bad["calibration_report"]["cameras"][1:]]}
+        page = dashboard_html(SimpleNamespace(store=store))
+        assert page.count("<tr") - page.count("<tr><th") >= len(truth.names)
+        assert all(n in page for n in truth.names) and "Calibration of capture rig" in page
+        store.add_capture("rig", cap.root, cap.kind, meta=bad)
+        page = dashboard_html(SimpleNamespace(store=store))
+        assert "<img src=x" not in page and "&lt;img src=x onerror=alert(1)&gt;" in page
+        assert "sees too little &lt;b&gt;" in page
 
 
 def test_world_on_the_board(result, footage, truth):

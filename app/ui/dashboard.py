@@ -97,6 +97,8 @@ def dashboard_html(app) -> str:
                      "style='width:100%'>")
     else:
         parts.append("<i>PCK per round: no evaluation yet (finish a round on a capture with ground truth)</i><br>")
+    for cap in store.captures():
+        parts.append(calibration_report_html(cap))
     rnd = store.get_round()
     if rnd is not None:
         caps = sorted({c.capture_id for c in store.candidates(rnd.id)}) or [c.id for c in store.captures()[:1]]
@@ -202,3 +204,25 @@ def observed_html(round_index: int, obs: dict[str, int], pred: dict | None) -> s
     return (f"<b>False discoveries, round {round_index}</b> (observed = the reviewers' standing verdicts on the "
             "queue, skips left out; a real capture has no other truth)"
             f"<table id='mvb-observed-fdr' style='width:100%;font-size:11px'>{body}</table>")
+
+
+def calibration_report_html(capture) -> str:
+    """The report `mvboot calibrate --import` stored with a capture: RMS, corners, frames and coverage per camera,
+    and its warnings ("" when the capture's calibration came from elsewhere)."""
+    rep = (capture.meta or {}).get("calibration_report")
+    if not isinstance(rep, dict) or not isinstance(rep.get("cameras"), list):
+        return ""
+    e = html.escape
+
+    def num(x, fmt):
+        return "–" if not isinstance(x, int | float) else format(x, fmt)
+
+    rows = "".join(
+        f"<tr style='{_RED if c.get('warnings') else ''}'><td>{e(str(c.get('camera')))}</td>"
+        f"<td style='text-align:right'>{num(c.get('rms_px'), '.3f')}</td><td>{num(c.get('corners'), 'd')}</td>"
+        f"<td>{num(c.get('frames'), 'd')}</td><td>{num(c.get('coverage'), '.0%')}</td>"
+        f"<td>{e('; '.join(str(w) for w in c.get('warnings') or []))}</td></tr>"
+        for c in rep["cameras"] if isinstance(c, dict))
+    return (f"<b>Calibration of capture {e(str(capture.name))}</b> (RMS {num(rep.get('rms_px'), '.3f')} px)"
+            "<table class='mvb-calibration-report' style='font-size:11px'><tr><th>camera</th><th>RMS px</th>"
+            f"<th>corners</th><th>frames</th><th>coverage</th><th>warnings</th></tr>{rows}</table>")

@@ -24,6 +24,7 @@ import numpy as np
 from core.camera import Rig
 from core.crop import metric_boxes
 from core.finger_checks import FingerFlags, check_fingers
+from core.segments import segment_closest
 from core.skeleton import BONES, FINGERS, NUM_KEYPOINTS, bones_over_limit
 from core.triangulate import Triangulation, triangulate
 
@@ -346,24 +347,6 @@ def body_capsules(body: np.ndarray, hand: str, unit_m: float, params: BootstrapP
     return A, B, r
 
 
-def _segment_distance(p0, p1, q0, q1):
-    """Distance between segments [p0, p1] and [q0, q1] (broadcast, (..., 3)) and the parameter s on p."""
-    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    a = np.sum(d1 * d1, -1)
-    e = np.sum(d2 * d2, -1)
-    f = np.sum(d2 * r, -1)
-    c = np.sum(d1 * r, -1)
-    b = np.sum(d1 * d2, -1)
-    den = a * e - b * b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(den > 1e-12, np.clip((b * f - c * e) / den, 0, 1), 0.0)
-        t = (b * s + f) / e
-        t_c = np.clip(t, 0, 1)
-        s = np.where(t != t_c, np.clip((b * t_c - c) / a, 0, 1), s)
-    closest = (p0 + s[..., None] * d1) - (q0 + t_c[..., None] * d2)
-    return np.linalg.norm(closest, axis=-1), s
-
-
 def occlusion_by_body(rig: Rig, points3d: np.ndarray, body: np.ndarray | None, hand: str, unit_m: float,
                       params: BootstrapParams) -> np.ndarray:
     """(F, V, P) bool: the segment from camera v to keypoint p passes through a body capsule (not just at its end).
@@ -377,7 +360,7 @@ def occlusion_by_body(rig: Rig, points3d: np.ndarray, body: np.ndarray | None, h
     A, B, r = body_capsules(body, hand, unit_m, params)  # (F, C, 3), (F, C)
     C0 = rig.centers[None, :, None, None, :]  # (1, V, 1, 1, 3)
     Xp = X[:, None, :, None, :]  # (F, 1, P, 1, 3)
-    dist, s = _segment_distance(C0, Xp, A[:, None, None], B[:, None, None])  # (F, V, P, C)
+    dist, s, _ = segment_closest(C0, Xp, A[:, None, None], B[:, None, None])  # (F, V, P, C)
     ray_len = np.linalg.norm(Xp - C0, axis=-1)
     # Blocked when the capsule surface lies between the camera and the point, clear of the point itself.
     blocked = (dist < r[:, None, None]) & ((1.0 - s) * ray_len > r[:, None, None])

@@ -19,17 +19,10 @@ import numpy as np
 
 from core.bootstrap import COCO19, HANDS
 from core.camera import Rig
+from core.segments import segment_closest
 from core.skeleton import FINGERS, NUM_KEYPOINTS
+from core.synth.hand import FINGER_RADII  # surface radii × L at (base, j2, j3, tip) of each finger
 
-# Surface radii at the four joints of each finger (base, j2, j3, tip), × L: typical adult half-widths (thumb,
-# index, middle, ring, little), the proportions of the synthetic hand model (core.synth.hand).
-FINGER_RADII = np.array([
-    [0.068, 0.056, 0.050, 0.043],
-    [0.052, 0.047, 0.041, 0.036],
-    [0.054, 0.048, 0.042, 0.037],
-    [0.051, 0.045, 0.040, 0.035],
-    [0.045, 0.040, 0.035, 0.031],
-])
 PALM_HALF_THICKNESS = 0.062  # × L
 WRIST_HALF_WIDTH = 0.12  # × L: the palm's width where it meets the forearm, each side of the wrist joint
 FOREARM_RADII = (0.10, 0.125)  # × L at the wrist and the elbow
@@ -130,24 +123,6 @@ def palm_prisms(points3d: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, n
     return tris, PALM_HALF_THICKNESS * L
 
 
-def _segment_params(p0, p1, q0, q1):
-    """Closest points of segments [p0, p1] and [q0, q1] (broadcast, (..., 3)): distance, s on p, t on q."""
-    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    a = np.sum(d1 * d1, -1)
-    e = np.sum(d2 * d2, -1)
-    f = np.sum(d2 * r, -1)
-    c = np.sum(d1 * r, -1)
-    b = np.sum(d1 * d2, -1)
-    den = a * e - b * b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(den > 1e-12 * a * e, np.clip((b * f - c * e) / den, 0, 1), 0.0)
-        t = np.where(e > 0, (b * s + f) / e, 0.0)
-        t_c = np.clip(t, 0, 1)
-        s = np.where(t != t_c, np.clip((b * t_c - c) / np.where(a > 0, a, 1.0), 0, 1), s)
-    closest = (p0 + s[..., None] * d1) - (q0 + t_c[..., None] * d2)
-    return np.sqrt(np.sum(closest * closest, -1)), s, t_c
-
-
 def _truncated_rays(centers: np.ndarray, points3d: np.ndarray, tolerance: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Ray starts (1, V, 1, 3) and ends (N, V, P, 3): camera centre to `tolerance` (N, P) short of each joint."""
@@ -164,7 +139,7 @@ def hidden_by_capsules(starts: np.ndarray, ends: np.ndarray, a: np.ndarray, b: n
                        rb: np.ndarray) -> np.ndarray:
     """(N, V, P) bool: rays (starts (1, V, 1, 3) → ends (N, V, P, 3)) that pass through any tapered capsule
     a, b (N, K, 3), ra, rb (N, K). NaN capsules hide nothing."""
-    dist, _, t = _segment_params(starts[..., None, :], ends[..., None, :], a[:, None, None], b[:, None, None])
+    dist, _, t = segment_closest(starts[..., None, :], ends[..., None, :], a[:, None, None], b[:, None, None])
     r = ra[:, None, None] + (rb - ra)[:, None, None] * t
     with np.errstate(invalid="ignore"):
         return np.any(dist < r, axis=-1)

@@ -45,7 +45,7 @@ _PHALANX = np.array([
     [0.205, 0.125, 0.120],
 ])
 # Surface radii at the four keypoints of each finger (base, j2, j3, tip), units of hand length.
-_RADII = np.array([
+FINGER_RADII = np.array([
     [0.068, 0.056, 0.050, 0.043],
     [0.052, 0.047, 0.041, 0.036],
     [0.054, 0.048, 0.042, 0.037],
@@ -112,7 +112,7 @@ class HandShape:
         # Normalise so the straight middle finger reaches 0.985 L (the tip keypoint just inside the skin).
         phal *= (0.985 - _MCP[1, 0]) / phal[2].sum()
         width = rng.uniform(0.92, 1.1)  # slender to broad hands
-        radii = _RADII * L * width * (1.0 + rng.normal(0.0, 0.02, (5, 1)))
+        radii = FINGER_RADII * L * width * (1.0 + rng.normal(0.0, 0.02, (5, 1)))
         return cls(length=L, mcp=mcp, cmc=cmc, phalanx=phal * L, radii=radii,
                    palm_thickness=0.062 * L * width)
 

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -39,11 +41,18 @@ from db.store import Store  # noqa: E402
 
 
 def easy_singles(src: Path, dst: Path, limit_deg: float = 45.0) -> int:
-    """Copy the labels of palm- and back-facing singles (|elevation| >= limit) into a T0 folder beside `src`."""
+    """A T0 singles folder beside `src` with its palm- and back-facing singles (|elevation| >= limit): their labels,
+    and their images linked in (a singles folder holds its own images)."""
     doc = json.loads((src / "labels.json").read_text())
-    items = [dict(it, image=str((src / it["image"]).resolve())) for it in doc["items"]
-             if abs(float(it["elevation_deg"])) >= limit_deg]
-    dst.mkdir(parents=True, exist_ok=True)
+    items = [it for it in doc["items"] if abs(float(it["elevation_deg"])) >= limit_deg]
+    for it in items:
+        target = dst / it["image"]
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.link(src / it["image"], target)
+            except OSError:  # another file system: copy
+                shutil.copyfile(src / it["image"], target)
     (dst / "labels.json").write_text(json.dumps({**doc, "items": items}))
     return len(items)
 

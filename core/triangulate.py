@@ -181,6 +181,14 @@ def _pairs_all(V: int) -> np.ndarray:
     return np.array(list(combinations(range(V), 2)), dtype=np.int64).reshape(-1, 2)
 
 
+def _pairs_within(budget: int) -> np.ndarray:
+    """Pairs among the k most confident views, k the largest (at least 2) whose k (k - 1) / 2 pairs fit `budget`."""
+    k = 2
+    while (k + 1) * k // 2 <= budget:
+        k += 1
+    return _pairs_top(k)
+
+
 def _pairs_top(k: int) -> np.ndarray:
     """Rank pairs (r1 < r2 < k) among the candidates sorted by confidence."""
     return _pairs_all(k)
@@ -261,10 +269,7 @@ def _ransac(u: np.ndarray, cand: np.ndarray, score_conf: np.ndarray, rig: Rig, P
         return inl[np.arange(N), np.argmax(key, axis=1)]
     order = np.argsort(-np.where(cand, score_conf, -np.inf), axis=1, kind="stable")
     n_cand = cand.sum(axis=1)
-    k = 2
-    while (k + 1) * k // 2 <= max_hypotheses // 4:
-        k += 1
-    top = _pairs_top(k)
+    top = _pairs_within(max_hypotheses // 4)
     inl, key = _score_hypotheses(u, cand, rays, centers, Pn, order[:, top[:, 0]], order[:, top[:, 1]], sigma)
     best = np.argmax(key, axis=1)
     best_inl, best_key = inl[np.arange(N), best], key[np.arange(N), best]
@@ -370,10 +375,7 @@ def _ransac_joints(u: np.ndarray, cand: np.ndarray, score_conf: np.ndarray, rig:
         return _select_joint_hypotheses(_joint_hypothesis_errors(u, cand, rays, centers, Pn, va, vb), sigma)[0]
     order = np.argsort(-np.where(view_cand, score_conf, -np.inf), axis=1, kind="stable")
     n_cand = view_cand.sum(axis=1)
-    k = 2
-    while (k + 1) * k // 2 <= max_hypotheses // 4:
-        k += 1
-    top = _pairs_top(k)
+    top = _pairs_within(max_hypotheses // 4)
     err = _joint_hypothesis_errors(u, cand, rays, centers, Pn, order[:, top[:, 0]], order[:, top[:, 1]])
     inl, key = _select_joint_hypotheses(err, sigma)
     unsure = np.flatnonzero(inl.sum(axis=(1, 2)) * 2 <= cand.sum(axis=(1, 2)))

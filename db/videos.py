@@ -36,6 +36,7 @@ import numpy as np
 
 from core.calibration import load_calibration, write_panoptic
 from core.camera import Rig
+from core.formats.video import count_frames
 from db.panoptic import BODY_DIR, IMAGE_DIR, CaptureImportError, ImportReport, import_panoptic
 from db.store import Store
 
@@ -86,19 +87,10 @@ def probe_source(name: str, path: Path) -> Source:
             if not ok:
                 raise VideoImportError(f"camera {name}: {path} has no readable frame")
             h, w = fr.shape[:2]
-            n = n if n > 0 else _count_frames(path)
+            n = n if n > 0 else count_frames(path)
     finally:
         cap.release()
     return Source(name, path, "video", n, fps, w, h)
-
-
-def _count_frames(path: Path) -> int:
-    cap = cv2.VideoCapture(str(path))
-    n = 0
-    while cap.grab():
-        n += 1
-    cap.release()
-    return n
 
 
 def match_cameras(rig: Rig, inputs: Sequence[str | Path], calib: Path) -> list[tuple[int, Path]]:

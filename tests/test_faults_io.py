@@ -28,16 +28,11 @@ from db.panoptic import CaptureImportError, import_panoptic
 from db.singles import import_singles
 from db.store import Store
 from tests.test_db_import import make_panoptic, make_rig, table_counts
+from tests.test_faults import integrity
 
 CFG = TrainConfig(epochs=1, batch_size=8, augment=None)
 
 
-def integrity(db: Path) -> str:
-    con = sqlite3.connect(db)
-    try:
-        return con.execute("PRAGMA integrity_check").fetchone()[0]
-    finally:
-        con.close()
 
 
 def leftovers(folder: Path) -> list[str]:

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from core.calib import CalibrationInputError
+from core.formats.video import count_frames
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DEFAULT_DICTIONARY = "DICT_4X4_50"
@@ -127,7 +128,7 @@ class FrameSource:
             self.count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
             self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
             if self.count <= 0:
-                self.count = _count_frames(self.path)
+                self.count = count_frames(self.path)
         else:
             raise CalibrationInputError(f"{self.path}: no such video or folder")
 
@@ -159,15 +160,6 @@ class FrameSource:
     def close(self) -> None:
         if self._cap is not None:
             self._cap.release()
-
-
-def _count_frames(path: Path) -> int:
-    cap = cv2.VideoCapture(str(path))
-    n = 0
-    while cap.grab():
-        n += 1
-    cap.release()
-    return n
 
 
 def open_sources(paths: Sequence[str | Path]) -> list[FrameSource]:

@@ -1,0 +1,188 @@
+"""Opening a store: `--db` paths and URLs told apart, the SQLAlchemy engine (SQLite: WAL on mvboot files, foreign
+keys, BEGIN IMMEDIATE with a bounded, backed-off wait for the write lock), and the store's errors."""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.engine import URL, make_url
+from sqlalchemy.exc import ArgumentError, NoSuchModuleError, OperationalError
+from sqlalchemy.pool import StaticPool
+
+DEFAULT_DB = "mvboot.db"
+ENV_VAR = "MVBOOT_DB"
+
+
+class StoreError(ValueError):
+    """A store operation that cannot be done; the message says why."""
+
+
+class SchemaVersionError(StoreError):
+    """The database was written by a different schema version."""
+
+
+class StaleVerdictError(StoreError):
+    """A verdict based on a state of the candidate that is no longer current (another tab or reviewer decided)."""
+
+
+class LeaseError(StoreError):
+    """The candidate is leased to another reviewer."""
+
+
+# -- opening ----------------------------------------------------------------------------------------------
+log = logging.getLogger("mvboot.store")
+LOCK_ENV_VAR = "MVBOOT_LOCK_TIMEOUT"
+LOCK_TIMEOUT_S = 120.0  # how long a write waits for another process's write lock before giving up (SQLite)
+_BUSY_SLICE_S = 2.0  # SQLite's own busy wait per try; between tries we back off and say that we wait
+
+
+def _target(db: str | os.PathLike | None) -> str:
+    return str(db) if db is not None else os.environ.get(ENV_VAR) or DEFAULT_DB
+
+
+def database_url(db: str | os.PathLike | None = None) -> tuple[URL, Path | None]:
+    """(the SQLAlchemy URL, the database file or None) for `db`, else $MVBOOT_DB, else ./mvboot.db.
+
+    A value with '://' is a URL (StoreError when SQLAlchemy cannot read it or has no such dialect); anything else
+    is a file path, kept as it is (a path with '?' or '%' names that very file, never a URL query)."""
+    target = _target(db)
+    if "://" in target:
+        try:
+            url = make_url(target)
+            url.get_dialect()
+        except (ArgumentError, NoSuchModuleError, ValueError) as exc:
+            raise StoreError(f"--db {target!r}: not a database URL SQLAlchemy can use ({exc}); give a file path, "
+                             "or a URL such as sqlite:///path/to/mvboot.db") from None
+        file = url.database if url.get_backend_name() == "sqlite" and url.database not in (None, "", ":memory:") \
+            else None
+        return url, None if file is None else Path(file).expanduser().resolve()
+    if target == ":memory:":
+        return URL.create("sqlite"), None
+    path = Path(target).expanduser().resolve()
+    return URL.create("sqlite", database=str(path)), path
+
+
+def resolve_url(db: str | os.PathLike | None = None) -> str:
+    """`db` (a path or URL), else $MVBOOT_DB, else ./mvboot.db, as a URL string (for messages and display)."""
+    url, path = database_url(db)
+    if path is not None:
+        return "sqlite:///" + str(path)
+    return url.render_as_string(hide_password=True)
+
+
+def lock_timeout_s() -> float:
+    """The stated limit on waiting for a write lock: $MVBOOT_LOCK_TIMEOUT seconds, else LOCK_TIMEOUT_S."""
+    text = os.environ.get(LOCK_ENV_VAR)
+    if not text:
+        return LOCK_TIMEOUT_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (0 <= value < 1e7):
+        raise StoreError(f"${LOCK_ENV_VAR}={text!r}: expected seconds, a number >= 0")
+    return value
+
+
+def _processes_with_open(path: Path) -> list[str]:
+    """'PID (command)' of the other processes that have the database (or its WAL) open, where /proc tells."""
+    names = {str(path), str(path) + "-wal", str(path) + "-shm"}
+    out = []
+    proc = Path("/proc")
+    if not proc.is_dir():
+        return out
+    for pid_dir in proc.iterdir():
+        if not pid_dir.name.isdigit() or int(pid_dir.name) == os.getpid():
+            continue
+        try:
+            if any(os.readlink(fd) in names for fd in (pid_dir / "fd").iterdir()):
+                cmd = " ".join((pid_dir / "cmdline").read_bytes().decode(errors="replace").replace("\0", " ").split())
+                out.append(f"{pid_dir.name} ({cmd[:80]})")
+        except OSError:  # gone, or not ours to look at
+            continue
+    return out
+
+
+def _locked_message(path: Path | None, limit: float) -> str:
+    where = str(path) if path is not None else "the database"
+    holders = _processes_with_open(path) if path is not None else []
+    who = (f"; processes with it open: {', '.join(holders[:5])}" if holders else
+           "; SQLite does not say which process holds the lock, and no other process of this user has it open")
+    return (f"{where}: another connection kept the write lock for the whole limit of {limit:g} s "
+            f"(${LOCK_ENV_VAR} changes it){who}")
+
+
+def _is_locked(exc: BaseException) -> bool:
+    text = str(getattr(exc, "orig", exc)).lower()
+    return "database is locked" in text or "database is busy" in text
+
+
+def _begin_with_retry(conn, sql: str, path: Path | None, busy_s: float) -> None:  # noqa: ANN001
+    """BEGIN (IMMEDIATE) that waits for another process's write lock with backoff, up to lock_timeout_s().
+
+    Each try lets SQLite wait up to `busy_s` (its busy handler); between tries we sleep 0.05 s, doubling to 1 s."""
+    limit = lock_timeout_s()
+    t0 = time.monotonic()
+    delay, retried = 0.05, False
+    try:
+        while True:
+            try:
+                conn.exec_driver_sql(sql)
+                return
+            except OperationalError as exc:
+                waited = time.monotonic() - t0
+                if not _is_locked(exc):
+                    raise
+                if waited >= limit:
+                    raise StoreError(_locked_message(path, limit)) from None
+                if not retried:
+                    log.warning("%s: waiting for another connection's write lock (up to %g s)", path or "database",
+                                limit)
+                    retried = True
+                time.sleep(min(delay, limit - waited))
+                delay = min(delay * 2, 1.0)
+                left_ms = max(1, int(min(busy_s, limit - (time.monotonic() - t0)) * 1000))
+                conn.exec_driver_sql(f"PRAGMA busy_timeout={left_ms}")  # the last try ends at the limit
+    finally:
+        if retried:
+            conn.exec_driver_sql(f"PRAGMA busy_timeout={int(busy_s * 1000)}")
+
+
+def _make_engine(url: URL, path: Path | None = None) -> Engine:
+    if url.get_backend_name() != "sqlite":
+        return create_engine(url, pool_pre_ping=True)
+    memory = path is None
+    busy_s = min(_BUSY_SLICE_S, lock_timeout_s())
+    kwargs: dict[str, Any] = {"connect_args": {"check_same_thread": False, "timeout": busy_s}}
+    if memory:
+        kwargs["poolclass"] = StaticPool
+    else:  # viser runs callbacks in a pool of up to 32 threads; SQLite connections are cheap
+        kwargs.update(pool_size=8, max_overflow=40)
+    engine = create_engine(url, **kwargs)
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn, _record):  # noqa: ANN001
+        dbapi_conn.isolation_level = None  # we emit BEGIN ourselves (see _on_begin)
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.execute(f"PRAGMA busy_timeout={int(busy_s * 1000)}")
+        tables = {r[0] for r in cur.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if not memory and (not tables or "meta" in tables):  # another program's database is left as it is
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA synchronous=FULL")  # a committed verdict survives power loss too
+        cur.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn):  # noqa: ANN001
+        write = conn.get_execution_options().get("mvboot_write", False)
+        _begin_with_retry(conn, "BEGIN IMMEDIATE" if write else "BEGIN", path, busy_s)
+
+    return engine
+
+
+# -- plain results ----------------------------------------------------------------------------------------

@@ -13,7 +13,6 @@ Progress callbacks are `progress(stage, done, total)`.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -781,10 +780,6 @@ def _labelled_frames(store: Store, image_ids, capture_ids: Sequence[int]) -> dic
 
 def _small(summary: dict) -> dict:
     return {k: v for k, v in (summary or {}).items() if isinstance(v, (int, float, str, bool)) or v is None}
-
-
-def ensure_finite(x: float) -> float | None:
-    return x if x is not None and math.isfinite(x) else None
 
 
 __all__ = ["PipelineError", "StoreError", "auto_review", "build_labels", "detect_capture", "finish_round",

@@ -20,8 +20,6 @@ from core.draw import draw_hand
 from core.formats.tracks import load_tracks_npz
 from core.skeleton import BONES, bone_colors, keypoint_colors
 
-HAND_TINT = {"right": (255, 80, 80), "left": (80, 120, 255)}
-
 
 def load_playback(directory: str | Path) -> dict:
     """Arrays of a mocap folder, with the rig rebuilt (raises ValueError when tracks.npz lacks it)."""

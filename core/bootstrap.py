@@ -298,10 +298,6 @@ class FrameFilters:
             out.append(rec)
         return out
 
-    def first_reason(self, f: int) -> str:
-        return next((self.reason[n][f] for n in self.ok if not self.ok[n][f]), "")
-
-
 def point_speeds(points3d: np.ndarray, frame_numbers: np.ndarray, unit_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Backward and forward speeds (F, P) in metres per frame; NaN where a neighbour is missing."""
     X = np.asarray(points3d, dtype=np.float64) * unit_m

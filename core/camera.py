@@ -96,20 +96,6 @@ def undistort_normalized(xy_d: np.ndarray, dist: np.ndarray, tol: float = 1e-12,
     return np.stack([x, y], axis=-1)
 
 
-def _distortion_jacobian(xy: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """d distort / d (x, y): (..., 2, 2)."""
-    k1, k2, p1, p2, k3 = (d[..., i] for i in range(5))
-    x, y = xy[..., 0], xy[..., 1]
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dradial_dr2 = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-    dxd_dx = radial + x * dradial_dr2 * 2 * x + 2 * p1 * y + p2 * 6 * x
-    dxd_dy = x * dradial_dr2 * 2 * y + 2 * p1 * x + p2 * 2 * y
-    dyd_dx = y * dradial_dr2 * 2 * x + p1 * 2 * x + 2 * p2 * y
-    dyd_dy = radial + y * dradial_dr2 * 2 * y + p1 * 6 * y + 2 * p2 * x
-    return np.stack([np.stack([dxd_dx, dxd_dy], -1), np.stack([dyd_dx, dyd_dy], -1)], -2)
-
-
 @dataclass
 class Camera:
     """One calibrated camera. R, t map world to camera coordinates; dist is (k1, k2, p1, p2, k3)."""
@@ -165,9 +151,6 @@ class Camera:
     @property
     def rvec(self) -> np.ndarray:
         return matrix_to_rodrigues(self.R)
-
-    def world_to_camera(self, points: np.ndarray) -> np.ndarray:
-        return np.asarray(points, dtype=np.float64) @ self.R.T + self.t
 
     def _via_rig(self, method: str, arr: np.ndarray, out_dim: int) -> np.ndarray:
         """Apply a vectorised Rig method to (..., d) inputs of this one camera."""

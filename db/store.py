@@ -607,11 +607,6 @@ class Store:
                 score[fi[have], hi[have]] = decode_many([rows[i][3] for i in have], "<f4", (P,))
         return frame_ids, pts, score
 
-    def hand3d_persons(self, capture_id: int) -> list[int]:
-        with self.session() as s:
-            return list(s.scalars(select(Hand3D.person).join(Frame, Frame.id == Hand3D.frame_id)
-                                  .where(Frame.capture_id == capture_id).distinct().order_by(Hand3D.person)))
-
     def get_bodies(self, capture_id: int) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """{frame id: (body ids (B,), joints (B, 19, 4) x y z confidence)} for frames with body files."""
         with self.session() as s:

@@ -260,11 +260,6 @@ def touch_thumb(shape: HandShape, angles: np.ndarray, finger: int, steps: int = 
     return out
 
 
-def hand_frame_axes(R: np.ndarray) -> np.ndarray:
-    """The hand frame of docs/conventions.md as world axes (3, 3) columns x, y, z, from a hand rotation R."""
-    return R
-
-
 def view_angles(R_hand: np.ndarray, origin: np.ndarray, cam_centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(azimuth_deg, elevation_deg) of each camera (V,) seen from a hand at `origin` with axes R_hand (3, 3)."""
     d = cam_centers - origin[None]

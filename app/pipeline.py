@@ -23,7 +23,6 @@ import cv2
 import numpy as np
 
 from core.bootstrap import (
-    HANDS,
     BootstrapParams,
     boxes_from_centers,
     detect_views,
@@ -40,9 +39,10 @@ from core.bootstrap import (
 )
 from core.detector.blend import blend_checkpoints
 from core.detector.palm_boxes import with_palm_retry
-from core.skeleton import FINGER_NAMES
+from core.skeleton import FINGER_NAMES, HANDS
 from core.train import ImageReadError, Sample, TrainConfig, image_problem, train, train_config_for
 from core.visibility import elbows_from_body, self_occlusion
+from db.models import RoundStatus
 from db.store import Store, StoreError
 
 log = logging.getLogger("mvboot.pipeline")
@@ -201,7 +201,7 @@ def detect_capture(store: Store, model_row, capture_id: int, params: BootstrapPa
     detected now."""
     rig = store.rig(capture_id)
     cap = store.get_capture(capture_id)
-    unit_m = float(cap.unit_m or 0.01)
+    unit_m = cap.metres_per_unit
     grid = store.image_grid(capture_id)
     F, V = grid.image_ids.shape
     hand_i = HANDS.index(hand)
@@ -374,10 +374,10 @@ def start_round(store: Store, *, round_index: int | None = None, model: int | st
     parameter is checked before the round is written; a round with verdicts refuses new parameters."""
     latest = store.get_round()
     if round_index is None:
-        round_index = latest.index if latest is not None and latest.status not in ("finished",) else (
+        round_index = latest.index if latest is not None and latest.status != RoundStatus.FINISHED else (
             0 if latest is None else latest.index + 1)
     existing = store.get_round(round_index)
-    if existing is not None and existing.status == "finished":
+    if existing is not None and existing.status == RoundStatus.FINISHED:
         raise PipelineError(f"round {round_index} is finished; start round {round_index + 1}")
     p = _round_params(existing, params)
     hands = tuple(hands)
@@ -392,13 +392,13 @@ def start_round(store: Store, *, round_index: int | None = None, model: int | st
     _check_views(store, caps, p)
     rnd = store.add_round(round_index, model_in_id=model_row.id, params=p.to_dict())
     before = rnd.status
-    store.update_round(rnd.id, status="detecting", model_in_id=model_row.id, params={**p.to_dict(),
+    store.update_round(rnd.id, status=RoundStatus.DETECTING, model_in_id=model_row.id, params={**p.to_dict(),
                                                                                   "hands": list(hands)})
     try:
         return _detect_and_queue(store, rnd, model_row, caps, p, hands, reviewed, progress)
     except Exception as exc:
         # Not left in 'detecting': the round goes back to where it was, with the error; a rerun resumes.
-        store.update_round(rnd.id, status=before if before != "detecting" else "started",
+        store.update_round(rnd.id, status=before if before != RoundStatus.DETECTING else RoundStatus.STARTED,
                            metrics={"start_error": f"{type(exc).__name__}: {exc}"[:500]})
         raise
 
@@ -435,7 +435,7 @@ def _detect_and_queue(store: Store, rnd, model_row, caps: Sequence[int], p: Boot
                              triangulation_ids=[q[3] for q in queue])
         counts["candidates"] = len(queue)
         store.update_round(rnd.id, counts=counts)
-    return store.update_round(rnd.id, status="review")
+    return store.update_round(rnd.id, status=RoundStatus.REVIEW)
 
 
 def _triangulate_capture(store: Store, model_row, capture_id: int, p: BootstrapParams, hand: str):
@@ -445,7 +445,7 @@ def _triangulate_capture(store: Store, model_row, capture_id: int, p: BootstrapP
     # The synthetic renderer draws no torso or head, so its body joints cannot occlude anything.
     body = None if cap.kind == "synthetic" else _bodies_on_grid(store, capture_id, det.frame_ids)
     res = triangulate_and_rank(det.keypoints.astype(np.float64), det.confidence.astype(np.float64), rig,
-                               det.frame_numbers, p, float(cap.unit_m or 0.01), body=body, hand=hand)
+                               det.frame_numbers, p, cap.metres_per_unit, body=body, hand=hand)
     return res, det
 
 
@@ -549,7 +549,7 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
         body = _bodies_on_grid(store, int(cid), tris.frame_ids[idx])
         # The synthetic renderer draws the forearm but no torso or head: only its elbows take part there.
         torso = None if cap.kind == "synthetic" else body
-        occ = occlusion_by_body(rig, tris.points[idx], torso, "right", float(cap.unit_m or 0.01), params)
+        occ = occlusion_by_body(rig, tris.points[idx], torso, "right", cap.metres_per_unit, params)
         keep = finger_mask(rej) & supported_joints(tris.inliers[idx], params.min_label_inliers)
         hidden = self_occlusion(rig, tris.points[idx], elbows_from_body(body, tris.hands[idx]))
         kp, w, vis = reprojected_labels(rig, tris.points[idx], occ, keep, hidden)
@@ -609,7 +609,7 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
     or cannot be decoded are marked in the store, counted in the round's `counts` and left out."""
     _check_epochs(config.epochs if config is not None else epochs)
     rnd = _open_round(store, round_index)
-    if rnd.status == "finished":
+    if rnd.status == RoundStatus.FINISHED:
         return rnd
     if blend == "auto":
         blend = BLEND_DEFAULTS.get(store.get_model(int(rnd.model_in_id)).architecture or "")
@@ -658,7 +658,7 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str 
                    config: TrainConfig | None, progress: Progress | None, eval_capture_ids: Sequence[int] | None,
                    max_samples: int | None, blend: float | None):
     rnd = _open_round(store, round_index)
-    if rnd.status == "finished":  # finished by another process while this one waited
+    if rnd.status == RoundStatus.FINISHED:  # finished by another process while this one waited
         return rnd
     open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
     n_labels = build_labels(store, rnd.index)
@@ -679,7 +679,7 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str 
     tuned = out if blend is None else out.with_name(f"{out.stem}-tuned.pt")  # what training writes and resumes
     anchor = chain_root(store, model_in)
     cfg = config or default_train_config(epochs, arch=model_in.architecture)
-    store.update_round(rnd.id, status="training", counts={"labels": n_labels, "train_samples": len(samples),
+    store.update_round(rnd.id, status=RoundStatus.TRAINING, counts={"labels": n_labels, "train_samples": len(samples),
                                                            "open_candidates": len(open_c),
                                                            "unreadable_images": n_unreadable})
     resume = tuned.exists() and _resumable(tuned, cfg, len(samples))
@@ -699,7 +699,7 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str 
     except Exception as exc:
         if isinstance(exc, ImageReadError):  # unreadable since the check: marked, so a rerun leaves it out
             _mark_unreadable(store, labels, exc.path, "missing" if exc.missing else "corrupt", str(exc))
-        store.update_round(rnd.id, status="review", metrics={"train_error": f"{type(exc).__name__}: {exc}"})
+        store.update_round(rnd.id, status=RoundStatus.REVIEW, metrics={"train_error": f"{type(exc).__name__}: {exc}"})
         raise
     model_out = store.add_model(f"{Path(out).stem}-r{rnd.index}", path=str(out.resolve()),
                                 architecture=model_in.architecture, parent_id=model_in.id,
@@ -722,8 +722,8 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: str 
                                       f" without the {n_left} frame(s) labelled for training")
     # Replaces the metrics (not merged): a train_error of an earlier failed try does not describe this round.
     earlier = {k: v for k, v in (store.get_round(rnd.index).metrics or {}).items() if k != "train_error"}
-    return store.update_round(rnd.id, status="finished", model_out_id=model_out.id, metrics={**earlier, **metrics},
-                              merge=False)
+    return store.update_round(rnd.id, status=RoundStatus.FINISHED, model_out_id=model_out.id,
+                              metrics={**earlier, **metrics}, merge=False)
 
 
 def _readable_samples(store: Store, samples: list[Sample], labels) -> tuple[list[Sample], int]:

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 
 from app.pipeline import _grid_rows, _open_round, load_detector
-from core.bootstrap import HANDS, false_triangulations, label_errors
-from core.skeleton import FINGERS, NUM_KEYPOINTS
+from core.bootstrap import false_triangulations, label_errors
+from core.skeleton import FINGERS, HANDS, NUM_KEYPOINTS
 from core.train import Sample
 from db.store import Store
 

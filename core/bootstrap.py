@@ -34,7 +34,6 @@ Progress = Callable[[str, int, int], None]  # (stage, done, total)
 COCO19 = {"neck": 0, "nose": 1, "body_center": 2, "l_shoulder": 3, "l_elbow": 4, "l_wrist": 5, "l_hip": 6,
           "l_knee": 7, "l_ankle": 8, "r_shoulder": 9, "r_elbow": 10, "r_wrist": 11, "r_hip": 12, "r_knee": 13,
           "r_ankle": 14, "l_eye": 15, "l_ear": 16, "r_eye": 17, "r_ear": 18}
-HANDS = ("right", "left")
 FOREARM_EXTENSION = 0.15  # hand centre beyond the wrist, × forearm length (paper §4)
 
 

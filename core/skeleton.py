@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 NUM_KEYPOINTS = 21
+HANDS = ("right", "left")  # hand slot order: slot 0 is the right hand, slot 1 the left
 
 FINGER_NAMES: tuple[str, ...] = ("thumb", "index", "middle", "ring", "little")
 

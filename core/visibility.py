@@ -17,10 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.bootstrap import COCO19, HANDS
+from core.bootstrap import COCO19
 from core.camera import Rig
 from core.segments import segment_closest
-from core.skeleton import FINGERS, NUM_KEYPOINTS
+from core.skeleton import FINGERS, HANDS, NUM_KEYPOINTS
 from core.synth.hand import FINGER_RADII  # surface radii × L at (base, j2, j3, tip) of each finger
 
 PALM_HALF_THICKNESS = 0.062  # × L

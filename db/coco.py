@@ -12,10 +12,10 @@ import numpy as np
 
 from core.formats.atomic import write_bytes
 from core.formats.coco import CocoItem, read_coco, write_coco
+from core.skeleton import HANDS
 from db.panoptic import CaptureImportError, image_inside, probe_image
 from db.store import Store
 
-HANDS = ("right", "left")
 MAX_CROP_SIZE = 4096  # px: a crop side beyond this is a typo (100000 px would take 28 GiB per crop)
 
 

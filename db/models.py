@@ -11,6 +11,7 @@ subject index within a frame (0 for single-subject captures).
 from __future__ import annotations
 
 from datetime import UTC, datetime
+from enum import StrEnum
 from typing import Any
 
 from sqlalchemy import (
@@ -36,6 +37,20 @@ DECISIONS = ("accept", "reject", "skip")
 UNDO = "undo"  # a verdict row that only withdraws the one it supersedes
 LABEL_SOURCES = ("manual", "bootstrap")
 IMAGE_STATUSES = ("ok", "missing", "corrupt", "size_mismatch", "unchecked")
+
+
+class RoundStatus(StrEnum):
+    """Where a round stands; it moves started → detecting → review → training → finished (training falls back
+    to review when it fails)."""
+
+    STARTED = "started"
+    DETECTING = "detecting"
+    REVIEW = "review"
+    TRAINING = "training"
+    FINISHED = "finished"
+
+
+ROUND_STATUSES = tuple(s.value for s in RoundStatus)
 
 
 def utcnow() -> datetime:
@@ -67,6 +82,11 @@ class Capture(Base):
     meta: Mapped[dict[str, Any]] = mapped_column(default=dict)  # e.g. synthetic meta.json
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow, onupdate=utcnow)
+
+    @property
+    def metres_per_unit(self) -> float:
+        """Metres per world unit; a capture stored without a unit is taken to be in centimetres."""
+        return float(self.unit_m or 0.01)
 
 
 class Camera(Base):
@@ -173,7 +193,7 @@ class Round(Base):
     index: Mapped[int] = mapped_column(Integer, unique=True)
     model_in_id: Mapped[int | None] = mapped_column(ForeignKey("model.id"))
     model_out_id: Mapped[int | None] = mapped_column(ForeignKey("model.id"))
-    status: Mapped[str] = mapped_column(String(32), default="started")
+    status: Mapped[str] = mapped_column(String(32), default=RoundStatus.STARTED.value)  # ROUND_STATUSES
     params: Mapped[dict[str, Any]] = mapped_column(default=dict)
     counts: Mapped[dict[str, Any]] = mapped_column(default=dict)
     metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy import update
 
+from core.skeleton import HANDS
 from db.models import Image, P
 from db.panoptic import CaptureImportError, _load_json, image_inside, probe_image
 from db.store import Store, _jsonable
@@ -47,7 +48,7 @@ def import_singles(store: Store, directory: str | Path, *, created_by: str = "im
         if v.shape != (P,):
             raise CaptureImportError(f"{path}: {where}.visible has {v.size} values, expected 21")
         hand = it.get("hand", "right")
-        if hand not in ("right", "left"):
+        if hand not in HANDS:
             raise CaptureImportError(f"{path}: {where}.hand is {hand!r}, expected 'right' or 'left'")
         image = image_inside(path, f"{where}.image", it["image"])
         status, w, h, msg = probe_image(root / image)

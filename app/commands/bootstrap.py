@@ -9,6 +9,7 @@ from contextlib import contextmanager
 
 from app.commands.store import EPOCHS, ID, PIXELS, ROUND, add_db_argument, bound_type, number, open_store
 from core.bootstrap import PARAM_BOUNDS, param_flag
+from core.skeleton import HANDS
 
 _BLEND_NUMBER = number(float, 0.0, 1.0, lo_open=True)
 
@@ -129,7 +130,7 @@ def register(subparsers) -> None:
 
 def _hands(args) -> tuple[str, ...]:
     hands = tuple(h.strip() for h in args.hands.split(",") if h.strip())
-    bad = [h for h in hands if h not in ("right", "left")]
+    bad = [h for h in hands if h not in HANDS]
     if bad or not hands:
         raise ValueError(f"--hands {args.hands!r}: use right, left or right,left")
     return hands

@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from db.models import RoundStatus
+
 ROOT = Path(__file__).resolve().parents[2]
 STATIC_D0 = ROOT / "static" / "d0.pt"
 
@@ -127,7 +129,7 @@ def run_demo(args) -> dict:
             step(3, f"d0: {d0}, the paper's CPM (MediaPipe's network could not be fetched: {exc})", t0)
 
     latest = store.get_round()
-    if latest is not None and latest.status == "finished":
+    if latest is not None and latest.status == RoundStatus.FINISHED:
         step(4, f"round {latest.index} is finished: the UI offers the next round", t0)
         rnd = latest
     else:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from app.commands.store import EPOCHS, POSITIVE_INT, SEED, THREADS, number
+from core.skeleton import HANDS
 
 # Before torch is imported (lazily, below): see core/detector/__init__.py.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -85,7 +86,7 @@ def register(subparsers) -> None:
     p.add_argument("images", nargs="+", metavar="IMAGE")
     p.add_argument("--out", default="detections", help="output folder (default ./detections)")
     p.add_argument("--box", default=None, metavar="CX,CY,SIDE", help="hand box in pixels (same for every image)")
-    p.add_argument("--hand", choices=("right", "left"), default="right")
+    p.add_argument("--hand", choices=HANDS, default="right")
     p.add_argument("--threads", type=THREADS, default=None)
     p.set_defaults(func=run_detect)
 

@@ -23,8 +23,7 @@ from typing import Any
 import numpy as np
 
 from app.commands.store import add_db_argument, open_store
-
-HAND_NAMES = ("right", "left")
+from core.skeleton import HANDS
 
 
 def register(subparsers) -> None:
@@ -89,7 +88,7 @@ def run_mocap(store, model: str | int | None, capture_id: int | None = None, *, 
     cid = _pick_capture(store, capture_id)
     cap = store.get_capture(cid)
     hands = [h for h in hands]
-    bad = set(hands) - set(HAND_NAMES)
+    bad = set(hands) - set(HANDS)
     if bad or not hands:
         raise ValueError(f"--hands: expected right and/or left, got {','.join(hands)}")
     model_row = pipeline.resolve_model(store, model)
@@ -113,7 +112,7 @@ def run_mocap(store, model: str | int | None, capture_id: int | None = None, *, 
     score = np.zeros((F, H, 21))
     t1 = time.perf_counter()
     for h, hand in enumerate(hands):
-        det = store.get_detections(cid, model_row.id, hand=HAND_NAMES.index(hand))
+        det = store.get_detections(cid, model_row.id, hand=HANDS.index(hand))
         tri = triangulate(det.keypoints.astype(np.float64), det.confidence.astype(np.float64), rig,
                           conf_threshold=conf_threshold, sigma=sigma, min_inliers=min_inliers, groups="fingers")
         raw[:, h], err[:, h], n_in[:, h] = tri.points3d, tri.reproj_error, tri.n_inliers
@@ -134,14 +133,14 @@ def run_mocap(store, model: str | int | None, capture_id: int | None = None, *, 
     rel = np.array([[(str(Path(p).relative_to(root)) if p and Path(p).is_relative_to(root) else (p or ""))
                      for p in row] for row in grid.paths], dtype=str).reshape(F, V)
     save_tracks_npz(out / "tracks.npz", points=final, frames=grid.frame_numbers, hands=hands, raw=raw,
-                    reproj_error=err, n_inliers=n_in, unit_m=float(cap.unit_m or 0.01), inliers=inl,
+                    reproj_error=err, n_inliers=n_in, unit_m=cap.metres_per_unit, inliers=inl,
                     camera_names=np.array(rig.names), K=rig.K, R=rig.R, t=rig.t, dist=rig.dist,
                     sizes=rig.sizes, image_root=np.array(str(root)), image_paths=rel, fps=np.float64(fps))
     save_tracks_csv(out / "tracks.csv", points=final, frames=grid.frame_numbers, hands=hands, raw=raw,
                     reproj_error=err, n_inliers=n_in)
     if glb and F:
         write_skeleton_glb(out / "skeleton.glb", final, grid.frame_numbers, fps=fps,
-                           unit_m=float(cap.unit_m or 0.01), hand_names=hands)
+                           unit_m=cap.metres_per_unit, hand_names=hands)
     timing["write_s"] = time.perf_counter() - t3
     total = time.perf_counter() - t0
     ok = np.isfinite(final).all(-1)

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from app.commands.store import COUNT, FRACTION, POSITIVE_INT, add_db_argument, number, open_store
+from core.skeleton import HANDS
 
 FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "MJPG"}
 
@@ -219,7 +220,7 @@ def cmd_detect_video(args: argparse.Namespace) -> int:
     det = load_any_detector(args.model, args)
     if getattr(det, "confidence_is_presence", False):
         det = PalmAssisted(det, open_palm(log=lambda m: print(f"warning: {m}", file=sys.stderr)))
-    hands = ("right", "left") if args.hand == "both" else (args.hand,)
+    hands = HANDS if args.hand == "both" else (args.hand,)
     r = detect_video(args.video, det, hands=hands, first_box=args.box, out_video=args.out, json_file=args.json,
                      json_dir=args.json_dir, track_conf=args.track_conf, min_track=args.min_track, lost=args.lost,
                      draw_conf=args.draw_conf, start=args.start, end=args.end)

@@ -212,7 +212,7 @@ def load_capture(store, capture_id: int) -> CaptureInfo:
     cap = store.get_capture(capture_id)
     return CaptureInfo(capture_id, rig, list(rig.names), {int(f): i for i, f in enumerate(grid.frame_ids)},
                        grid.paths, grid.image_ids, np.array([[c.width, c.height] for c in rig]),
-                       float(cap.unit_m or 0.01))
+                       cap.metres_per_unit)
 
 
 @dataclass

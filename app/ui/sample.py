@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from core.bootstrap import BootstrapParams, triangulate_and_rank
+from db.models import RoundStatus
 from db.store import Store
 
 
@@ -58,7 +59,7 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
                                    res.filters.passed, res.filters.as_records(), residuals=tri.residuals)
     q = res.queue
     cands = store.set_candidates(rnd.id, det.frame_ids[q], triangulation_ids=[ids[i] for i in q])
-    store.update_round(rnd.id, status="reviewing", params=params.to_dict(),
+    store.update_round(rnd.id, status=RoundStatus.REVIEW, params=params.to_dict(),
                        counts={"frames": int(F), "passed": int(res.filters.passed.sum()), "queue": len(q)})
     return {"store": store, "capture_id": cid, "round_id": rnd.id, "model_id": model.id, "candidates": cands}
 

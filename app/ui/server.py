@@ -18,6 +18,7 @@ from app.ui.dashboard import dashboard_html
 from app.ui.retrain import JobState, pck_of
 from app.ui.state import App
 from app.ui.verify import VerifyView
+from db.models import RoundStatus
 
 STORAGE_KEY = "mvboot_reviewer"
 MODES = ("Verify", "Annotate", "Dashboard")
@@ -151,7 +152,7 @@ class ClientUI:
         self.job_md.content = text
         self.b_retrain.disabled = st.running
         rnd = self.app.current_round()
-        self.b_next_round.disabled = st.running or rnd is None or rnd.status != "finished"
+        self.b_next_round.disabled = st.running or rnd is None or rnd.status != RoundStatus.FINISHED
 
     def on_job_done(self, st: JobState) -> None:
         if not st.error or st.kind == "retrain":

@@ -20,6 +20,7 @@ import viser.transforms as tf
 
 from app.ui.frames import ZOOM_LABEL, FrameData, zoom_html
 from core.skeleton import BONES, FINGER_COLORS, FINGER_NAMES, FINGERS, bone_colors, keypoint_colors
+from db.models import RoundStatus
 from db.store import LeaseError, StaleVerdictError, StoreError
 
 ROOT = "/verify"
@@ -99,7 +100,7 @@ class VerifyView:
                                              color="yellow", auto_close_seconds=2)
                 return
             rnd = self.app.current_round()
-            if rnd is None or rnd.id != fr.round_id or rnd.status in ("training", "finished"):
+            if rnd is None or rnd.id != fr.round_id or rnd.status in (RoundStatus.TRAINING, RoundStatus.FINISHED):
                 self._load_next()  # the round moved on (retrain in another browser): show where it stands
                 return
             rejected = self._rejected_fingers()
@@ -255,7 +256,7 @@ class VerifyView:
             rnd = self.app.current_round()
             if rnd is None:
                 return
-            if rnd.status in ("training", "finished"):
+            if rnd.status in (RoundStatus.TRAINING, RoundStatus.FINISHED):
                 self.client.add_notification("Round closed", f"round {rnd.index} is {rnd.status}: its labels are "
                                              "built, so its verdicts stay", auto_close_seconds=4)
                 return
@@ -300,8 +301,8 @@ class VerifyView:
             self.header.content = "**No round yet.** Run `mvboot round start` (or `mvboot demo`)."
             self.grid.content = "<div id='mvb-grid' data-candidate='none'>no round</div>"
             return None
-        if rnd.status in ("finished", "training"):
-            what = "is training d_{i+1}" if rnd.status == "training" else "is finished"
+        if rnd.status in (RoundStatus.FINISHED, RoundStatus.TRAINING):
+            what = "is training d_{i+1}" if rnd.status == RoundStatus.TRAINING else "is finished"
             self.header.content = (f"**Round {rnd.index} {what}**: new verdicts would not change its labels. "
                                    "Start the next round below.")
             self.grid.content = f"<div id='mvb-grid' data-candidate='none'>round {rnd.status}</div>"

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from core.formats.atomic import write_json
-from core.skeleton import BONES, KEYPOINT_NAMES
+from core.skeleton import BONES, HANDS, KEYPOINT_NAMES
 
 CATEGORY = {"id": 1, "name": "hand", "supercategory": "hand", "keypoints": list(KEYPOINT_NAMES),
             "skeleton": [[a + 1, b + 1] for a, b in BONES]}
@@ -131,7 +131,7 @@ def read_coco(path: str | Path) -> list[CocoItem]:
         v = xyv[:, 2]
         kp = np.where((v > 0)[:, None], xyv[:, :2], np.nan)
         hand = a.get("hand", "right")
-        if hand not in ("right", "left"):
+        if hand not in HANDS:
             raise ValueError(f"{where}.hand is {hand!r}, expected 'right' or 'left'")
         w = np.asarray(a["weights"], np.float64) if "weights" in a else None
         out.append(CocoItem(str(im["file_name"]), int(im.get("width", 0)), int(im.get("height", 0)), kp, v >= 2,

@@ -145,14 +145,13 @@ def import_coco(store: Store, path: str | Path, *, images_dir: str | Path | None
     weight = np.stack([lab[i] * (1.0 if it.weight is None else np.clip(it.weight, 0, None))
                        for i, it in enumerate(items)]).astype(np.float32)
     vis = np.stack([it.visible for it in items]) & lab
-    with store.session(write=True) as s:
-        cap = store._upsert_capture(s, path.stem, str(root), "singles", "cm", 0.01, None, {"coco": str(path)})
-        ids = store._add_images(s, cap.id, rel, None, None, [c[1] for c in checks], [c[2] for c in checks],
-                                [c[0] for c in checks], [c[3] for c in checks])
+    with store.transaction():  # all of it or nothing
+        cap = store.add_capture(path.stem, root, "singles", unit="cm", unit_m=0.01, meta={"coco": str(path)})
+        ids = store.add_images(cap.id, rel, widths=[c[1] for c in checks], heights=[c[2] for c in checks],
+                               statuses=[c[0] for c in checks], messages=[c[3] for c in checks])
         img = [ids[per_image[it.file_name]] for it in items]
-        args = store._label_args(img, kp, weight, vis, "manual", None, None, None, created_by,
-                                 [HANDS.index(it.hand) for it in items], 0)
-        labels = store._add_labels(s, *args)
+        labels = store.add_labels(img, kp, weight, vis, source="manual", created_by=created_by,
+                                  hands=[HANDS.index(it.hand) for it in items], persons=0)
         cap_id = cap.id
     return (f"capture {cap_id} {path.stem!r} (singles, from COCO): {len(ids)} images ({len(bad)} not usable), "
             f"{len(set(labels))} standing manual labels")

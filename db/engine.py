@@ -1,5 +1,5 @@
 """Opening a store: `--db` paths and URLs told apart, the SQLAlchemy engine (SQLite: WAL on mvboot files, foreign
-keys, BEGIN IMMEDIATE with a bounded, backed-off wait for the write lock), and the store's errors."""
+keys, BEGIN IMMEDIATE with a bounded, backed-off wait for the write lock), bulk upserts, and the store's errors."""
 
 from __future__ import annotations
 
@@ -12,7 +12,10 @@ from typing import Any
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError, OperationalError
+from sqlalchemy.orm import DeclarativeBase, Session
 from sqlalchemy.pool import StaticPool
+
+from db.arrays import NDArray
 
 DEFAULT_DB = "mvboot.db"
 ENV_VAR = "MVBOOT_DB"
@@ -153,9 +156,18 @@ def _begin_with_retry(conn, sql: str, path: Path | None, busy_s: float) -> None:
             conn.exec_driver_sql(f"PRAGMA busy_timeout={int(busy_s * 1000)}")
 
 
-def _make_engine(url: URL, path: Path | None = None) -> Engine:
+def make_engine(url: URL, path: Path | None = None) -> Engine:
     if url.get_backend_name() != "sqlite":
-        return create_engine(url, pool_pre_ping=True)
+        kwargs: dict[str, Any] = {"pool_pre_ping": True}
+        if url.get_backend_name() == "postgresql":
+            # a server that never answers would hang every command; viser runs up to 32 callback threads
+            kwargs.update(connect_args={"connect_timeout": 10}, pool_size=8, max_overflow=40)
+        try:
+            return create_engine(url, **kwargs)
+        except ModuleNotFoundError as exc:
+            raise StoreError(f"{url.render_as_string(hide_password=True)}: cannot open the database: its driver "
+                             f"is not installed ({exc}); for PostgreSQL install psycopg 3 "
+                             "(pip install 'mvboot[postgresql]') and use postgresql+psycopg://...") from None
     memory = path is None
     busy_s = min(_BUSY_SLICE_S, lock_timeout_s())
     kwargs: dict[str, Any] = {"connect_args": {"check_same_thread": False, "timeout": busy_s}}
@@ -185,4 +197,67 @@ def _make_engine(url: URL, path: Path | None = None) -> Engine:
     return engine
 
 
-# -- plain results ----------------------------------------------------------------------------------------
+# -- bulk writes ------------------------------------------------------------------------------------------
+_UPSERT_BATCH = 5000  # rows per executemany
+
+
+def upsert(s: Session, model: type[DeclarativeBase], rows: list[dict[str, Any]], keys: list[str],
+           update_cols: list[str]) -> None:
+    """INSERT ... ON CONFLICT (keys) DO UPDATE/NOTHING as one driver-level executemany (SQLite, PostgreSQL).
+
+    Values go through each column's bind processor once per value, except pre-encoded array bytes
+    (db.arrays.encode_many), which go straight to the driver; Python-side column defaults are filled in."""
+    if not rows:
+        return
+    conn = s.connection()
+    dialect = conn.dialect
+    if dialect.name not in ("sqlite", "postgresql"):  # pragma: no cover
+        raise StoreError(f"upsert is not implemented for {dialect.name}")
+    table = model.__table__
+    cols = [c for c in table.columns if c.name in rows[0] or (c.default is not None and not c.primary_key)]
+    procs = []
+    for c in cols:
+        if isinstance(c.type, NDArray):
+            nd = c.type
+            procs.append(lambda v, nd=nd: v if v is None or isinstance(v, bytes) else nd.process_bind_param(v, None))
+        else:
+            procs.append(c.type.dialect_impl(dialect).bind_processor(dialect))
+    defaults = {}
+    for c in cols:
+        if c.default is not None and not c.primary_key:
+            defaults[c.name] = c.default
+    names = [c.name for c in cols]
+    quote = dialect.identifier_preparer.quote
+    if dialect.paramstyle == "qmark":
+        marks = ", ".join("?" for _ in names)
+    elif dialect.paramstyle in ("pyformat", "format"):
+        marks = ", ".join("%s" for _ in names)
+    else:  # pragma: no cover
+        raise StoreError(f"unsupported driver paramstyle {dialect.paramstyle}")
+    sql = (f"INSERT INTO {quote(table.name)} ({', '.join(quote(n) for n in names)}) VALUES ({marks}) "
+           f"ON CONFLICT ({', '.join(quote(k) for k in keys)}) ")
+    sql += ("DO UPDATE SET " + ", ".join(f"{quote(c)} = excluded.{quote(c)}" for c in update_cols)
+            if update_cols else "DO NOTHING")
+    columns = []  # column-wise: one pass per column, then zip into row tuples
+    for name, proc in zip(names, procs, strict=True):
+        if name in rows[0]:
+            vals = [r[name] for r in rows]
+        else:  # a Python-side default, evaluated once for the whole batch
+            d = defaults[name]
+            vals = [d.arg(None) if d.is_callable else d.arg] * len(rows)
+        if proc is not None:
+            last_in: Any = object()
+            last_out: Any = None
+            out = []
+            for v in vals:
+                if v is None:
+                    out.append(None)
+                    continue
+                if v is not last_in:  # shared values (one `now`, one {}) are processed once
+                    last_in, last_out = v, proc(v)
+                out.append(last_out)
+            vals = out
+        columns.append(vals)
+    params = list(zip(*columns, strict=True))
+    for i in range(0, len(params), _UPSERT_BATCH):
+        conn.exec_driver_sql(sql, params[i:i + _UPSERT_BATCH])

@@ -1,4 +1,4 @@
-"""SQLAlchemy 2.0 typed models of the mvboot store (schema version `SCHEMA_VERSION`).
+"""SQLAlchemy 2.0 typed models of the mvboot store (schema version `SCHEMA_VERSION`; changes go through db/migrations).
 
 Nothing is ever deleted: verdicts are superseded by newer rows (`supersedes_id`), labels are superseded
 (`supersedes_id` on the new row, `superseded` on the old), withdrawn candidates keep their row with
@@ -30,7 +30,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 from db.arrays import NDArray
 
-SCHEMA_VERSION = 2  # 2: a bootstrap label's round_index is the round that produced it
+SCHEMA_VERSION = 2  # meta.schema_version at the head revision (db/migrations); 2: a label names its round
 P = 21  # keypoints per hand
 
 DECISIONS = ("accept", "reject", "skip")
@@ -63,7 +63,7 @@ class Base(DeclarativeBase):
 
 
 class Meta(Base):
-    """Key/value facts about the database itself; `schema_version` is checked on every open."""
+    """Key/value facts about the database itself; `schema_version` (with alembic_version) is checked on open."""
 
     __tablename__ = "meta"
     key: Mapped[str] = mapped_column(String(64), primary_key=True)

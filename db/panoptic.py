@@ -23,14 +23,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select
 
 from core.calibration import CalibrationError, read_panoptic
 from core.camera import Rig
 from core.formats.images import probe_image_bytes
-from db.arrays import encode_many
-from db.models import Body3D, Frame, Hand2DGT, Hand3D, Image, P
-from db.store import Store, _jsonable, _upsert
+from db.models import P
+from db.store import Store
 
 IMAGE_DIR = "hdImgs"
 HAND_DIR = "hdHand3d"
@@ -309,52 +307,61 @@ def import_panoptic(store: Store, directory: str | Path, *, frames: range | None
 
     unit = str(meta.get("unit", "cm")) if kind == "synthetic" else "cm"
     unit_m = {"cm": 0.01, "mm": 0.001, "m": 1.0}.get(unit, 0.01)
-    with store.session(write=True) as s:
-        cap = store._upsert_capture(s, seq, str(root), kind, unit, unit_m, calib.name, meta or None)
+    with store.transaction():  # all of it or nothing
+        cap = store.add_capture(seq, root, kind, unit=unit, unit_m=unit_m, calibration_file=calib.name,
+                                meta=meta or None)
         try:
-            cam_ids = store._set_cameras(s, cap.id, rig)
+            cam_ids = store.set_cameras(cap.id, rig)
         except ValueError as exc:
             raise CaptureImportError(f"{calib}: {exc}") from None
-        n_frames_before = s.scalar(select(func.count()).select_from(Frame).where(Frame.capture_id == cap.id))
-        frame_of = store._add_frames(s, cap.id, numbers_sorted)
-        n_images_before = s.scalar(select(func.count()).select_from(Image).where(Image.capture_id == cap.id))
-        image_ids = store._add_images(s, cap.id, [c[2] for c in checked], [frame_of[c[0]] for c in checked],
-                                      [cam_ids[c[1]] for c in checked], [c[4] for c in checked],
-                                      [c[5] for c in checked], [c[3] for c in checked], [c[6] for c in checked])
+        frames_before, images_before = store.count_frames_and_images(cap.id)
+        frame_of = store.add_frames(cap.id, numbers_sorted)
+        image_ids = store.add_images(cap.id, [c[2] for c in checked], frame_ids=[frame_of[c[0]] for c in checked],
+                                     camera_ids=[cam_ids[c[1]] for c in checked], widths=[c[4] for c in checked],
+                                     heights=[c[5] for c in checked], statuses=[c[3] for c in checked],
+                                     messages=[c[6] for c in checked])
         image_of = {(c[0], c[1]): i for c, i in zip(checked, image_ids, strict=True)}
-        n_images_after = s.scalar(select(func.count()).select_from(Image).where(Image.capture_id == cap.id))
-
         h3 = [(n, r) for n, rs in hands.items() for r in rs]
-        _write_hands3d(s, [(frame_of[n], r, "panoptic") for n, r in h3] +
+        _write_hands3d(store, [(frame_of[n], r, "panoptic") for n, r in h3] +
                        [(frame_of[n], r, "synthetic") for n, r in gt3d_rows])
-        body_rows = [{"frame_id": frame_of[n], "body_id": bid, "joints": j.astype(np.float32)}
-                     for n, bs in bodies.items() for bid, j in bs]
-        _upsert(s, Body3D, body_rows, ["frame_id", "body_id"], ["joints"])
-        g2 = [dict(r, image_id=image_of[(r.pop("frame"), r.pop("view"))]) for r in gt2d_rows]
-        _upsert(s, Hand2DGT, g2, ["image_id", "hand"],
-                ["points", "visible", "in_image", "azimuth_deg", "elevation_deg", "hand_size_px"])
+        _write_bodies(store, [(frame_of[n], bid, j) for n, bs in bodies.items() for bid, j in bs])
+        _write_gt2d(store, gt2d_rows, image_of)
+        frames_after, images_after = store.count_frames_and_images(cap.id)
         report_ids = (cap.id, cap.name)
-        new_frames = s.scalar(select(func.count()).select_from(Frame).where(Frame.capture_id == cap.id)) \
-            - n_frames_before
     st = store.status()
     info = next(c for c in st["captures"] if c["id"] == report_ids[0])
     return ImportReport(capture_id=report_ids[0], name=report_ids[1], kind=kind, cameras=info["cameras"],
                         frames=info["frames"], images=info["images"], images_by_status=info["images_by_status"],
                         hands3d=info["hands3d"], bodies3d=info["bodies3d"], hands2d_gt=info["hands2d_gt"],
-                        new_frames=new_frames, new_images=n_images_after - n_images_before, warnings=warnings)
+                        new_frames=frames_after - frames_before, new_images=images_after - images_before,
+                        warnings=warnings)
 
 
-def _write_hands3d(s, rows: list[tuple[int, dict[str, Any], str]]) -> None:
+def _write_hands3d(store: Store, rows: list[tuple[int, dict[str, Any], str]]) -> None:
+    """(frame id, hand record, source) rows into the store's 3D hands."""
     if not rows:
         return
-    pts = encode_many(np.stack([r["points"] for _, r, _ in rows]), "<f8")
-    out = []
-    for i, (fid, r, source) in enumerate(rows):
-        out.append({"frame_id": fid, "person": r["person"], "hand": r["hand"], "source": source, "points": pts[i],
-                    "score": None if r["score"] is None else r["score"].astype(np.float32),
-                    "reproj_error": None if r["reproj_error"] is None else r["reproj_error"].astype(np.float32),
-                    "extra": _jsonable(r.get("extra", {}))})
-    _upsert(s, Hand3D, out, ["frame_id", "person", "hand", "source"], ["points", "score", "reproj_error", "extra"])
+    store.add_hands3d([fid for fid, _, _ in rows], np.stack([r["points"] for _, r, _ in rows]),
+                      sources=[src for _, _, src in rows], hands=[r["hand"] for _, r, _ in rows],
+                      persons=[r["person"] for _, r, _ in rows], scores=[r["score"] for _, r, _ in rows],
+                      reproj_errors=[r["reproj_error"] for _, r, _ in rows],
+                      extras=[r.get("extra", {}) for _, r, _ in rows])
+
+
+def _write_bodies(store: Store, rows: list[tuple[int, int, np.ndarray]]) -> None:
+    """(frame id, body id, joints (19, 4)) rows into the store's bodies."""
+    if rows:
+        store.add_bodies([r[0] for r in rows], [r[1] for r in rows], np.stack([r[2] for r in rows]))
+
+
+def _write_gt2d(store: Store, rows: list[dict[str, Any]], image_of: dict[tuple[int, int], int]) -> None:
+    """Synthetic 2D truth rows (keyed by frame number and view) onto their images."""
+    if not rows:
+        return
+    col = lambda k: [r[k] for r in rows]  # noqa: E731
+    store.add_gt_hands2d([image_of[(r["frame"], r["view"])] for r in rows], col("hand"), np.stack(col("points")),
+                         np.stack(col("visible")), np.stack(col("in_image")), azimuth_deg=col("azimuth_deg"),
+                         elevation_deg=col("elevation_deg"), hand_size_px=col("hand_size_px"))
 
 
 def _gt3d_rows(path: Path, gt: dict[str, np.ndarray], numbers: set[int]) -> list[tuple[int, dict[str, Any]]]:

@@ -15,12 +15,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from sqlalchemy import update
 
 from core.skeleton import HANDS
-from db.models import Image, P
+from db.models import P
 from db.panoptic import CaptureImportError, _load_json, image_inside, probe_image
-from db.store import Store, _jsonable
+from db.store import Store
 
 
 def import_singles(store: Store, directory: str | Path, *, created_by: str = "import",
@@ -67,15 +66,12 @@ def import_singles(store: Store, directory: str | Path, *, created_by: str = "im
         warn(f"{len(bad)} of {len(rel)} images are not usable (first: {bad[0][0]}: {bad[0][1]})")
     kp_a = np.stack(kps) if kps else np.zeros((0, P, 2))
     weight = np.isfinite(kp_a).all(axis=-1).astype(np.float32)
-    with store.session(write=True) as s:
-        cap = store._upsert_capture(s, root.name, str(root), "singles", "cm", 0.01, None, {"labels": "labels.json"})
-        ids = store._add_images(s, cap.id, rel, None, None, [c[1] for c in checks], [c[2] for c in checks],
-                                [c[0] for c in checks], [c[3] for c in checks])
-        for iid, ex in zip(ids, extras, strict=True):
-            s.execute(update(Image).where(Image.id == iid).values(extra=_jsonable(ex)))
+    with store.transaction():  # all of it or nothing
+        cap = store.add_capture(root.name, root, "singles", unit="cm", unit_m=0.01, meta={"labels": "labels.json"})
+        ids = store.add_images(cap.id, rel, widths=[c[1] for c in checks], heights=[c[2] for c in checks],
+                               statuses=[c[0] for c in checks], messages=[c[3] for c in checks], extras=extras)
         cap_id = cap.id
-        args = store._label_args(ids, kp_a, weight, np.stack(vis) if vis else np.zeros((0, P), bool), "manual",
-                                 None, None, None, created_by, hands, 0)
-        labels = store._add_labels(s, *args)
+        labels = store.add_labels(ids, kp_a, weight, np.stack(vis) if vis else np.zeros((0, P), bool),
+                                  source="manual", created_by=created_by, hands=hands, persons=0)
     return (f"capture {cap_id} {root.name!r} (singles): {len(ids)} images ({len(bad)} not usable), "
             f"{len(set(labels))} standing manual labels")

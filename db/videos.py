@@ -239,12 +239,13 @@ def import_videos(store: Store, calib: str | Path, inputs: Sequence[str | Path],
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     try:
-        report = import_panoptic(store, out, warn=warning)
+        with store.transaction():  # the capture is stored as a video capture, or not at all
+            report = import_panoptic(store, out, warn=warning)
+            store.add_capture(report.name, out, "videos", unit=unit, unit_m=UNITS[unit],
+                              calibration_file=f"calibration_{name}.json", meta=meta)
     except BaseException:
         shutil.rmtree(out, ignore_errors=True)
         raise
-    store.add_capture(report.name, out, "videos", unit=unit, unit_m=UNITS[unit],
-                      calibration_file=f"calibration_{name}.json", meta=meta)
     report.kind = "videos"
     report.warnings = warnings + [w for w in report.warnings if w not in warnings]
     return report

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import sqlite3
 import subprocess
@@ -13,19 +12,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sqlalchemy import create_engine, text
 
-from db.models import SCHEMA_VERSION
+from db.models import SCHEMA_VERSION, RoundStatus
 from db.panoptic import import_panoptic
 from db.store import LeaseError, SchemaVersionError, Store, StoreError, resolve_url
-from tests.test_db_import import make_panoptic, table_counts
+from tests.postgres import table_rows
+from tests.test_db_import import make_panoptic
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
-def loaded(tmp_path):
-    """A store with a 3-view, 4-frame capture, a model and a round."""
-    store = Store(tmp_path / "m.db")
+def loaded(tmp_path, db_url):
+    """A store with a 3-view, 4-frame capture, a model and a round (on each backend)."""
+    store = Store(db_url)
     rep = import_panoptic(store, make_panoptic(tmp_path / "cap"))
     model = store.add_model("d0", path="ckpt/d0.pt", architecture="cpm", training_set={"t0": "render"})
     rnd = store.add_round(0, model_in_id=model.id, params={"N": 3})
@@ -84,10 +85,10 @@ def test_models_and_rounds(loaded):
     assert store.get_model(child.id).parent_id == mid
     assert [m.name for m in store.models()] == ["d0", "d1"]
     assert store.add_round(0).id == rid
-    store.update_round(rid, status="reviewing", model_out_id=child.id, counts={"candidates": 3},
+    store.update_round(rid, status="review", model_out_id=child.id, counts={"candidates": 3},
                        metrics={"x": np.float32(1.5)})
     r = store.get_round(0)
-    assert (r.status, r.model_out_id, r.counts, r.metrics) == ("reviewing", child.id, {"candidates": 3}, {"x": 1.5})
+    assert (r.status, r.model_out_id, r.counts, r.metrics) == ("review", child.id, {"candidates": 3}, {"x": 1.5})
     store.add_round(1)
     assert store.get_round().index == 1 and [x.index for x in store.rounds()] == [0, 1]
 
@@ -122,9 +123,9 @@ def test_detections_roundtrip(loaded):
         store.bulk_add_detections(mid, ids[:2], kp[:3], cf[:2])
 
 
-def test_bulk_detection_speed(tmp_path):
+def test_bulk_detection_speed(tmp_path, db_url):
     """~10k detections (31 views x 330 frames) in one call: insert and read back (F, V) arrays quickly."""
-    store = Store(tmp_path / "m.db")
+    store = Store(db_url)
     cap = store.add_capture("big", tmp_path)
     from tests.test_db_import import make_rig
     rig = make_rig(31)
@@ -246,8 +247,8 @@ def test_skipped_frames_come_back_at_the_end_of_the_queue(loaded):
     assert store.next_candidate(rid, "ann") is None
 
 
-def test_threads_never_share_a_candidate(tmp_path):
-    store = Store(tmp_path / "m.db")
+def test_threads_never_share_a_candidate(tmp_path, db_url):
+    store = Store(db_url)
     cap = store.add_capture("c", tmp_path)
     fr = store.add_frames(cap.id, range(40))
     rnd = store.add_round(0)
@@ -297,7 +298,7 @@ def test_verdict_undo_lineage(loaded):
     assert store.undo_last_verdict("ann").supersedes_id == v1.id
     assert store.undo_last_verdict("ann") is None
     assert store.effective_verdicts(rid) == []
-    assert table_counts(Path(store.url[len("sqlite:///"):]))["verdict"] == 6  # nothing deleted
+    assert table_rows(store.url)["verdict"] == 6  # nothing deleted
     with pytest.raises(StoreError, match="unknown finger"):
         store.add_verdict(cids[2], "ann", "accept", rejected_fingers=["pinkie"])
     with pytest.raises(StoreError, match="unknown decision"):
@@ -357,27 +358,27 @@ sys.path.insert(0, {root!r})
 import db.panoptic as P
 from db.store import Store
 orig = P._write_hands3d
-def killer(s, rows):
-    orig(s, rows)
-    s.flush()
+def killer(store, rows):
+    orig(store, rows)  # written into the import's transaction (each call executes its SQL)
     os.kill(os.getpid(), signal.SIGKILL)  # mid-transaction: images, frames and hands already written
 P._write_hands3d = killer
 P.import_panoptic(Store({db!r}), {cap!r})
 """
 
 
-def test_kill_mid_import_leaves_store_consistent(tmp_path):
+def test_kill_mid_import_leaves_store_consistent(tmp_path, db_url):
     cap = make_panoptic(tmp_path / "cap")
-    db = tmp_path / "m.db"
+    db = db_url
     store = Store(db)
     store.add_model("d0")
     proc = subprocess.run([sys.executable, "-c", _KILL_SCRIPT.format(root=str(ROOT), db=str(db), cap=str(cap))],
                           capture_output=True, timeout=60)
     assert proc.returncode == -signal.SIGKILL
-    con = sqlite3.connect(db)
-    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-    con.close()
-    counts = table_counts(db)
+    if store.path is not None:  # SQLite: the file itself is sound
+        con = sqlite3.connect(store.path)
+        assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        con.close()
+    counts = table_rows(db)
     assert counts["capture"] == counts["image"] == counts["frame"] == counts["hand3d"] == 0 and counts["model"] == 1
     rep = import_panoptic(Store(db), cap)  # a rerun completes
     assert rep.images == 12
@@ -389,17 +390,18 @@ def test_verdict_committed_before_return(loaded):
     fids, _ = store.frames(cid)
     c = store.set_candidates(rid, fids[:1])[0]
     v = store.add_verdict(c, "ann", "accept")
-    con = sqlite3.connect(store.url[len("sqlite:///"):])
-    assert con.execute("SELECT decision FROM verdict WHERE id = ?", (v.id,)).fetchone() == ("accept",)
-    con.close()
+    other = create_engine(store.url)
+    with other.connect() as con:
+        assert con.execute(text("SELECT decision FROM verdict WHERE id = :v"), {"v": v.id}).one() == ("accept",)
+    other.dispose()
 
 
-def test_status_counts(loaded):
+def test_status_counts(loaded, db_url):
     store, cid, mid, rid = loaded
     st = store.status()
     assert st["captures"][0]["frames"] == 4 and st["captures"][0]["images_by_status"] == {"ok": 12}
     assert st["models"][0]["name"] == "d0" and st["rounds"][0]["index"] == 0
-    assert os.path.basename(st["db"]) == "m.db"
+    assert st["db"] == resolve_url(db_url)
 
 
 def test_undo_returns_reviewer_to_previous_frame(loaded):
@@ -415,23 +417,49 @@ def test_undo_returns_reviewer_to_previous_frame(loaded):
     assert store.get_candidate(cids[0]).lease_reviewer == "ann"
 
 
-def test_schema_migration_path(tmp_path, monkeypatch):
-    import db.store as store_mod
+def test_calls_inside_a_transaction_join_it_and_it_is_all_or_nothing(loaded):
+    """store.transaction(): calls inside join it (a read sees its rows, a nested block joins), another store on the
+    same database sees nothing until it commits, and a raise in the block leaves nothing."""
+    store, cid, mid, rid = loaded
+    other = Store(store.url)
+    with store.transaction():
+        model = store.add_model("d1")
+        assert store.get_model("d1").id == model.id  # joined: the uncommitted row is visible here
+        with store.transaction():
+            store.update_model(model.id, metrics={"pck": 0.5})
+        assert other.get_model("d1") is None  # not committed yet
+    assert other.get_model("d1").metrics == {"pck": 0.5}
+    with pytest.raises(RuntimeError, match="midway"), store.transaction():
+        store.add_model("d2")
+        store.add_round(1, model_in_id=mid)
+        raise RuntimeError("midway")
+    assert other.get_model("d2") is None and other.get_round(1) is None
+    other.close()
 
-    db = tmp_path / "m.db"
-    Store(db).close()
-    ran = []
 
-    def to_next(conn):
-        conn.exec_driver_sql("ALTER TABLE model ADD COLUMN note TEXT")
-        ran.append(SCHEMA_VERSION)
+def test_a_failed_call_inside_a_transaction_leaves_the_rest_of_it(loaded):
+    """A write that fails inside a transaction is undone on its own (a savepoint), so a caller that handles the
+    error keeps what the block wrote before it."""
+    store, cid, mid, rid = loaded
+    fids, _ = store.frames(cid)
+    cands = store.set_candidates(rid, fids[:2])
+    with store.transaction():
+        store.add_model("kept")
+        with pytest.raises(StoreError, match="no candidate with id 999999"):
+            store.add_verdicts([cands[0], 999999], "ann", ["accept", "accept"])  # the first is written, then fails
+    assert store.get_model("kept") is not None
+    assert store.verdict_history(cands[0]) == [] and store.get_candidate(cands[0]).decision is None
 
-    monkeypatch.setattr(store_mod, "SCHEMA_VERSION", SCHEMA_VERSION + 1)
-    monkeypatch.setattr(store_mod, "MIGRATIONS", {SCHEMA_VERSION: to_next})
-    s = Store(db)
-    assert ran == [SCHEMA_VERSION] and s.schema_version() == SCHEMA_VERSION + 1
-    Store(db)  # already migrated: nothing runs again
-    assert ran == [SCHEMA_VERSION]
+
+def test_other_threads_do_not_join_a_transaction(loaded):
+    store, cid, mid, rid = loaded
+    seen = []
+    with store.transaction():
+        store.add_model("mine")
+        t = threading.Thread(target=lambda: seen.append(store.get_model("mine")))
+        t.start()
+        t.join()
+    assert seen == [None] and store.get_model("mine") is not None
 
 
 _CLAIM_SCRIPT = """
@@ -447,8 +475,8 @@ print(" ".join(map(str, got)))
 """
 
 
-def test_processes_never_share_a_candidate(tmp_path):
-    db = tmp_path / "m.db"
+def test_processes_never_share_a_candidate(tmp_path, db_url):
+    db = db_url
     store = Store(db)
     cap = store.add_capture("c", tmp_path)
     fr = store.add_frames(cap.id, range(60))
@@ -471,3 +499,12 @@ def test_not_a_database_file(tmp_path):
         Store(bad)
     with pytest.raises(StoreError, match="cannot open"):
         Store(tmp_path / "no" / "such" / "dir" / "m.db")
+
+
+def test_a_round_status_outside_the_vocabulary_is_refused(loaded):
+    store, _, _, rid = loaded
+    with pytest.raises(StoreError, match="round status 'reviewing'"):
+        store.update_round(rid, status="reviewing")
+    assert store.get_round(0).status == "started"
+    store.update_round(rid, status=RoundStatus.REVIEW)
+    assert store.get_round(0).status == "review"

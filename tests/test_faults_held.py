@@ -179,8 +179,7 @@ def test_a_failure_midway_through_an_import_writes_nothing(tmp_path, capsys, mon
     db = tmp_path / "m.db"
     assert run_cli(["init", "--db", str(db)], capsys)[0] == 0
 
-    def disk_full(s, rows):
-        s.flush()  # images, frames and cameras are in the transaction by now
+    def disk_full(store, rows):  # images, frames and cameras are in the transaction by now
         raise OSError("No space left on device (simulated)")
 
     monkeypatch.setattr(P, "_write_hands3d", disk_full)
@@ -213,7 +212,7 @@ def test_a_failure_midway_through_a_singles_import_writes_nothing(world, tmp_pat
     def fail(*a, **k):
         raise OSError("No space left on device (simulated)")
 
-    monkeypatch.setattr(Store, "_add_labels", fail)  # the capture and its images are written by then
+    monkeypatch.setattr(Store, "add_labels", fail)  # the capture and its images are written by then
     with pytest.raises(OSError, match="simulated"):
         main(["import", "singles", str(world["singles"]), "--db", str(db)])
     assert table_counts(db) == before and integrity(db) == "ok"

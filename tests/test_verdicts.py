@@ -15,9 +15,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
-def queue(tmp_path):
-    """A store with one round of 30 queued frames."""
-    db = tmp_path / "m.db"
+def queue(tmp_path, db_url):
+    """A store with one round of 30 queued frames (on each backend)."""
+    db = db_url
     store = Store(db)
     cap = store.add_capture("c", tmp_path)
     fr = store.add_frames(cap.id, range(30))
@@ -67,8 +67,8 @@ sys.path.insert(0, {root!r})
 from db.store import StaleVerdictError, Store
 s = Store({db!r})
 shown = s.candidates({rid})  # both reviewers see the whole queue undecided ...
-Path({db!r} + "." + sys.argv[1]).touch()
-while len(list(Path({db!r}).parent.glob("m.db.p*"))) < 2:  # ... before either decides
+Path({gate!r}, sys.argv[1]).touch()
+while len(list(Path({gate!r}).glob("p*"))) < 2:  # ... before either decides
     time.sleep(0.01)
 stored = stale = 0
 for c in shown:
@@ -81,9 +81,11 @@ print(stored, stale)
 """
 
 
-def test_two_processes_one_verdict_per_state(queue):
+def test_two_processes_one_verdict_per_state(queue, tmp_path):
     store, db, rid, cids = queue
-    code = _RACE.format(root=str(ROOT), db=str(db), rid=rid)
+    gate = tmp_path / "gate"
+    gate.mkdir()
+    code = _RACE.format(root=str(ROOT), db=str(db), rid=rid, gate=str(gate))
     procs = [subprocess.Popen([sys.executable, "-c", code, f"p{i}", d], stdout=subprocess.PIPE, text=True)
              for i, d in enumerate(("accept", "reject"))]
     outs = [p.communicate(timeout=120)[0].split() for p in procs]

@@ -1,0 +1,131 @@
+"""The store's plain results: numpy arrays on the capture's (F, V) grid and small records, free of any session
+(safe to keep after the transaction that read them has ended)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+
+from db.models import P
+
+
+@dataclass
+class ImageGrid:
+    """The images of a capture on its (F, V) grid. `image_ids` is -1 where no row exists."""
+
+    frame_ids: np.ndarray  # (F,)
+    frame_numbers: np.ndarray  # (F,)
+    camera_names: list[str]  # (V,)
+    image_ids: np.ndarray  # (F, V) int64
+    ok: np.ndarray  # (F, V) bool: status 'ok'
+    paths: list[list[str | None]]  # [F][V] absolute paths
+    status: list[list[str | None]]  # [F][V]
+
+
+@dataclass
+class ImageRow:
+    id: int
+    capture_id: int
+    frame_id: int | None
+    frame_number: int | None
+    camera_index: int | None
+    camera_name: str | None
+    path: str  # absolute
+    width: int | None
+    height: int | None
+    status: str
+    message: str | None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class DetectionArrays:
+    """Detections of one model on a capture's (F, V) grid; NaN keypoints/boxes and 0 confidence where missing."""
+
+    frame_ids: np.ndarray  # (F,)
+    frame_numbers: np.ndarray  # (F,)
+    image_ids: np.ndarray  # (F, V), -1 where no image row
+    keypoints: np.ndarray  # (F, V, 21, 2) float32
+    confidence: np.ndarray  # (F, V, 21) float32
+    boxes: np.ndarray  # (F, V, 4) float32
+    found: np.ndarray  # (F, V) bool: a detection row exists
+
+
+@dataclass
+class TriangulationArrays:
+    ids: np.ndarray  # (N,)
+    frame_ids: np.ndarray  # (N,)
+    frame_numbers: np.ndarray  # (N,)
+    capture_ids: np.ndarray  # (N,)
+    persons: np.ndarray  # (N,)
+    hands: np.ndarray  # (N,)
+    points: np.ndarray  # (N, 21, 3)
+    inliers: np.ndarray  # (N, V, 21) bool
+    reproj_error: np.ndarray  # (N, 21)
+    residuals: np.ndarray  # (N, V, 21), NaN where not stored
+    scores: np.ndarray  # (N,)
+    passed: np.ndarray  # (N,) bool
+    filters: list[dict[str, Any]]
+
+
+@dataclass
+class CandidateInfo:
+    id: int
+    round_id: int
+    round_index: int
+    capture_id: int
+    frame_id: int
+    frame_number: int
+    person: int
+    hand: int
+    rank: int
+    triangulation_id: int | None
+    decision: str | None
+    lease_reviewer: str | None
+    lease_expires_at: datetime | None
+    verdict_id: int | None = None  # head of the verdict chain (undo rows included): the state a verdict is based on
+
+
+@dataclass
+class EffectiveVerdict:
+    verdict_id: int
+    candidate_id: int
+    frame_id: int
+    person: int
+    hand: int
+    triangulation_id: int | None
+    decision: str
+    rejected_fingers: dict[str, Any]
+    reason: str | None
+    reviewer: str
+    seconds: float | None
+    created_at: datetime
+
+
+@dataclass
+class LabelArrays:
+    """Training labels (not superseded, on 'ok' images)."""
+
+    label_ids: np.ndarray  # (N,)
+    image_ids: np.ndarray  # (N,)
+    paths: list[str]  # absolute
+    sizes: np.ndarray  # (N, 2) width, height
+    persons: np.ndarray
+    hands: np.ndarray
+    keypoints: np.ndarray  # (N, 21, 2)
+    weight: np.ndarray  # (N, 21)
+    visible: np.ndarray  # (N, 21) bool
+    sources: list[str]
+    round_index: np.ndarray  # (N,), -1 for manual labels
+    triangulation_ids: np.ndarray  # (N,), -1 where none
+    verdict_ids: np.ndarray  # (N,), -1 where none
+    camera_names: list[str | None] = field(default_factory=list)
+
+
+def empty_labels() -> LabelArrays:
+    z = np.zeros(0, dtype=np.int64)
+    return LabelArrays(z, z, [], np.zeros((0, 2), np.int64), z, z, np.zeros((0, P, 2), np.float32),
+                       np.zeros((0, P), np.float32), np.zeros((0, P), bool), [], z, z, z, [])

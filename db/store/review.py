@@ -1,0 +1,227 @@
+"""Review: claiming candidates under a lease, verdicts (a superseding chain, never deleted) and undo."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from datetime import timedelta
+from typing import Any
+
+from sqlalchemy import func, select, update
+
+from core.skeleton import FINGER_NAMES
+from db.engine import LeaseError, StaleVerdictError, StoreError
+from db.models import DECISIONS, UNDO, Candidate, Verdict, utcnow
+from db.store.base import StoreCore
+from db.store.records import CandidateInfo, EffectiveVerdict
+from db.store.rounds import candidate_info, verdict_head
+from db.store.values import chunks, jsonable
+
+# A claim lasts this long without a heartbeat (`renew_lease`); a closed or frozen tab frees its frame soon after.
+LEASE_SECONDS = 60.0
+
+
+class ReviewArea(StoreCore):
+    """Leases, verdicts and undo."""
+
+    def next_candidate(self, round_id: int, reviewer: str, lease_seconds: float = LEASE_SECONDS
+                       ) -> CandidateInfo | None:
+        """Claim the best-ranked unreviewed candidate for `reviewer` (atomic; renews the lease); once none is left,
+        the skipped ones come back, best-ranked first (a skip defers a frame, it does not judge it).
+
+        A reviewer who already holds a claim gets that same candidate back (a page reload resumes it).
+        Candidates leased to someone else are passed over until their lease expires (a client keeps its lease
+        alive with `renew_lease`). None when the queue is done."""
+        if not reviewer:
+            raise StoreError("next_candidate needs a reviewer id")
+        reviewable = Candidate.decision.is_(None) | (Candidate.decision == "skip")
+        order = (Candidate.decision.is_not(None), Candidate.rank, Candidate.id)  # unreviewed first, then skipped
+        for _ in range(20):
+            with self.session(write=True) as s:
+                now = utcnow()
+                expires = now + timedelta(seconds=lease_seconds)
+                open_q = select(Candidate).where(Candidate.round_id == round_id, Candidate.active.is_(True),
+                                                 reviewable)
+                mine = s.scalar(open_q.where(Candidate.lease_reviewer == reviewer).order_by(*order).limit(1))
+                if mine is not None:
+                    mine.lease_expires_at = expires
+                    s.flush()
+                    return candidate_info(s, mine)
+                free = ((Candidate.lease_reviewer.is_(None)) | (Candidate.lease_expires_at.is_(None))
+                        | (Candidate.lease_expires_at <= now))
+                q = open_q.where(free).order_by(*order).limit(1)
+                if s.get_bind().dialect.name == "postgresql":
+                    q = q.with_for_update(skip_locked=True)
+                cand = s.scalar(q)
+                if cand is None:
+                    return None
+                got = s.execute(update(Candidate).where(Candidate.id == cand.id, reviewable, free)
+                                .values(lease_reviewer=reviewer, lease_expires_at=expires)
+                                .execution_options(synchronize_session=False)).rowcount
+                if got == 1:
+                    s.refresh(cand)
+                    return candidate_info(s, cand)
+        raise StoreError(f"round {round_id}: could not claim a candidate for {reviewer!r} (contention)")
+
+    def renew_lease(self, candidate_id: int, reviewer: str, lease_seconds: float = LEASE_SECONDS) -> bool:
+        """Heartbeat: extend `reviewer`'s claim on an undecided candidate. False when the claim is gone (it
+        expired and someone else took it, or the candidate was decided meanwhile)."""
+        reviewable = Candidate.decision.is_(None) | (Candidate.decision == "skip")
+        with self.session(write=True) as s:
+            expires = utcnow() + timedelta(seconds=lease_seconds)
+            return s.execute(update(Candidate).where(Candidate.id == candidate_id, Candidate.lease_reviewer == reviewer,
+                                                     reviewable)
+                             .values(lease_expires_at=expires)).rowcount == 1
+
+    def release_candidate(self, candidate_id: int, reviewer: str) -> bool:
+        """Give back a claim without a verdict (e.g. the reviewer closed the page). True if it was theirs."""
+        with self.session(write=True) as s:
+            return s.execute(update(Candidate).where(Candidate.id == candidate_id,
+                                                     Candidate.lease_reviewer == reviewer)
+                             .values(lease_reviewer=None, lease_expires_at=None)).rowcount == 1
+
+    def add_verdict(self, candidate_id: int, reviewer: str, decision: str, *,
+                    rejected_fingers: dict[str, str] | Sequence[str] | None = None, reason: str | None = None,
+                    seconds: float | None = None, ignore_lease: bool = False,
+                    based_on: int | None | object = ...) -> Verdict:
+        """Record and commit a verdict ('accept', 'reject' or 'skip') before returning.
+
+        `based_on`: the candidate's `verdict_id` when the reviewer saw it (None: no verdict yet). When given, the
+        verdict is refused with StaleVerdictError if the chain moved on meanwhile (another tab or reviewer decided,
+        or an undo), checked inside the write transaction.
+        `rejected_fingers` ({finger name: reason} or a list of names; names from core.skeleton.FINGER_NAMES)
+        marks fingers as wrong; with 'accept' the rest of the hand is accepted. A verdict on a candidate that
+        already has one supersedes it. Refused while another reviewer holds an unexpired lease on it, unless
+        ignore_lease. Clears the lease."""
+        if decision not in DECISIONS:
+            raise StoreError(f"unknown decision {decision!r} (one of {DECISIONS})")
+        fingers: dict[str, Any] = {}
+        if rejected_fingers:
+            fingers = (dict(rejected_fingers) if isinstance(rejected_fingers, dict)
+                       else {f: "" for f in rejected_fingers})
+            bad = [f for f in fingers if f not in FINGER_NAMES]
+            if bad:
+                raise StoreError(f"unknown finger(s) {bad} (one of {FINGER_NAMES})")
+        with self.session(write=True) as s:
+            # the row lock (PostgreSQL; SQLite's BEGIN IMMEDIATE already serialises writers) makes the head check
+            # and the new head one step: a second verdict on the same state waits, then finds itself stale
+            cand = s.get(Candidate, candidate_id, with_for_update=True)
+            if cand is None:
+                raise StoreError(f"no candidate with id {candidate_id}")
+            now = utcnow()
+            if (not ignore_lease and cand.lease_reviewer not in (None, reviewer) and cand.lease_expires_at
+                    and cand.lease_expires_at > now):
+                raise LeaseError(f"candidate {candidate_id} is leased to {cand.lease_reviewer!r} until "
+                                 f"{cand.lease_expires_at.isoformat()}Z")
+            head = verdict_head(s, candidate_id)
+            if based_on is not ... and head != based_on:
+                latest = s.get(Verdict, head) if head is not None else None
+                said = (f"{latest.decision} by {latest.reviewer} at {latest.created_at:%H:%M:%S}" if latest
+                        else "its verdict was withdrawn")
+                raise StaleVerdictError(f"candidate {candidate_id} changed since it was shown ({said}); "
+                                        "this verdict was not stored")
+            v = Verdict(candidate_id=candidate_id, reviewer=reviewer, decision=decision,
+                        rejected_fingers=jsonable(fingers), reason=reason,
+                        seconds=None if seconds is None else float(seconds), supersedes_id=head, created_at=now)
+            s.add(v)
+            cand.decision = decision
+            cand.lease_reviewer, cand.lease_expires_at = None, None
+            s.flush()
+            return v
+
+    def add_verdicts(self, candidate_ids: Sequence[int], reviewer: str, decisions: Sequence[str], *,
+                     reasons: Sequence[str | None] | None = None,
+                     rejected_fingers: Sequence[dict[str, str] | None] | None = None,
+                     only_open: bool = False) -> list[int]:
+        """Many verdicts in one transaction (for `review --auto`); same rules as add_verdict, leases ignored.
+
+        `only_open`: candidates that have a verdict by the time the transaction holds the write lock (a person's,
+        or another run's) are skipped, never overridden; the ids returned are those of the verdicts written."""
+        n = len(candidate_ids)
+        if len(decisions) != n:
+            raise StoreError(f"decisions needs {n} values")
+        bad = set(decisions) - set(DECISIONS)
+        if bad:
+            raise StoreError(f"unknown decision(s) {sorted(bad)} (one of {DECISIONS})")
+        reasons = list(reasons) if reasons is not None else [None] * n
+        fingers = list(rejected_fingers) if rejected_fingers is not None else [None] * n
+        now = utcnow()
+        out = []
+        with self.session(write=True) as s:
+            heads = {}
+            for chunk in chunks(sorted({int(c) for c in candidate_ids})):  # id order: two runs cannot deadlock
+                s.execute(select(Candidate.id).where(Candidate.id.in_(chunk)).order_by(Candidate.id)
+                          .with_for_update())  # PostgreSQL: decided rows are seen as decided (see add_verdict)
+                heads.update(dict(s.execute(select(Verdict.candidate_id, func.max(Verdict.id))
+                                            .where(Verdict.candidate_id.in_(chunk))
+                                            .group_by(Verdict.candidate_id)).all()))
+            for i, cid in enumerate(candidate_ids):
+                cand = s.get(Candidate, int(cid))
+                if cand is None:
+                    raise StoreError(f"no candidate with id {cid}")
+                if only_open and cand.decision is not None:
+                    continue
+                v = Verdict(candidate_id=int(cid), reviewer=reviewer, decision=decisions[i],
+                            rejected_fingers=jsonable(fingers[i] or {}), reason=reasons[i],
+                            supersedes_id=heads.get(int(cid)), created_at=now)
+                s.add(v)
+                s.flush()
+                heads[int(cid)] = v.id
+                cand.decision = decisions[i]
+                cand.lease_reviewer, cand.lease_expires_at = None, None
+                out.append(v.id)
+        return out
+
+    def undo_last_verdict(self, reviewer: str, round_id: int | None = None,
+                          lease_seconds: float = LEASE_SECONDS) -> Verdict | None:
+        """Withdraw `reviewer`'s latest standing verdict with a new 'undo' row that supersedes it. The candidate
+        goes back to the queue, leased to `reviewer` (so their next_candidate returns it). Repeated undos walk
+        further back. Returns the undo row, or None when there is nothing to undo."""
+        with self.session(write=True) as s:
+            superseding = select(Verdict.supersedes_id).where(Verdict.supersedes_id.is_not(None))
+            q = select(Verdict).where(Verdict.reviewer == reviewer, Verdict.decision != UNDO,
+                                      Verdict.id.not_in(superseding))
+            if round_id is not None:
+                q = q.join(Candidate, Candidate.id == Verdict.candidate_id).where(Candidate.round_id == round_id)
+            for _ in range(20):
+                last = s.scalar(q.order_by(Verdict.id.desc()).limit(1))
+                if last is None:
+                    return None
+                # PostgreSQL: lock the frame, then make sure no other verdict or undo moved its chain meanwhile
+                s.get(Candidate, last.candidate_id, with_for_update=True)
+                if verdict_head(s, last.candidate_id) == last.id:
+                    break
+            else:
+                raise StoreError(f"could not undo {reviewer!r}'s last verdict (contention)")
+            now = utcnow()
+            undo = Verdict(candidate_id=last.candidate_id, reviewer=reviewer, decision=UNDO,
+                           reason=f"undo of verdict {last.id}", supersedes_id=last.id, created_at=now)
+            s.add(undo)
+            cand = s.get(Candidate, last.candidate_id)
+            # one claim per reviewer: the frame they were on goes back to the queue
+            s.execute(update(Candidate).where(Candidate.lease_reviewer == reviewer, Candidate.id != cand.id,
+                                              Candidate.decision.is_(None))
+                      .values(lease_reviewer=None, lease_expires_at=None).execution_options(synchronize_session=False))
+            cand.decision = None
+            cand.lease_reviewer, cand.lease_expires_at = reviewer, now + timedelta(seconds=lease_seconds)
+            s.flush()
+            return undo
+
+    def effective_verdicts(self, round_id: int, decisions: Sequence[str] | None = None) -> list[EffectiveVerdict]:
+        """The standing verdict of each reviewed candidate of the round (the latest row of its chain, when that
+        is not an undo), in candidate rank order."""
+        latest = (select(func.max(Verdict.id).label("vid")).join(Candidate, Candidate.id == Verdict.candidate_id)
+                  .where(Candidate.round_id == round_id).group_by(Verdict.candidate_id).subquery())
+        q = (select(Verdict, Candidate).join(latest, latest.c.vid == Verdict.id)
+             .join(Candidate, Candidate.id == Verdict.candidate_id).where(Verdict.decision != UNDO)
+             .order_by(Candidate.rank, Candidate.id))
+        if decisions is not None:
+            q = q.where(Verdict.decision.in_(list(decisions)))
+        with self.session() as s:
+            return [EffectiveVerdict(v.id, c.id, c.frame_id, c.person, c.hand, c.triangulation_id, v.decision,
+                                     dict(v.rejected_fingers or {}), v.reason, v.reviewer, v.seconds, v.created_at)
+                    for v, c in s.execute(q)]
+
+    def verdict_history(self, candidate_id: int) -> list[Verdict]:
+        """Every verdict row of a candidate, oldest first (the audit trail)."""
+        with self.session() as s:
+            return list(s.scalars(select(Verdict).where(Verdict.candidate_id == candidate_id).order_by(Verdict.id)))

@@ -1,0 +1,237 @@
+"""Rounds, their triangulations and their review queue (candidates)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, select, tuple_, update
+from sqlalchemy.orm import Session
+
+from db.arrays import decode_many, encode_many, raw
+from db.engine import StoreError, upsert
+from db.models import ROUND_STATUSES, Candidate, Frame, P, Round, Triangulation, Verdict, utcnow
+from db.store.base import StoreCore
+from db.store.records import CandidateInfo, TriangulationArrays
+from db.store.values import check_shape, chunks, jsonable, optional_ids, per_row, set_fields
+
+
+def verdict_head(s: Session, candidate_id: int) -> int | None:
+    """The id of the candidate's latest verdict row (undo rows included), None when it has none."""
+    return s.scalar(select(func.max(Verdict.id)).where(Verdict.candidate_id == candidate_id))
+
+
+def candidate_info(s: Session, cand: Candidate, head: int | None | object = ...) -> CandidateInfo:
+    fr = s.get(Frame, cand.frame_id)
+    rd = s.get(Round, cand.round_id)
+    if head is ...:
+        head = verdict_head(s, cand.id)
+    return CandidateInfo(cand.id, cand.round_id, rd.index, fr.capture_id, cand.frame_id, fr.number,
+                         cand.person, cand.hand, cand.rank, cand.triangulation_id, cand.decision,
+                         cand.lease_reviewer, cand.lease_expires_at, head)
+
+
+class RoundsArea(StoreCore):
+    """Rounds, triangulations and candidates."""
+
+    def add_round(self, index: int, *, model_in_id: int | None = None, params: dict[str, Any] | None = None,
+                  exist_ok: bool = True) -> Round:
+        """Create round `index` (or return the existing one, unchanged, with exist_ok)."""
+        with self.session(write=True) as s:
+            r = s.scalar(select(Round).where(Round.index == index))
+            if r is not None:
+                if not exist_ok:
+                    raise StoreError(f"round {index} exists (id {r.id}, status {r.status})")
+                return r
+            r = Round(index=index, model_in_id=model_in_id, params=jsonable(params or {}))
+            s.add(r)
+            s.flush()
+            return r
+
+    def get_round(self, index: int | None = None, *, id: int | None = None) -> Round | None:
+        """By index, by id, or (neither) the latest round."""
+        with self.session() as s:
+            if id is not None:
+                return s.get(Round, id)
+            if index is not None:
+                return s.scalar(select(Round).where(Round.index == index))
+            return s.scalar(select(Round).order_by(Round.index.desc()).limit(1))
+
+    def rounds(self) -> list[Round]:
+        with self.session() as s:
+            return list(s.scalars(select(Round).order_by(Round.index)))
+
+    def update_round(self, round_id: int, *, status: str | None = None, model_in_id: int | None = None,
+                     model_out_id: int | None = None, params: dict[str, Any] | None = None,
+                     counts: dict[str, Any] | None = None, metrics: dict[str, Any] | None = None,
+                     merge: bool = True) -> Round:
+        """Set the given fields; dicts are merged into the stored ones unless merge=False."""
+        if status is not None and status not in ROUND_STATUSES:
+            raise StoreError(f"round status {status!r}: expected one of {', '.join(ROUND_STATUSES)}")
+        with self.session(write=True) as s:
+            r = s.get(Round, round_id)
+            if r is None:
+                raise StoreError(f"no round with id {round_id}")
+            status = None if status is None else str(status)  # the plain value, not the enum member
+            set_fields(r, {"status": status, "model_in_id": model_in_id, "model_out_id": model_out_id},
+                        {"params": params, "counts": counts, "metrics": metrics}, merge)
+            s.flush()
+            return r
+
+    def add_triangulations(self, round_id: int, frame_ids: Sequence[int] | np.ndarray, points: np.ndarray,
+                           inliers: np.ndarray, reproj_error: np.ndarray, scores: Sequence[float] | np.ndarray,
+                           passed: Sequence[bool] | np.ndarray, filters: Sequence[dict[str, Any]] | None = None, *,
+                           residuals: np.ndarray | None = None, hands: int | Sequence[int] = 0,
+                           persons: int | Sequence[int] = 0, replace: bool = True) -> list[int]:
+        """Store N triangulated hands of a round: points (N, 21, 3) world units, inliers (N, V, 21) bool,
+        reproj_error (N, 21) px, residuals (N, V, 21) px, scores (N,), passed (N,), filters: per row
+        {filter name: {"ok": bool, "value": number, "reason": str}}. Returns ids in input order.
+
+        An existing row for (round, frame, person, hand) is overwritten when `replace` (refused when that
+        frame's candidate already has a verdict: start a new round instead), else kept."""
+        frame_ids = np.asarray(frame_ids, dtype=np.int64).ravel()
+        n = len(frame_ids)
+        pts = np.asarray(points, dtype=np.float64)
+        inl = np.asarray(inliers, dtype=bool)
+        err = np.asarray(reproj_error, dtype=np.float32)
+        sc = np.asarray(scores, dtype=np.float64).ravel()
+        ok = np.asarray(passed, dtype=bool).ravel()
+        check_shape("points", pts, (n, P, 3))
+        check_shape("inliers", inl, (n, None, P))
+        check_shape("reproj_error", err, (n, P))
+        if sc.shape != (n,) or ok.shape != (n,):
+            raise StoreError(f"scores and passed need {n} values")
+        res = None if residuals is None else np.asarray(residuals, dtype=np.float32)
+        if res is not None:
+            check_shape("residuals", res, inl.shape)
+        filters = list(filters) if filters is not None else [{} for _ in range(n)]
+        if len(filters) != n:
+            raise StoreError(f"filters needs {n} entries")
+        hands_a, persons_a = per_row(hands, n), per_row(persons, n)
+        pb, ib, eb = encode_many(pts, "<f8"), encode_many(inl, "|b1"), encode_many(err, "<f4")
+        rb = encode_many(res, "<f4") if res is not None else [None] * n
+        now = utcnow()
+        rows = [{"round_id": round_id, "frame_id": int(frame_ids[i]), "person": int(persons_a[i]),
+                 "hand": int(hands_a[i]), "points": pb[i], "inliers": ib[i], "reproj_error": eb[i],
+                 "residuals": rb[i], "score": float(sc[i]), "passed": bool(ok[i]), "filters": jsonable(filters[i]),
+                 "created_at": now} for i in range(n)]
+        keys = [(int(frame_ids[i]), int(persons_a[i]), int(hands_a[i])) for i in range(n)]
+        with self.session(write=True) as s:
+            if replace:
+                reviewed = set()
+                for chunk in chunks(keys):
+                    reviewed |= set(s.execute(
+                        select(Candidate.frame_id, Candidate.person, Candidate.hand)
+                        .where(Candidate.round_id == round_id,
+                               tuple_(Candidate.frame_id, Candidate.person, Candidate.hand).in_(chunk),
+                               Candidate.id.in_(select(Verdict.candidate_id)))).all())
+                if reviewed:
+                    raise StoreError(f"round {round_id}: {len(reviewed)} of these frames already have verdicts "
+                                     f"(e.g. frame id {next(iter(reviewed))[0]}); their triangulations are kept. "
+                                     "Start a new round, or pass replace=False")
+            upsert(s, Triangulation, rows, ["round_id", "frame_id", "person", "hand"],
+                    ["points", "inliers", "reproj_error", "residuals", "score", "passed", "filters", "created_at"]
+                    if replace else [])
+            have = {}
+            for chunk in chunks(keys):
+                have.update({(f, p, h): i for i, f, p, h in s.execute(
+                    select(Triangulation.id, Triangulation.frame_id, Triangulation.person, Triangulation.hand)
+                    .where(Triangulation.round_id == round_id,
+                           tuple_(Triangulation.frame_id, Triangulation.person, Triangulation.hand).in_(chunk)))})
+        return [have[k] for k in keys]
+
+    def get_triangulations(self, round_id: int, *, capture_id: int | None = None, ids: Sequence[int] | None = None,
+                           passed_only: bool = False) -> TriangulationArrays:
+        """A round's triangulations (optionally of one capture, or by id), ordered by capture, frame, person, hand.
+        All rows must share the view count V (true within one capture)."""
+        q = (select(Triangulation.id, Triangulation.frame_id, Frame.number, Frame.capture_id, Triangulation.person,
+                    Triangulation.hand, raw(Triangulation.points), raw(Triangulation.inliers),
+                    raw(Triangulation.reproj_error), raw(Triangulation.residuals), Triangulation.score,
+                    Triangulation.passed, Triangulation.filters)
+             .join(Frame, Frame.id == Triangulation.frame_id).where(Triangulation.round_id == round_id))
+        if capture_id is not None:
+            q = q.where(Frame.capture_id == capture_id)
+        if ids is not None:
+            q = q.where(Triangulation.id.in_([int(i) for i in ids]))
+        if passed_only:
+            q = q.where(Triangulation.passed.is_(True))
+        q = q.order_by(Frame.capture_id, Frame.number, Triangulation.person, Triangulation.hand)
+        with self.session() as s:
+            rows = s.execute(q).all()
+        n = len(rows)
+        lens = {len(r[7]) for r in rows}
+        if len(lens) > 1:
+            raise StoreError(f"round {round_id}: triangulations with different view counts; pass capture_id")
+        V = lens.pop() // P if lens else 0
+        res = np.full((n, V, P), np.nan, dtype=np.float32)
+        with_res = [i for i, r in enumerate(rows) if r[9] is not None]
+        if with_res:
+            res[with_res] = decode_many([rows[i][9] for i in with_res], "<f4", (V, P))
+        col = lambda k, dt: np.array([r[k] for r in rows], dtype=dt)  # noqa: E731
+        return TriangulationArrays(
+            ids=col(0, np.int64), frame_ids=col(1, np.int64), frame_numbers=col(2, np.int64),
+            capture_ids=col(3, np.int64), persons=col(4, np.int64), hands=col(5, np.int64),
+            points=decode_many([r[6] for r in rows], "<f8", (P, 3)),
+            inliers=decode_many([r[7] for r in rows], "|b1", (V, P)),
+            reproj_error=decode_many([r[8] for r in rows], "<f4", (P,)), residuals=res,
+            scores=col(10, np.float64), passed=col(11, bool), filters=[r[12] for r in rows])
+
+    def get_triangulation(self, triangulation_id: int) -> Triangulation | None:
+        """One triangulation (ORM row with decoded arrays), e.g. for the review UI."""
+        with self.session() as s:
+            return s.get(Triangulation, triangulation_id)
+
+    def set_candidates(self, round_id: int, frame_ids: Sequence[int] | np.ndarray,
+                       ranks: Sequence[int] | np.ndarray | None = None, *, hands: int | Sequence[int] = 0,
+                       persons: int | Sequence[int] = 0,
+                       triangulation_ids: Sequence[int | None] | None = None) -> list[int]:
+        """Make these (frame, person, hand) the round's review queue (rank 0 first; default input order).
+
+        Idempotent: existing candidates keep their id, verdicts and lease and get the new rank; unreviewed
+        candidates not in the list are withdrawn (active = False, never deleted). Returns ids in input order."""
+        frame_ids = np.asarray(frame_ids, dtype=np.int64).ravel()
+        n = len(frame_ids)
+        ranks_a = np.arange(n) if ranks is None else np.asarray(ranks, dtype=np.int64).ravel()
+        if ranks_a.shape != (n,):
+            raise StoreError(f"ranks needs {n} values")
+        hands_a, persons_a = per_row(hands, n), per_row(persons, n)
+        tri = optional_ids(triangulation_ids, n)
+        keys = [(int(frame_ids[i]), int(persons_a[i]), int(hands_a[i])) for i in range(n)]
+        if len(set(keys)) != n:
+            raise StoreError("set_candidates: a (frame, person, hand) appears twice")
+        rows = [{"round_id": round_id, "frame_id": k[0], "person": k[1], "hand": k[2], "rank": int(ranks_a[i]),
+                 "triangulation_id": tri[i], "active": True, "created_at": utcnow()} for i, k in enumerate(keys)]
+        with self.session(write=True) as s:
+            if s.get(Round, round_id) is None:
+                raise StoreError(f"no round with id {round_id}")
+            existing = {(f, p, h): i for i, f, p, h in s.execute(
+                select(Candidate.id, Candidate.frame_id, Candidate.person, Candidate.hand)
+                .where(Candidate.round_id == round_id))}
+            withdraw = [cid for k, cid in existing.items() if k not in set(keys)]
+            for chunk in chunks(withdraw):
+                s.execute(update(Candidate).where(Candidate.id.in_(chunk), Candidate.decision.is_(None))
+                          .values(active=False, lease_reviewer=None, lease_expires_at=None))
+            upsert(s, Candidate, rows, ["round_id", "frame_id", "person", "hand"],
+                    ["rank", "triangulation_id", "active"])
+            have = {(f, p, h): i for i, f, p, h in s.execute(
+                select(Candidate.id, Candidate.frame_id, Candidate.person, Candidate.hand)
+                .where(Candidate.round_id == round_id))}
+        return [have[k] for k in keys]
+
+    def candidates(self, round_id: int, *, active_only: bool = True) -> list[CandidateInfo]:
+        """The round's queue in rank order, with decision, lease and verdict head."""
+        with self.session() as s:
+            q = select(Candidate).where(Candidate.round_id == round_id)
+            if active_only:
+                q = q.where(Candidate.active.is_(True))
+            heads = dict(s.execute(select(Verdict.candidate_id, func.max(Verdict.id))
+                                   .join(Candidate, Candidate.id == Verdict.candidate_id)
+                                   .where(Candidate.round_id == round_id).group_by(Verdict.candidate_id)).all())
+            return [candidate_info(s, c, heads.get(c.id))
+                    for c in s.scalars(q.order_by(Candidate.rank, Candidate.id))]
+
+    def get_candidate(self, candidate_id: int) -> CandidateInfo | None:
+        with self.session() as s:
+            c = s.get(Candidate, candidate_id)
+            return None if c is None else candidate_info(s, c)

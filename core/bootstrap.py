@@ -7,7 +7,7 @@
     d. Eq. 7 scores, the best frame per window of W frames, sorted, the N best as the review queue;
     e. labels: the accepted 3D points reprojected into every view where they were triangulated and not occluded.
 
-The orchestration with the store (app/pipeline.py) and the UI call these; nothing here touches files or the store.
+The loop over the store (app/loop/) and the UI call these; nothing here touches files or the store.
 Shapes: F frames, V views, P = 21 keypoints; world units are the capture's (`unit_m` metres per unit).
 """
 
@@ -22,8 +22,9 @@ from typing import Any
 import numpy as np
 
 from core.camera import Rig
-from core.crop import metric_boxes
+from core.crop import hand_center_from_arm, metric_boxes
 from core.finger_checks import FingerFlags, check_fingers
+from core.reprojection import mean_error, pixel_distance, reprojection_error
 from core.segments import segment_closest
 from core.skeleton import BONES, FINGERS, NUM_KEYPOINTS, bones_over_limit
 from core.triangulate import Triangulation, triangulate
@@ -34,7 +35,6 @@ Progress = Callable[[str, int, int], None]  # (stage, done, total)
 COCO19 = {"neck": 0, "nose": 1, "body_center": 2, "l_shoulder": 3, "l_elbow": 4, "l_wrist": 5, "l_hip": 6,
           "l_knee": 7, "l_ankle": 8, "r_shoulder": 9, "r_elbow": 10, "r_wrist": 11, "r_hip": 12, "r_knee": 13,
           "r_ankle": 14, "l_eye": 15, "l_ear": 16, "r_eye": 17, "r_ear": 18}
-FOREARM_EXTENSION = 0.15  # hand centre beyond the wrist, × forearm length (paper §4)
 
 
 @dataclass(frozen=True)
@@ -200,7 +200,7 @@ def hand_centers_from_body(body: np.ndarray, hand: str = "right") -> np.ndarray:
     side = "r" if hand == "right" else "l"
     wrist, elbow = b[..., COCO19[f"{side}_wrist"], :], b[..., COCO19[f"{side}_elbow"], :]
     ok = (wrist[..., 3] > 0) & (elbow[..., 3] > 0) & np.all(np.isfinite(wrist[..., :3] + elbow[..., :3]), axis=-1)
-    c = wrist[..., :3] + FOREARM_EXTENSION * (wrist[..., :3] - elbow[..., :3])
+    c = hand_center_from_arm(wrist[..., :3], elbow[..., :3])
     return np.where(ok[..., None], c, np.nan)
 
 
@@ -267,9 +267,6 @@ def detect_views(detect: Callable[[list[np.ndarray], np.ndarray, str], tuple[np.
 
 
 # -- c. filters -------------------------------------------------------------------------------------------------------
-FILTERS = ("keypoints", "inliers", "reproj", "velocity", "bones", "occlusion")
-
-
 @dataclass
 class FrameFilters:
     """Per frame: passed (F,) and, per filter, ok (F,), value (F,) and a reason string where it failed."""
@@ -324,7 +321,7 @@ def _velocity_outliers(speed: np.ndarray, params: BootstrapParams) -> tuple[np.n
     return flag, worst
 
 
-def body_capsules(body: np.ndarray, hand: str, unit_m: float, params: BootstrapParams
+def body_capsules(body: np.ndarray, unit_m: float, params: BootstrapParams
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Capsules (F, C, 3) ends a and b, radii (F, C) for torso, head, shoulders and upper arms of coco19 bodies
     (F, 19, 4). The forearms are left out: the hand's own forearm always touches it. Missing joints give NaN."""
@@ -342,7 +339,7 @@ def body_capsules(body: np.ndarray, hand: str, unit_m: float, params: BootstrapP
     return A, B, r
 
 
-def occlusion_by_body(rig: Rig, points3d: np.ndarray, body: np.ndarray | None, hand: str, unit_m: float,
+def occlusion_by_body(rig: Rig, points3d: np.ndarray, body: np.ndarray | None, unit_m: float,
                       params: BootstrapParams) -> np.ndarray:
     """(F, V, P) bool: the segment from camera v to keypoint p passes through a body capsule (not just at its end).
 
@@ -352,7 +349,7 @@ def occlusion_by_body(rig: Rig, points3d: np.ndarray, body: np.ndarray | None, h
     V = len(rig)
     if body is None or not params.body_occlusion:
         return np.zeros((F, V, P), bool)
-    A, B, r = body_capsules(body, hand, unit_m, params)  # (F, C, 3), (F, C)
+    A, B, r = body_capsules(body, unit_m, params)  # (F, C, 3), (F, C)
     C0 = rig.centers[None, :, None, None, :]  # (1, V, 1, 1, 3)
     Xp = X[:, None, :, None, :]  # (F, 1, P, 1, 3)
     dist, s, _ = segment_closest(C0, Xp, A[:, None, None], B[:, None, None])  # (F, V, P, C)
@@ -383,8 +380,7 @@ def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: Bootstr
     n_valid = valid.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         avg_inl = np.where(n_valid > 0, np.where(valid, tri.n_inliers, 0).sum(1) / np.maximum(n_valid, 1), 0.0)
-        avg_err = np.where(n_valid > 0, np.nansum(np.where(valid, tri.reproj_error, 0.0), 1)
-                           / np.maximum(n_valid, 1), np.nan)
+    avg_err = mean_error(tri.reproj_error, valid, axis=1)  # over the triangulated keypoints; NaN where none
     back, fwd = point_speeds(tri.points3d, frame_numbers, unit_m)
     flag_b, worst_b = _velocity_outliers(back, params)
     flag_f, worst_f = _velocity_outliers(fwd, params)
@@ -503,12 +499,12 @@ class RoundResult:
 
 
 def triangulate_and_rank(points2d: np.ndarray, conf: np.ndarray, rig: Rig, frame_numbers: np.ndarray,
-                         params: BootstrapParams, unit_m: float, body: np.ndarray | None = None,
-                         hand: str = "right") -> RoundResult:
-    """Steps b–d on detections (F, V, 21, 2), (F, V, 21)."""
+                         params: BootstrapParams, unit_m: float, body: np.ndarray | None = None) -> RoundResult:
+    """Steps b–d on detections (F, V, 21, 2), (F, V, 21) of one hand (either: the body capsules leave out both
+    forearms)."""
     tri = triangulate(points2d, conf, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
                       min_inliers=params.min_inliers, groups=params.groups)
-    occluded = occlusion_by_body(rig, tri.points3d, body, hand, unit_m, params)
+    occluded = occlusion_by_body(rig, tri.points3d, body, unit_m, params)
     filters = filter_frames(tri, frame_numbers, params, unit_m, occluded)
     scores = frame_scores(tri, conf)
     queue = select_candidates(scores, filters.passed, frame_numbers, params.window,
@@ -519,7 +515,7 @@ def triangulate_and_rank(points2d: np.ndarray, conf: np.ndarray, rig: Rig, frame
 # -- shadow mode ------------------------------------------------------------------------------------------------------
 def label_errors(keypoints: np.ndarray, weights: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """Pixel error of each labelled keypoint with weight > 0 against ground truth (flattened, NaN-free)."""
-    e = np.linalg.norm(np.asarray(keypoints, np.float64) - np.asarray(gt, np.float64), axis=-1)
+    e = pixel_distance(keypoints, gt)
     m = (np.asarray(weights) > 0) & np.isfinite(e)
     return e[m]
 
@@ -531,9 +527,8 @@ def simulated_finger_rejections(rig: Rig, points3d: np.ndarray, gt2d: np.ndarray
     drawn skeleton: a finger is wrong when, in the median view that shows it, its worst joint is > `max_px` off.
     Untriangulated joints count as wrong; a finger or wrist no view shows is left alone (False)."""
     X = np.asarray(points3d, np.float64)
-    proj = rig.project(np.where(np.isfinite(X), X, 0.0))  # (N, V, 21, 2)
-    err = np.linalg.norm(proj - np.asarray(gt2d, np.float64), axis=-1)
-    err = np.where(np.isfinite(X).all(-1)[:, None, :], err, np.inf)
+    err = reprojection_error(rig, X, gt2d)  # (N, V, 21)
+    err = np.where(np.isfinite(X).all(-1)[:, None, :], err, np.inf)  # untriangulated: wrong wherever it shows
     vis = np.asarray(visible, bool) & np.isfinite(np.asarray(gt2d, np.float64)).all(-1)
     err = np.where(vis, err, np.nan)
 
@@ -552,10 +547,6 @@ def false_triangulations(rig: Rig, tri: Triangulation, gt2d: np.ndarray, sigma: 
     valid = tri.valid
     if not valid.any():
         return 0, 0
-    proj = rig.project(np.where(valid[..., None], tri.points3d, 0.0))  # (F, V, P, 2)
-    err = np.linalg.norm(proj - np.asarray(gt2d, np.float64), axis=-1)
-    use = tri.inliers & np.isfinite(err)
-    n = use.sum(axis=1)
-    mean_err = np.where(use, err, 0.0).sum(axis=1) / np.maximum(n, 1)
-    judged = valid & (n > 0)
+    mean_err = mean_error(reprojection_error(rig, tri.points3d, gt2d), tri.inliers)  # (F, P), NaN: no truth
+    judged = valid & np.isfinite(mean_err)
     return int((judged & (mean_err > sigma)).sum()), int(judged.sum())

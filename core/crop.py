@@ -32,7 +32,8 @@ HEAD_TO_HAND = 0.7  # B = 0.7 × head length at test time
 
 # -- box rules ------------------------------------------------------------------------------------------------
 def hand_center_from_arm(wrist: np.ndarray, elbow: np.ndarray, extension: float = FOREARM_EXTENSION) -> np.ndarray:
-    """Hand centres (..., 2): `extension` × forearm length beyond the wrist, along elbow → wrist."""
+    """Hand centres (..., d), in the image (d = 2) or in 3D (d = 3): `extension` × forearm length beyond the wrist,
+    along elbow → wrist."""
     wrist = np.asarray(wrist, dtype=np.float64)
     elbow = np.asarray(elbow, dtype=np.float64)
     return wrist + extension * (wrist - elbow)

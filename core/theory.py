@@ -33,6 +33,7 @@ import numpy as np
 from scipy.special import gammaln, logsumexp, xlog1py, xlogy
 
 from core.camera import Camera, Rig, intrinsics, look_at
+from core.reprojection import reprojection_error
 
 _MAX_GRID = 4_000_000  # bound on elements × terms in one exact binomial summation
 
@@ -186,11 +187,6 @@ def log_binom_cdf_below(k, N, p) -> np.ndarray:
             res[up] = log1mexp(np.minimum(log_binom_sf(kr[up], Nr[up], pr[up]), 0.0))
         out[rest] = res
     return out.reshape(shape)
-
-
-def binom_sf(k, N, p) -> np.ndarray:
-    """Pr(X ≥ k) for X ~ B(N, p) (exp of `log_binom_sf`)."""
-    return np.exp(log_binom_sf(k, N, p))
 
 
 # -- preliminaries and Result 1 ---------------------------------------------------------------------------------------
@@ -500,13 +496,12 @@ def exhaustive_false_triangulation(rig: Rig, inliers: int, sigma: float, trials:
         rows = x[..., :, None] * Pn[None, :, 2:3, :] - Pn[None, :, :2, :]  # (m, V, 2, 4)
         A = np.concatenate([rows[:, ia], rows[:, ib]], axis=2)  # (m, C, 4, 4)
         _, _, vt = np.linalg.svd(A)
-        Xh = vt[..., -1, :]  # (m, C, 4)
-        h = np.einsum("vij,mcj->mcvi", Pn, Xh)  # (m, C, V, 3)
-        z = h[..., 2] * np.sign(Xh[..., 3])[..., None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            proj = h[..., :2] / h[..., 2:3]
-        err = np.linalg.norm(proj - x[:, None], axis=-1)
-        inl = (z > 0) & (err < sigma)  # (m, C, V)
+        Xh = vt[..., -1, :]  # (m, C, 4) in the normalised frame
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            X = Xh[..., :3] / Xh[..., 3:4] * s0 + c0  # (m, C, 3) world
+        # NaN (never an inlier) where the point lies behind a camera or at infinity
+        with np.errstate(invalid="ignore"):
+            inl = reprojection_error(rig, X, x[:, :, None]).transpose(0, 2, 1) < sigma  # (m, C, V)
         pair_ok = inl[:, np.arange(C), ia] & inl[:, np.arange(C), ib]
         hit = np.any(pair_ok & (inl.sum(axis=-1) >= inliers), axis=1)
         count += int(hit.sum())

@@ -35,6 +35,8 @@ from itertools import combinations
 import numpy as np
 
 from core.camera import Camera, Rig
+from core.reprojection import mean_error, pixel_distance, reprojection_error
+from core.segments import line_closest
 from core.skeleton import FINGERS, NUM_KEYPOINTS
 
 _CHUNK_ELEMENTS = 4_000_000  # bound on N × H × V per chunk (memory ~ a few hundred MB at most)
@@ -52,10 +54,11 @@ class Triangulation:
 
     points3d (F, P, 3) world units, NaN where triangulation failed; inliers (F, V, P) bool;
     reproj_error (F, P) mean reprojection error in pixels over the inlier views (NaN where failed);
-    n_inliers (F, P) int; residuals (F, V, P) reprojection error in every view with a finite detection
-    (NaN elsewhere, or where the point failed). `inliers` are the views within σ (Eq. 7 and the filters use them):
-    the keypoint's own residual in points mode; in finger mode its own residual where its finger is not off as a
-    whole, or the finger's mean residual (the paper's rule; with regate_joints=False only that).
+    n_inliers (F, P) int; residuals (F, V, P) `core.reprojection.reprojection_error` in every view with a finite
+    detection (NaN elsewhere, where the point failed or lies behind the camera). `inliers` are the views within σ
+    (Eq. 7 and the filters use them): the keypoint's own residual in points mode; in finger mode its own residual
+    where its finger is not off as a whole, or the finger's mean residual (the paper's rule; with
+    regate_joints=False only that).
     fit_views (F, V, P) bool, when set, are the views of the final refit: the inliers, plus the views within the
     widened gate `fit_gate` (px) of the returned point where the refit widened it; None: the refit used `inliers`
     (points mode, the paper's whole-finger gate).
@@ -186,12 +189,7 @@ def _pairs_within(budget: int) -> np.ndarray:
     k = 2
     while (k + 1) * k // 2 <= budget:
         k += 1
-    return _pairs_top(k)
-
-
-def _pairs_top(k: int) -> np.ndarray:
-    """Rank pairs (r1 < r2 < k) among the candidates sorted by confidence."""
-    return _pairs_all(k)
+    return _pairs_all(k)  # rank pairs (r1 < r2 < k) among the candidates sorted by confidence
 
 
 def _pairs_random(n_cand: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -203,18 +201,9 @@ def _pairs_random(n_cand: np.ndarray, n: int, rng: np.random.Generator) -> np.nd
 
 
 def _midpoints(o1, d1, o2, d2):
-    """Closest points between ray pairs; NaN where the rays are (nearly) parallel or the point is behind a camera."""
-    w0 = o1 - o2
-    a = np.sum(d1 * d1, -1)
-    b = np.sum(d1 * d2, -1)
-    c = np.sum(d2 * d2, -1)
-    d = np.sum(d1 * w0, -1)
-    e = np.sum(d2 * w0, -1)
-    den = a * c - b * b
-    ok = den > _PARALLEL_EPS * a * c
-    den = np.where(ok, den, 1.0)
-    s = (b * e - c * d) / den
-    t = (a * e - b * d) / den
+    """Midpoints of the closest points between ray pairs; NaN where the rays are (nearly) parallel or the point is
+    behind a camera."""
+    s, t, ok = line_closest(o1, d1, o2, d2, parallel_eps=_PARALLEL_EPS)
     X = 0.5 * ((o1 + s[..., None] * d1) + (o2 + t[..., None] * d2))
     ok &= (s > 0) & (t > 0)
     return np.where(ok[..., None], X, np.nan)
@@ -231,7 +220,8 @@ def _score_hypotheses(u, cand, rays, centers, Pn, view_a, view_b, sigma):
     pair_ok = cand[rows, view_a] & cand[rows, view_b]
     X = _midpoints(centers[view_a][:, :, None], rays[rows, view_a], centers[view_b][:, :, None], rays[rows, view_b])
     pair_ok &= np.all(np.isfinite(X), axis=(-1, -2))
-    # Project every hypothesis into every view with one GEMM; float32 is ample for errors of a few pixels.
+    # Project every hypothesis into every view with one GEMM; float32 is ample for errors of a few pixels. This is
+    # RANSAC's scoring kernel (ideal pixels, no distortion); the residuals returned are core.reprojection's.
     Xh = np.concatenate([np.where(pair_ok[..., None, None], X, 0.0), np.ones(X.shape[:-1] + (1,))], axis=-1)
     h = (Xh.reshape(-1, 4).astype(np.float32) @ Pn.reshape(V * 3, 4).T.astype(np.float32)).reshape(N, H, G, V, 3)
     z = h[..., 2]
@@ -261,7 +251,6 @@ def _ransac(u: np.ndarray, cand: np.ndarray, score_conf: np.ndarray, rig: Rig, P
     """
     N, V, G, _ = u.shape
     centers = (rig.centers - c0) / s0  # (V, 3)
-    rows = np.arange(N)[:, None]
     if V * (V - 1) // 2 <= max_hypotheses // 4:
         pairs = _pairs_all(V)
         va, vb = (np.broadcast_to(pairs[:, i], (N, len(pairs))) for i in (0, 1))
@@ -283,7 +272,6 @@ def _ransac(u: np.ndarray, cand: np.ndarray, score_conf: np.ndarray, rig: Rig, P
         b2 = np.argmax(key2, axis=1)
         better = key2[np.arange(unsure.size), b2] > best_key[unsure]
         best_inl[unsure[better]] = inl2[np.arange(unsure.size), b2][better]
-    del rows
     return best_inl
 
 
@@ -501,7 +489,6 @@ def triangulate(points2d: np.ndarray, conf: np.ndarray, rig: Rig | Iterable[Came
 
     points3d = np.full((F, P, 3), np.nan)
     inliers = np.zeros((F, V, P), bool)
-    proj = np.full((F, V, P, 2), np.nan)  # reprojections of the triangulated points
     buckets = []
     for idx in _group_index(groups, P):
         n_groups, G = idx.shape
@@ -549,23 +536,19 @@ def triangulate(points2d: np.ndarray, conf: np.ndarray, rig: Rig | Iterable[Came
         cols = idx.ravel()
         points3d[:, cols] = X_out.reshape(F, n_groups * G, 3)
         inliers[:, :, cols] = inl_out.reshape(F, n_groups, V, G).transpose(0, 2, 1, 3).reshape(F, V, -1)
-        proj[:, :, cols] = uv_out.reshape(F, n_groups, V, G, 2).transpose(0, 2, 1, 3, 4).reshape(F, V, -1, 2)
         if fit_views is not None:
             fit_views[:, :, cols] = V_out.reshape(F, n_groups, V, G).transpose(0, 2, 1, 3).reshape(F, V, -1)
 
-    valid = np.all(np.isfinite(points3d), axis=-1)
-    residuals = np.where(finite, np.linalg.norm(proj - pts, axis=-1), np.nan)  # NaN where failed or missing
-    n_inl = inliers.sum(axis=1)
-    with np.errstate(invalid="ignore"):
-        reproj = np.where(valid, np.sum(np.where(inliers, residuals, 0.0), axis=1) / np.maximum(n_inl, 1), np.nan)
-    return Triangulation(points3d=points3d, inliers=inliers, reproj_error=reproj, n_inliers=n_inl,
+    residuals = reprojection_error(rig, points3d, pts)  # NaN where failed or missing
+    return Triangulation(points3d=points3d, inliers=inliers, reproj_error=mean_error(residuals, inliers),
+                         n_inliers=inliers.sum(axis=1),
                          residuals=residuals, fit_views=fit_views, fit_gate=fit_gate)
 
 
 # -- per-joint solve, refit and the widened gate ---------------------------------------------------------------------
 def _joint_residuals(uv: np.ndarray, obs: np.ndarray, cand: np.ndarray) -> np.ndarray:
     """Reprojection errors (N, V, G) of reprojections uv against detections obs (N, V, G, 2); inf off candidates."""
-    e = np.linalg.norm(uv - obs, axis=-1)
+    e = pixel_distance(uv, obs)
     return np.where(cand & np.isfinite(e), e, np.inf)
 
 
@@ -668,7 +651,7 @@ def _solve_groups(u, obs, dirs, cand, mean_conf, rig, Pn, c0, s0, sigma, min_inl
         w = np.repeat(inl[rows][:, None, :].astype(np.float64), G, axis=1)  # (n, G, V)
         X0 = dlt(u[rows].transpose(0, 2, 1, 3), Pn, w) * s0 + c0  # linear start on the current inliers
         Xr, uv = _refine(rig, X0, obs[rows], np.broadcast_to(inl[rows][:, :, None], (rows.size, V, G)))
-        err = np.linalg.norm(uv - obs[rows], axis=-1).mean(axis=-1)  # (n, V)
+        err = pixel_distance(uv, obs[rows]).mean(axis=-1)  # (n, V) group-mean error
         new_inl = cand[rows] & (err < sigma)
         changed = np.any(new_inl != inl[rows], axis=1)
         X[rows], inl[rows], uv_all[rows] = Xr, new_inl, uv

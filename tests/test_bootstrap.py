@@ -127,10 +127,10 @@ def test_body_occlusion_blocks_rays_through_the_torso():
     mid = c0 * 0.6
     body[0, COCO19["neck"]] = [*(mid + [0, 0, 30]), 1]
     body[0, COCO19["body_center"]] = [*(mid - [0, 0, 30]), 1]
-    occ = occlusion_by_body(rig, X, body, "right", 0.01, BootstrapParams())
+    occ = occlusion_by_body(rig, X, body, 0.01, BootstrapParams())
     assert occ[0, 0].all()
     assert not occ[0, 3].any()  # the opposite camera is clear
-    assert not occlusion_by_body(rig, X, None, "right", 0.01, BootstrapParams()).any()
+    assert not occlusion_by_body(rig, X, None, 0.01, BootstrapParams()).any()
 
 
 def test_round_on_arrays_and_false_triangulations():

@@ -30,7 +30,7 @@ def test_log_binom_sf_matches_scipy_on_moderate_values():
     k = rng.integers(-2, 505, 3000)
     p = rng.random(3000) ** 2
     k[:500] = np.round(N[:500] * p[:500]) + rng.integers(-3, 4, 500)  # around the mean, where both sides matter
-    ours = th.binom_sf(k, N, p)
+    ours = np.exp(th.log_binom_sf(k, N, p))
     ref = binom.sf(k - 1, N, p)  # scipy's sf is Pr(X > k − 1) = Pr(X ≥ k)
     m = ref > 1e-200  # scipy itself loses digits deep in the subnormal-adjacent range
     np.testing.assert_allclose(ours[m], ref[m], rtol=1e-9, atol=0)

@@ -18,6 +18,7 @@ import scipy.sparse as sp
 from scipy.optimize import least_squares
 
 from core.camera import distort_normalized, matrix_to_rodrigues, rodrigues_to_matrix
+from core.reprojection import pixel_distance
 
 VERBOSE = 0
 STABLE_FRACTION = 1e-3  # outlier rounds stop once fewer observations than this change sides
@@ -175,11 +176,12 @@ def bundle_adjust(init: RigState, obs: Observations, obj: np.ndarray, refine_int
         x = _solve(x, free, sub, obj, V, F, loss, f_scale, max_nfev)
         nfev += x[1]
         x = x[0]
-        errors = np.linalg.norm(project(x, V, F, obs, obj) - obs.uv, axis=1)
-        threshold = max(outlier_factor * float(np.median(errors[inliers])), min_threshold)
+        errors = pixel_distance(project(x, V, F, obs, obj), obs.uv)  # NaN: a corner on a camera's plane
+        # NaN-aware: one corner without a projection must not make the threshold NaN and drop every corner
+        threshold = max(outlier_factor * float(np.nanmedian(errors[inliers])), min_threshold)
         new = np.isfinite(errors) & (errors <= threshold)
         history.append({"round": rnd, "observations": int(inliers.sum()),
-                        "rms": float(np.sqrt(np.mean(errors[inliers] ** 2))), "threshold": threshold})
+                        "rms": float(np.sqrt(np.nanmean(errors[inliers] ** 2))), "threshold": threshold})
         settled = np.sum(new != inliers) <= STABLE_FRACTION * len(obs)
         inliers = new
         if settled:

@@ -15,6 +15,7 @@ import numpy as np
 
 from core.calib.intrinsics import MIN_CORNERS
 from core.camera import rodrigues_to_matrix
+from core.reprojection import pixel_distance
 
 MAX_POSE_RMS = 2.0       # px: a board pose that fits worse than this is not trusted to chain cameras
 MIN_SHARED = 2           # frames two cameras must share to be joined
@@ -36,7 +37,7 @@ def board_poses(corners: np.ndarray, obj: np.ndarray, K: np.ndarray, dist: np.nd
             continue
         rvec, tvec = cv2.solvePnPRefineLM(o, p, K[v], dist[v], rvec, tvec)
         proj, _ = cv2.projectPoints(o, rvec, tvec, K[v], dist[v])
-        rms[f, v] = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - p) ** 2, -1))))
+        rms[f, v] = float(np.sqrt(np.mean(pixel_distance(proj.reshape(-1, 2), p) ** 2)))
         R[f, v], t[f, v] = rodrigues_to_matrix(rvec.ravel()), tvec.ravel()
     valid = rms < MAX_POSE_RMS
     return R, t, valid, rms

@@ -5,4 +5,5 @@
 - `tracks`: compact NPZ and CSV of 3D hand tracks.
 - `openpose`: OpenPose hand JSON (`people[].hand_right_keypoints_2d` ...).
 - `coco`: COCO keypoints JSON with the hand skeleton.
+- `jsonable`: JSON-safe copies of nested results with numpy values (the store's JSON columns, evaluation files).
 """

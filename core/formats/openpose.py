@@ -24,9 +24,6 @@ VERSION = 1.3
 HAND_KEYS = {"right": "hand_right_keypoints_2d", "left": "hand_left_keypoints_2d"}
 EMPTY_KEYS = ("pose_keypoints_2d", "face_keypoints_2d", "pose_keypoints_3d", "face_keypoints_3d",
               "hand_left_keypoints_3d", "hand_right_keypoints_3d")
-PERSON_KEYS = ("person_id", "pose_keypoints_2d", "face_keypoints_2d", "hand_left_keypoints_2d",
-               "hand_right_keypoints_2d", "pose_keypoints_3d", "face_keypoints_3d", "hand_left_keypoints_3d",
-               "hand_right_keypoints_3d")
 
 
 def _triples(kp: np.ndarray | None, conf: np.ndarray | None) -> list[float]:

@@ -1,7 +1,7 @@
 """Server-side preparation of the next Verify frame for V = 31 views (target ≤ 50 ms), against a naive baseline.
 
     .venv/bin/python bench/ui_frame.py [--views 31] [--frames 8] [--dir /tmp/mvboot-bench-ui] [--browser]
-        [--screenshot docs/img/ui_verify.png]
+        [--screenshot docs/img]
 
 Measured per frame, same process, same candidates:
 - naive: decode every full image, draw the skeleton on it, cut and resize the crop, encode PNG (what a first version
@@ -12,8 +12,11 @@ Measured per frame, same process, same candidates:
   render (the background prefetch has drawn and encoded it while the reviewer looked at the previous frame) and
   count the queue.
 With --browser: the same store served to headless Debian chromium; key press (Y) → next frame's grid in the DOM,
-for every frame of the queue, median and max (software WebGL on this machine, so an upper bound); --screenshot
-saves the Verify view.
+for every frame of the queue, median and max (software WebGL on this machine, so an upper bound).
+With --screenshot DIR: the pictures of docs/ui.md, taken on a fresh store before the timed run: Verify with a frame
+on screen (a frame with a pre-marked finger when the queue has one), its enlarged view, the Dashboard after a few
+verdicts, and Annotate with 13 joints placed (ui_verify.png, ui_verify_enlarged.png, ui_dashboard.png,
+ui_annotate.png; PNG, reduced to a 256-colour palette to stay small).
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ import statistics
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -43,7 +48,8 @@ def main() -> int:
     ap.add_argument("--height", type=int, default=360)
     ap.add_argument("--dir", default="/tmp/mvboot-bench-ui")
     ap.add_argument("--browser", action="store_true", help="also measure key -> frame in headless chromium")
-    ap.add_argument("--screenshot", default=None, help="PNG of the Verify view (implies --browser)")
+    ap.add_argument("--screenshot", default=None, metavar="DIR",
+                    help="folder for the docs' UI pictures (Verify, enlarged view, Dashboard, Annotate)")
     a = ap.parse_args()
     root = Path(a.dir) / f"dome{a.views}_{a.frames}_{a.width}x{a.height}"
     t0 = time.time()
@@ -91,35 +97,176 @@ def main() -> int:
     print(f"  warm  (cached crops, redraw)          {med(warm):7.1f} ms   ratio naive/warm {nb / med(warm):5.1f}x")
     print(f"  claim + load + render + counts (warm)  {med(claim):7.1f} ms   target <= 50 ms: "
           f"{'OK' if med(claim) <= 50 else 'MISSED'}")
-    if a.browser or a.screenshot:
-        browser_bench(db, cap, a.screenshot)
     store.close()
+    if a.screenshot:
+        screenshots(db, cap, Path(a.screenshot))
+    if a.browser:
+        browser_bench(db, cap)
     return 0
 
 
-def browser_bench(db: Path, cap: Path, screenshot: str | None) -> None:
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync"]
+
+
+def free_port() -> int:
     import socket
 
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def fresh_review_store(db: Path, cap: Path) -> dict:
+    for p in db.parent.glob("bench.db*"):
+        p.unlink()
+    return build_review_store(db, cap, outlier_rate=0.12, offset_view=5)  # some outlier views, one offset camera
+
+
+def open_ui(pw, url: str, viewport: dict):
+    b = pw.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=CHROMIUM_ARGS)
+    page = b.new_page(viewport=viewport)
+    page.goto(url)
+    page.wait_for_selector("#mvb-grid[data-candidate]", timeout=60_000)
+    page.wait_for_timeout(1500)
+    return b, page
+
+
+def premarked_first(info: dict) -> int | None:
+    """Put the best-ranked candidate with a pre-marked finger first in the queue (the ones before it skipped, so
+    they come back later); its id, or None when the queue has none."""
+    store, app = info["store"], App(info["store"], prefetch=0)
+    cands = store.candidates(info["round_id"])
+    flagged = [c for c in cands if app.frame(c).flagged_fingers]
+    if not flagged:
+        return None
+    first = min(flagged, key=lambda c: c.rank)
+    for c in cands:
+        if c.rank < first.rank:
+            store.add_verdict(c.id, "bench-setup", "skip", ignore_lease=True)
+    return first.id
+
+
+MAX_PNG_BYTES = 300_000
+
+
+def save_png(page, path: Path, *, clip: dict | None = None) -> None:
+    """Screenshot → PNG, written under a temporary name then renamed: full colour when that is small enough, else a
+    256-colour palette (dithered, then plain if still too big)."""
+    import io
+
+    from PIL import Image
+
+    raw = page.screenshot(clip=clip) if clip else page.screenshot()
+    img = Image.open(io.BytesIO(raw)).convert("RGB")
+    tmp = path.with_name(path.name + ".tmp")
+    chosen = ""
+    for label, make in (("RGB", lambda: img),
+                        ("256 colours, dithered", lambda: img.quantize(256, dither=Image.Dither.FLOYDSTEINBERG)),
+                        ("256 colours", lambda: img.quantize(256, dither=Image.Dither.NONE))):
+        make().save(tmp, format="PNG", optimize=True)
+        chosen = label
+        if tmp.stat().st_size <= MAX_PNG_BYTES:
+            break
+    tmp.replace(path)
+    print(f"  screenshot: {path} ({path.stat().st_size / 1024:.0f} KB, {chosen})")
+
+
+def panel_clip(page) -> dict:
+    """The control panel's box: the outermost ancestor of its Dashboard button that is still panel-wide."""
+    box = page.evaluate("""() => {
+        let el = [...document.querySelectorAll('button')].find(e => e.textContent.trim() === 'Refresh dashboard');
+        let best = el;
+        while (el && el.getBoundingClientRect().width < 520) { best = el; el = el.parentElement; }
+        const r = best.getBoundingClientRect(); return {x: r.x, y: r.y, width: r.width, height: r.height}; }""")
+    return {k: max(0.0, v) for k, v in box.items()}
+
+
+def wait_next(page, before: str) -> None:
+    page.wait_for_function("b => document.querySelector('#mvb-grid').dataset.candidate !== b", arg=before,
+                           timeout=20_000)
+
+
+def place_joints(ui, review: dict, n: int) -> None:
+    """Annotate: the first `n` joints of the shown image placed at its stored detections (ground truth + noise), as
+    clicks would place them."""
+    client_ui = next(iter(ui.clients.values()))
+    ann = client_ui.annotate
+    store = review["store"]
+    det = store.get_detections(review["capture_id"], review["model_id"])
+    where = np.argwhere(det.image_ids == ann.image_id)
+    if not len(where):
+        return
+    f, v = where[0]
+    for k in range(n):
+        x, y = det.keypoints[f, v, k]
+        if np.isfinite(x):
+            ann.place(float(x), float(y), k)
+
+
+def screenshots(db: Path, cap: Path, out: Path) -> None:
     from playwright.sync_api import sync_playwright
 
     from app.ui.server import UIServer
 
-    for p in db.parent.glob("bench.db*"):
-        p.unlink()
-    info = build_review_store(db, cap, outlier_rate=0.12, offset_view=5)  # some outlier views, one offset camera
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    ui = UIServer(info["store"], "127.0.0.1", port).start()
-    args = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-            "--disable-component-update", "--disable-sync"]
+    out.mkdir(parents=True, exist_ok=True)
+    info = fresh_review_store(db, cap)
+    shown = premarked_first(info)
+    ui = UIServer(info["store"], "127.0.0.1", free_port()).start()
+    hide_notes = "document.querySelectorAll('[class*=Notification]').forEach(e => e.remove())"
     try:
         with sync_playwright() as pw:
-            b = pw.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=args)
-            page = b.new_page(viewport={"width": 1600, "height": 1000})
-            page.goto(ui.url)
-            page.wait_for_selector("#mvb-grid[data-candidate]", timeout=60_000)
+            b, page = open_ui(pw, ui.url, {"width": 1600, "height": 1000})
+            if shown is not None:
+                assert page.locator("#mvb-grid").get_attribute("data-candidate") == str(shown)
+            page.evaluate(hide_notes)
+            page.wait_for_timeout(2000)
+            save_png(page, out / "ui_verify.png")
+            page.keyboard.press("r")  # the raw detections too: the offset camera's sit beside the reprojection
+            page.wait_for_timeout(500)
+            for _ in range(6):  # V steps through the views: enlarge the sixth (the offset camera)
+                page.keyboard.press("v")
+                page.wait_for_timeout(250)
+            page.wait_for_selector("#mvb-zoom img", timeout=20_000)
+            page.evaluate(hide_notes)
             page.wait_for_timeout(1500)
+            save_png(page, out / "ui_verify_enlarged.png")
+            for keys in (["y"], ["n"], ["2", "y"], ["y"]):  # verdicts for the Dashboard's observed rates
+                before = page.locator("#mvb-grid").get_attribute("data-candidate")
+                for k in keys:
+                    page.wait_for_timeout(300)
+                    page.keyboard.press(k)
+                wait_next(page, before)
+            page.set_viewport_size({"width": 1000, "height": 2400})  # the whole Dashboard without scrolling
+            page.get_by_role("button", name="Dashboard").click()
+            page.get_by_text("Median residual per camera").wait_for(timeout=30_000)
+            page.evaluate(hide_notes)
+            page.wait_for_timeout(1500)
+            save_png(page, out / "ui_dashboard.png", clip=panel_clip(page))
+            page.set_viewport_size({"width": 1360, "height": 860})
+            page.get_by_role("button", name="Annotate").click()
+            page.wait_for_timeout(4000)
+            place_joints(ui, info, 13)
+            page.get_by_text("13 placed").wait_for(timeout=20_000)
+            page.evaluate(hide_notes)
+            page.wait_for_timeout(2000)
+            save_png(page, out / "ui_annotate.png")
+            b.close()
+    finally:
+        ui.stop()
+        info["store"].close()
+
+
+def browser_bench(db: Path, cap: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    from app.ui.server import UIServer
+
+    info = fresh_review_store(db, cap)
+    ui = UIServer(info["store"], "127.0.0.1", free_port()).start()
+    try:
+        with sync_playwright() as pw:
+            b, page = open_ui(pw, ui.url, {"width": 1600, "height": 1000})
             lat = []
             while True:  # the whole queue, first frame to last (the first press found the slow paths)
                 before = page.locator("#mvb-grid").get_attribute("data-candidate")
@@ -137,14 +284,10 @@ def browser_bench(db: Path, cap: Path, screenshot: str | None) -> None:
                   f"(targets: median <= 0.5 s, max <= 1 s)\n  per press: {', '.join(f'{x:.2f}' for x in lat)}")
             print(f"  server, per keypress in the running UI (claim, load, prefetched render, push): median "
                   f"{med(srv):.1f} ms")
-            if screenshot:
-                page.evaluate("document.querySelectorAll('[class*=Notification]').forEach(e => e.remove())")
-                page.wait_for_timeout(2500)
-                page.screenshot(path=screenshot)
-                print(f"  screenshot: {screenshot}")
             b.close()
     finally:
         ui.stop()
+        info["store"].close()
 
 
 if __name__ == "__main__":

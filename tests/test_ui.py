@@ -28,6 +28,7 @@ from playwright.sync_api import sync_playwright  # noqa: E402
 
 from app.ui.sample import build_review_store, make_capture  # noqa: E402
 from app.ui.server import UIServer  # noqa: E402
+from db.models import RoundStatus  # noqa: E402
 
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
         "--disable-component-update", "--disable-sync"]
@@ -47,9 +48,13 @@ def capture_dir(tmp_path_factory):
 
 
 @pytest.fixture
-def review(tmp_path, capture_dir):
-    info = build_review_store(tmp_path / "ui.db", capture_dir)
-    info["db"] = tmp_path / "ui.db"
+def review(request, tmp_path, capture_dir):
+    """Round 0 queued in a fresh store: an SQLite file, or a PostgreSQL database where a test parametrizes
+    `review` indirectly with "postgresql" (info["db"]: the file, or the URL)."""
+    backend = getattr(request, "param", "sqlite")
+    db = tmp_path / "ui.db" if backend == "sqlite" else request.getfixturevalue("postgres").create_database()
+    info = build_review_store(db, capture_dir)
+    info["db"] = db
     yield info
     info["store"].close()
 
@@ -94,15 +99,29 @@ def press_and_wait(page, key: str, timeout: float = 10.0) -> tuple[str, float]:
 
 
 def verdicts(db) -> list[tuple]:
+    """The verdict rows, read by a connection of their own (not the server's); `db` a file or a store URL."""
+    sql = "SELECT candidate_id, reviewer, decision, rejected_fingers FROM verdict ORDER BY id"
+    if "://" in str(db):
+        from sqlalchemy import create_engine
+
+        engine = create_engine(str(db))
+        try:
+            with engine.connect() as conn:
+                return [tuple(r) for r in conn.exec_driver_sql(sql)]
+        finally:
+            engine.dispose()
     con = sqlite3.connect(db)
     try:
-        sql = "SELECT candidate_id, reviewer, decision, rejected_fingers FROM verdict ORDER BY id"
         return con.execute(sql).fetchall()
     finally:
         con.close()
 
 
 # -- review ----------------------------------------------------------------------------------------------------------
+ON_EACH_BACKEND = pytest.mark.parametrize("review", ["sqlite", "postgresql"], indirect=True)  # the core flow on each
+
+
+@ON_EACH_BACKEND
 def test_review_five_frames_by_hotkey_then_undo(browser, server, review):
     ctx, page = open_page(browser, server.url)
     try:
@@ -171,6 +190,7 @@ def test_finger_keys_act_only_in_verify(browser, server, review):
         ctx.close()
 
 
+@ON_EACH_BACKEND
 def test_two_browsers_get_different_frames_and_reload_resumes(browser, server, review):
     ctx1, p1 = open_page(browser, server.url)
     ctx2, p2 = open_page(browser, server.url)
@@ -350,7 +370,7 @@ def test_annotate_21_clicks_are_stored_within_2px(browser, server, review):
 
 # -- retrain ---------------------------------------------------------------------------------------------------------
 def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
-    from app import pipeline, shadow
+    from app.loop.shadow import gt_samples
     from core.detector.toydata import make_stick_singles
     from core.train import TrainConfig, load_singles, train
 
@@ -370,24 +390,36 @@ def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
                                                                   "eval_capture_ids": [review["capture_id"]]},
                   prefetch=0).start()
     ctx, page = open_page(browser, ui.url)
+    jobs = ui.app.jobs
+    report = jobs._progress
+
+    def paced(stage, done, total):  # one training step per 0.3 s, so the browser sees every value reported
+        report(stage, done, total)
+        time.sleep(0.3)
+
+    jobs._progress = paced
     try:
         page.get_by_role("button", name="Retrain: finish round, train next detector").click()
         bar = page.locator("[role=progressbar]").first
-        values = set()
+        values = []  # the bar's values in the order the browser showed them
         deadline = time.time() + 120
         while time.time() < deadline:
-            values.add(float(bar.get_attribute("aria-valuenow") or 0))
+            v = float(bar.get_attribute("aria-valuenow") or 0)
+            if not values or v != values[-1]:
+                values.append(v)
             if page.get_by_text("retrain done").count():
                 break
             time.sleep(0.1)
         page.get_by_text("PCK@0.2 before").wait_for(timeout=10_000)
         assert float(bar.get_attribute("aria-valuenow")) == 100.0
-        assert any(0 < v < 100 for v in values) or len(values) > 1
+        # the bar moves forward, through the training steps (3 per epoch, 2 epochs), and never back
+        assert values == sorted(values), values
+        assert sum(0 < v < 100 for v in values) >= 3, values
         r = store.get_round(0)
         assert r.status == "finished" and r.model_out_id is not None
         assert "pck_after" in r.metrics and "without the 4 frame(s) labelled for training" in r.metrics[
             "pck_measured_on"]
-        assert r.metrics["pck_after"]["all"]["examples"] < len(shadow.gt_samples(store, review["capture_id"]))
+        assert r.metrics["pck_after"]["all"]["examples"] < len(gt_samples(store, review["capture_id"]))
         # the dashboard plots PCK per round, and says what it was measured on
         page.get_by_role("button", name="Dashboard").click()
         page.locator("#mvb-pck-plot").wait_for(timeout=20_000)
@@ -401,7 +433,6 @@ def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
         page.get_by_text("next_round done").wait_for(timeout=60_000)
         r1 = store.get_round(1)
         assert r1 is not None and r1.model_in_id == r.model_out_id and r1.status == "review"
-        _ = pipeline
     finally:
         ctx.close()
         ui.stop()
@@ -422,7 +453,7 @@ def test_failed_job_reports_error_and_keeps_state(review):
     jobs.join(10)
     assert jobs.state.error == "RuntimeError: disk full" and not jobs.state.running
     assert "failed" in jobs.state.summary() and "previous model" in jobs.state.summary()
-    assert review["store"].get_round(0).status == "reviewing"
+    assert review["store"].get_round(0).status == RoundStatus.REVIEW
     assert jobs.start("retrain", 0)  # the lock was released
     jobs.join(10)
 

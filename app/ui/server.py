@@ -5,7 +5,6 @@ U (undo click). W A S D Q E and the arrows are left to viser's camera."""
 
 from __future__ import annotations
 
-import ipaddress
 import secrets
 import sys
 import threading
@@ -13,6 +12,7 @@ import traceback
 
 import viser
 
+from app.ui.access import NAME_RE, Access, access_for, is_loopback, reviewer_of, start_viser, url_with_token
 from app.ui.annotate import AnnotateView
 from app.ui.dashboard import dashboard_html
 from app.ui.retrain import JobState, pck_of
@@ -21,20 +21,13 @@ from app.ui.verify import VerifyView
 from db.models import RoundStatus
 
 STORAGE_KEY = "mvboot_reviewer"
+LOGIN_KEY = "mvboot_reviewer_name"
 MODES = ("Verify", "Annotate", "Dashboard")
 
 
-def is_loopback(host: str) -> bool:
-    if host in ("localhost",):
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-def reviewer_id(client: viser.ClientHandle) -> str:
-    """The browser's reviewer id from its localStorage (created on first visit), so a reload resumes."""
+def browser_reviewer_id(client: viser.ClientHandle) -> str:
+    """A browser's own reviewer id, kept in its localStorage (created on first visit), so a reload resumes: for a
+    server without a token (loopback), where nobody is named."""
     try:
         rid = client.local_storage.get_item(STORAGE_KEY, timeout=5.0)
     except Exception:
@@ -48,11 +41,50 @@ def reviewer_id(client: viser.ClientHandle) -> str:
     return rid
 
 
+def stored_login(client: viser.ClientHandle) -> str | None:
+    """The reviewer name this browser gave at the login (localStorage), if it is still a valid name."""
+    try:
+        name = client.local_storage.get_item(LOGIN_KEY, timeout=5.0)
+    except Exception:
+        return None
+    return name if isinstance(name, str) and NAME_RE.fullmatch(name) else None
+
+
+class LoginForm:
+    """A shared token names nobody: the browser is asked who is reviewing, once (kept in its localStorage), and the
+    name goes with the verdicts. Nothing of the review is built until a valid name is given."""
+
+    def __init__(self, client: viser.ClientHandle, on_name):
+        self.client, self.on_name = client, on_name
+        self._done = threading.Lock()  # a double click opens one review GUI
+        gui = client.gui
+        self.folder = gui.add_folder("Who is reviewing?")
+        with self.folder:
+            self.note = gui.add_markdown("Your name goes with your verdicts and labels (letters, digits, `._@-`).")
+            self.field = gui.add_text("Your name", "")
+            self.button = gui.add_button("Start reviewing")
+        self.button.on_click(lambda _: self.submit())
+
+    def submit(self) -> None:
+        name = self.field.value.strip()
+        if not NAME_RE.fullmatch(name):
+            self.note.content = "A name is 1–64 letters, digits or `._@-`, starting with a letter or digit."
+            return
+        if not self._done.acquire(blocking=False):
+            return
+        try:
+            self.client.local_storage.set_item(LOGIN_KEY, name)
+        except Exception:  # noqa: BLE001 - the name still holds for this page
+            traceback.print_exc()
+        self.folder.remove()
+        self.on_name(name)
+
+
 class ClientUI:
-    def __init__(self, app: App, client: viser.ClientHandle):
+    def __init__(self, app: App, client: viser.ClientHandle, reviewer: str | None = None):
         self.app = app
         self.client = client
-        self.reviewer = reviewer_id(client)
+        self.reviewer = reviewer or browser_reviewer_id(client)
         gui = client.gui
         self.mode = "Verify"
         self.mode_buttons = gui.add_button_group("Mode", list(MODES))
@@ -174,32 +206,38 @@ class ClientUI:
 
 
 class UIServer:
-    """`UIServer(store, host, port).start()`; `.server` is the viser server, `.app` the shared state."""
+    """`UIServer(store, host, port, access=...).start()`; `.server` is the viser server, `.app` the shared state.
 
-    def __init__(self, store, host: str = "127.0.0.1", port: int = 8080, **app_kwargs):
+    access: the tokens a browser must present (app.ui.access); None: the rule for `host` (a generated token beyond
+    loopback, see `url_to_open`; none on loopback)."""
+
+    def __init__(self, store, host: str = "127.0.0.1", port: int = 8080, *, access: Access | None = None,
+                 **app_kwargs):
         if not is_loopback(host):
-            print(f"warning: serving on {host}: anyone who can reach this machine can review and label; "
-                  "viser has no login (use 127.0.0.1 and an SSH tunnel instead)", file=sys.stderr)
+            print(f"warning: serving on {host}: browsers need the access token, but the traffic (token and images) "
+                  "is plain HTTP; on a network you do not trust put an HTTPS proxy or an SSH tunnel in front",
+                  file=sys.stderr)
         self.app = App(store, **app_kwargs)
         self.host, self.port = host, port
+        self.access = access if access is not None else access_for(host)
         self.server: viser.ViserServer | None = None
         self.clients: dict[int, ClientUI] = {}
         self._lock = threading.Lock()
 
     def start(self) -> UIServer:
-        self.server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        self.server = start_viser(self.host, self.port, self.access)
         self.server.gui.configure_theme(dark_mode=True, show_logo=False)
         self.server.scene.set_up_direction("-y")
 
         @self.server.on_client_connect
         def _(client: viser.ClientHandle) -> None:
-            try:
-                ui = ClientUI(self.app, client)
-            except Exception:
-                traceback.print_exc()
-                raise
-            with self._lock:
-                self.clients[client.client_id] = ui
+            name = reviewer_of(self.access, self.server, client.client_id)
+            if name is None and self.access is not None:  # a shared token: the reviewer says who they are
+                name = stored_login(client)
+                if name is None:
+                    LoginForm(client, lambda n: self._open(client, n))
+                    return
+            self._open(client, name)
 
         @self.server.on_client_disconnect
         def _(client: viser.ClientHandle) -> None:
@@ -210,11 +248,31 @@ class UIServer:
 
         return self
 
+    def _open(self, client: viser.ClientHandle, reviewer: str | None) -> None:
+        """Build the review GUI of a connected browser (reviewer None: the browser's own id)."""
+        try:
+            ui = ClientUI(self.app, client, reviewer)
+        except Exception:
+            traceback.print_exc()
+            raise
+        with self._lock:
+            self.clients[client.client_id] = ui
+        if client.client_id not in self.server.get_clients():  # it left while the GUI was built (after a login)
+            with self._lock:
+                left = self.clients.pop(client.client_id, None)
+            if left is not None:  # whoever takes it out of `clients` closes it, once
+                left.close()
+
     @property
     def url(self) -> str:
         host = "127.0.0.1" if self.host in ("0.0.0.0", "::") else self.host
         port = self.server.get_port() if self.server is not None else self.port
         return f"http://{host}:{port}/"
+
+    @property
+    def url_to_open(self) -> str:
+        """The URL a reviewer opens: with the shared token, if there is one (a tokens file's are never printed)."""
+        return url_with_token(self.url, self.access)
 
     def stop(self) -> None:
         with self._lock:

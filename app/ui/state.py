@@ -1,8 +1,9 @@
 """Server-wide state of the UI: the store, caches shared by every browser, per-reviewer sessions and the job runner.
 
-Browsers are identified by a reviewer id kept in their localStorage (a reload resumes: the store's lease hands the
-same candidate back to the same reviewer). Nothing here accepts a path from a browser: images are looked up by the
-ids the store gives.
+A reviewer is the name their access token carries (a tokens file, app.ui.access), else the name the browser gave
+at its login (a shared token), else (loopback, no token) a per-browser id kept in the browser's localStorage; either
+way a reload resumes (the store's lease hands the same candidate back to the same
+reviewer). Nothing here accepts a path from a browser: images are looked up by the ids the store gives.
 """
 
 from __future__ import annotations

@@ -1,0 +1,282 @@
+"""Who may connect to a viser UI: access tokens checked in the opening handshake, before anything is sent.
+
+viser serves its page and its WebSocket from one `websockets` server whose `process_request` hook sees every HTTP
+request and every WebSocket upgrade first. `start_viser` wraps that hook with a token check: a request without a
+valid token gets 401 (no token) or 403 (a wrong one), so neither the page, its assets, the GUI state nor any image
+reaches it. The browser presents the token once in the URL (`?token=…`); the page's response sets it as an HttpOnly
+cookie, which the browser then sends with the page's WebSocket upgrade and every reload.
+
+A token either names its reviewer (a tokens file, one `name token` per line: the name is stored with that person's
+verdicts) or is shared (`--token`, or one generated when serving beyond loopback): a shared token identifies nobody,
+so the UI asks each browser for the reviewer's name once (app.ui.server.LoginForm).
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+import re
+import secrets
+import sys
+import threading
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from http import HTTPStatus
+from http.cookies import CookieError, SimpleCookie
+from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
+
+MIN_TOKEN_CHARS = 16
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._@-]{0,63}")
+TOKEN_RE = re.compile(r"[A-Za-z0-9._~+/=-]+")  # no ';', ',', quotes or spaces: it travels in a cookie and a URL
+COOKIE_PREFIX = "mvboot_token_"
+REFUSED_TEXT = "mvboot: this UI needs an access token: open the URL with ?token=... that the server printed\n"
+WRONG_TEXT = "mvboot: wrong access token\n"
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class Access:
+    """The tokens a server accepts: token -> reviewer name (None: a shared token that names nobody)."""
+
+    names: dict[str, str | None] = field(repr=False)
+    generated: bool = False
+
+    def lookup(self, token: str | None) -> tuple[bool, str | None]:
+        """(accepted, reviewer name). Compares against every token in constant time, so timing tells nothing."""
+        if not token:
+            return False, None
+        found, name = False, None
+        for known, who in self.names.items():
+            if hmac.compare_digest(known.encode(), token.encode()):
+                found, name = True, who
+        return found, name
+
+    @property
+    def shared_token(self) -> str | None:
+        """The one shared token (to print with the URL), or None for a tokens file."""
+        if len(self.names) == 1:
+            token, name = next(iter(self.names.items()))
+            return token if name is None else None
+        return None
+
+
+def check_token(token: str, where: str) -> str:
+    if len(token) < MIN_TOKEN_CHARS:
+        raise ValueError(f"{where}: token too short ({len(token)} characters; at least {MIN_TOKEN_CHARS})")
+    if not TOKEN_RE.fullmatch(token):
+        raise ValueError(f"{where}: token has characters other than letters, digits and ._~+/=-")
+    return token
+
+
+def read_tokens_file(path: str | Path) -> dict[str, str]:
+    """`name token` per line ('#' comments and blank lines ignored) -> {token: name}. Bad input: one line naming the
+    file, the line and the problem."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such tokens file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the tokens file ({exc})") from None
+    names: dict[str, str] = {}
+    seen: dict[str, int] = {}
+    for n, raw in enumerate(text.splitlines(), start=1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        where = f"{path}, line {n}"
+        parts = line.split()
+        if len(parts) != 2:
+            raise ValueError(f"{where}: expected 'name token', got {len(parts)} field(s)")
+        name, token = parts
+        if not NAME_RE.fullmatch(name):
+            raise ValueError(f"{where}: reviewer name {name[:70]!r} must be 1-64 letters, digits or ._@- "
+                             "(starting with a letter or digit)")
+        check_token(token, where)
+        if name in seen:
+            raise ValueError(f"{where}: reviewer {name!r} already has a token on line {seen[name]}")
+        if token in names:
+            raise ValueError(f"{where}: same token as reviewer {names[token]!r}")
+        seen[name] = n
+        names[token] = name
+    if not names:
+        raise ValueError(f"{path}: no 'name token' lines in the tokens file")
+    return names
+
+
+def access_for(host: str, *, token: str | None = None, tokens_file: str | Path | None = None,
+               require: bool = False) -> Access | None:
+    """The access rule for a server on `host`: a tokens file, a given token, or a generated one beyond loopback
+    (or with `require`); None (no token) on loopback unless one is given."""
+    if token and tokens_file:
+        raise ValueError("--token and --tokens: give one of them (a tokens file names each reviewer)")
+    if tokens_file:
+        return Access(read_tokens_file(tokens_file))
+    if token:
+        return Access({check_token(token, "--token"): None})
+    if require or not is_loopback(host):
+        return Access({secrets.token_urlsafe(24): None}, generated=True)
+    return None
+
+
+# -- the handshake --------------------------------------------------------------------------------------------------
+def cookie_name(request) -> str:
+    """One cookie per port: browsers share cookies between the ports of a host, servers must not share tokens."""
+    host = request.headers.get("Host", "")
+    port = host.rsplit(":", 1)[1] if ":" in host and not host.endswith("]") else "80"
+    return COOKIE_PREFIX + (port if port.isdigit() else "80")
+
+
+def presented_token(request) -> tuple[str | None, bool]:
+    """(token, came in the URL): `?token=` first, then the cookie, then `Authorization: Bearer`."""
+    query = parse_qs(urlsplit(request.path).query)
+    if query.get("token"):
+        return query["token"][0], True
+    raw = request.headers.get("Cookie")
+    if raw:
+        jar = SimpleCookie()
+        try:
+            jar.load(raw)
+        except CookieError:
+            jar = SimpleCookie()
+        morsel = jar.get(cookie_name(request))
+        if morsel is not None and morsel.value:
+            return morsel.value, False
+    auth = request.headers.get("Authorization", "")
+    if auth.lower().startswith("bearer "):
+        return auth[7:].strip(), False
+    return None, False
+
+
+def gate(access: Access, inner):
+    """`process_request` that refuses a request without a valid token, else hands it to viser's own hook (which
+    serves the page and its assets, or lets a WebSocket upgrade through) and keeps a token given in the URL as a
+    cookie."""
+
+    def process_request(connection, request):
+        token, in_url = presented_token(request)
+        ok, _ = access.lookup(token)
+        if not ok:
+            if token is None:
+                return connection.respond(HTTPStatus.UNAUTHORIZED, REFUSED_TEXT)
+            return connection.respond(HTTPStatus.FORBIDDEN, WRONG_TEXT)
+        response = inner(connection, request) if inner is not None else None
+        if response is not None and in_url:
+            response.headers["Set-Cookie"] = (f"{cookie_name(request)}={token}; Path=/; HttpOnly; "
+                                              "SameSite=Strict")
+        return response
+
+    return process_request
+
+
+_SERVE_PATCH = threading.Lock()
+
+
+@contextmanager
+def _gated_serve(access: Access):
+    """While viser binds its server (its constructor waits until it is listening), every
+    `websockets.asyncio.server.serve` gets the token check in front of its `process_request`. Yields a list that
+    records each server the check was put in front of, so a viser that binds some other way is caught."""
+    import websockets.asyncio.server as wss
+
+    original = wss.serve
+    gated: list[bool] = []
+
+    class GatedServe(original):  # type: ignore[misc, valid-type]
+        def __init__(self, handler, *args, process_request=None, **kwargs):
+            gated.append(True)
+            super().__init__(handler, *args, process_request=gate(access, process_request), **kwargs)
+
+    with _SERVE_PATCH:
+        wss.serve = GatedServe
+        try:
+            yield gated
+        finally:
+            wss.serve = original
+
+
+def start_viser(host: str, port: int, access: Access | None):
+    """A running `viser.ViserServer` on host:port; with `access`, nothing is served without a valid token (fails
+    closed: if the check could not be put in front of viser's server, it is stopped and this raises)."""
+    import viser
+
+    if access is None:
+        return viser.ViserServer(host=host, port=port, verbose=False)
+    with _gated_serve(access) as gated:
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+    if not gated:
+        server.stop()
+        raise RuntimeError("viser did not start through websockets.asyncio.server.serve, so the access token "
+                           "cannot be enforced; refusing to serve (pin viser 1.1.x)")
+    return server
+
+
+def handshake_request(server, client_id: int):
+    """The opening-handshake request of a connected viser client (its URL and headers), or None."""
+    live = getattr(getattr(server, "_websock_server", None), "_live_connections", None) or {}
+    conn = live.get(client_id)
+    return getattr(conn, "request", None)
+
+
+def reviewer_of(access: Access | None, server, client_id: int) -> str | None:
+    """The reviewer name the client's token carries (tokens file), or None (no token, or a shared one)."""
+    if access is None:
+        return None
+    request = handshake_request(server, client_id)
+    if request is None:
+        print(f"warning: client {client_id}: its handshake is not visible; it gets a per-browser reviewer id",
+              file=sys.stderr)
+        return None
+    ok, name = access.lookup(presented_token(request)[0])
+    return name if ok else None
+
+
+def url_with_token(url: str, access: Access | None) -> str:
+    """The URL to print: with the shared token in it; a tokens file's tokens are never printed."""
+    token = access.shared_token if access is not None else None
+    return f"{url}?token={token}" if token else url
+
+
+def _token_arg(value: str) -> str:
+    import argparse
+
+    try:
+        return check_token(value, "the given token")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _tokens_file_arg(value: str) -> str:
+    """Checked when the command line is parsed, so a bad file stops a command before any work."""
+    import argparse
+
+    try:
+        read_tokens_file(value)
+    except (ValueError, FileNotFoundError) as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return value
+
+
+def add_access_arguments(p) -> None:
+    p.add_argument("--token", type=_token_arg, default=None,
+                   help="access token the browser must present (?token=...); default: none on loopback, "
+                        "a generated one (printed with the URL) on any other address")
+    p.add_argument("--tokens", type=_tokens_file_arg, default=None, metavar="FILE",
+                   help="tokens file for a lab: one 'name token' line per reviewer; the name goes with their "
+                        "verdicts")
+    p.add_argument("--require-token", action="store_true",
+                   help="require a token on loopback too (generated unless --token/--tokens)")
+
+
+def access_from_args(args, host: str) -> Access | None:
+    return access_for(host, token=getattr(args, "token", None), tokens_file=getattr(args, "tokens", None),
+                      require=getattr(args, "require_token", False))

@@ -14,6 +14,8 @@ import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from sqlalchemy.exc import IntegrityError
+
 from db.models import Meta, utcnow
 from db.store import Store
 
@@ -41,10 +43,18 @@ def _holder_gone(holder: dict, host: str) -> bool:
 def _take(store: Store, key: str, what: str) -> str:
     me = {"pid": os.getpid(), "host": socket.gethostname(), "since": utcnow().isoformat(timespec="seconds")}
     value = json.dumps(me)
+    try:
+        return _take_once(store, key, what, me, value)
+    except IntegrityError:  # PostgreSQL: another taker inserted the row between our read and our insert
+        return _take_once(store, key, what, me, value)  # now the row exists: read it under its lock
+
+
+def _take_once(store: Store, key: str, what: str, me: dict, value: str) -> str:
     with store.session(write=True) as s:
-        row = s.get(Meta, key)
+        row = s.get(Meta, key, with_for_update=True)  # a row lock on PostgreSQL; SQLite's BEGIN IMMEDIATE serialises
         if row is None:
             s.add(Meta(key=key, value=value))
+            s.flush()
             return value
         try:
             holder = json.loads(row.value)

@@ -1,7 +1,14 @@
+import os
+
 import numpy as np
 import pytest
 
 from core.camera import Camera, Rig, intrinsics, look_at
+
+# The store backends that tests taking `db_url` run against. MVBOOT_TEST_POSTGRES=0 skips PostgreSQL (local runs
+# only: CI runs both, and a PostgreSQL server that cannot start fails those tests with one line).
+BACKENDS = ("sqlite", "postgresql")
+POSTGRES_ENV = "MVBOOT_TEST_POSTGRES"
 
 
 def ring_rig(V: int, radius: float = 2.5, width: int = 1920, height: int = 1080, focal: float = 1400.0,
@@ -72,3 +79,29 @@ def _views_of(cap, limit: int = 60):
             norms.append(size)
             easy.append(abs(float(gt["elevation_deg"][f, v, 0])) >= 45)
     return images, np.array(boxes), np.array(kps), np.array(norms), np.array(easy)
+
+
+@pytest.fixture(scope="session")
+def postgres():
+    """A throwaway PostgreSQL server for the session (tests/postgres.py), started on first use, removed at the end."""
+    from tests.postgres import PostgresServer, PostgresUnavailable
+
+    if os.environ.get(POSTGRES_ENV) == "0":
+        pytest.skip(f"${POSTGRES_ENV}=0: PostgreSQL store tests skipped")
+    try:
+        server, why = PostgresServer.start(), None
+    except PostgresUnavailable as exc:
+        server, why = None, str(exc)
+    if why is not None:  # outside the except: the line alone, no chained traceback
+        pytest.fail(f"PostgreSQL test server: {why} (set ${POSTGRES_ENV}=0 to skip locally)", pytrace=False)
+    yield server
+    server.stop()
+
+
+@pytest.fixture(params=BACKENDS)
+def db_url(request, tmp_path) -> str:
+    """The URL of a fresh, empty store on each backend: an SQLite file in tmp_path, or a new PostgreSQL database
+    on the session's server (started only when a PostgreSQL case runs)."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'm.db'}"
+    return request.getfixturevalue("postgres").create_database()

@@ -1,7 +1,7 @@
 """The `mvboot` command line.
 
-Each module in `app.commands` adds its own subcommands through `register(subparsers)`, so features
-land without editing this file.
+Each module in `app.commands` adds its own subcommands through `register(subparsers)`, and its importers to the
+`import` group through `register_import(import_subparsers)`, so features land without editing this file.
 """
 
 from __future__ import annotations
@@ -27,9 +27,16 @@ class OneLineParser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="mvboot", description="Multiview bootstrapping of hand keypoint detectors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"app.commands.{info.name}")
-        module.register(sub)
+    modules = [importlib.import_module(f"app.commands.{info.name}")
+               for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name)]
+    for module in modules:
+        if hasattr(module, "register"):
+            module.register(sub)
+    group = sub.add_parser("import", help="import a capture or labels into the database")
+    importers = group.add_subparsers(dest="import_kind", metavar="KIND", required=True)
+    for module in modules:
+        if hasattr(module, "register_import"):
+            module.register_import(importers)
     return parser
 
 

@@ -202,24 +202,22 @@ class Playback:
         self._thread.join(timeout=2)
 
 
-def serve_playback(directory: str | Path, *, host: str = "127.0.0.1", port: int = 8080, max_views: int = 8) -> None:
-    import sys
+def serve_playback(directory: str | Path, *, host: str = "127.0.0.1", port: int = 8080, max_views: int = 8,
+                   access=None) -> None:
+    """access: app.ui.access.Access; None means the rule for `host` (a generated token beyond loopback)."""
+    from app.ui.access import access_for, start_viser, url_with_token
 
-    import viser
-
-    from app.ui.server import is_loopback
-
-    if not is_loopback(host):
-        print(f"warning: serving the playback on {host}: anyone who can reach this machine can watch it; viser has "
-              "no login (use 127.0.0.1 and an SSH tunnel instead)", file=sys.stderr)
+    if access is None:
+        access = access_for(host)
     load_playback(directory)  # a missing or truncated tracks file: one clear error before any server starts
-    server = viser.ViserServer(host=host, port=port, verbose=False)
+    server = start_viser(host, port, access)
     try:
         pb = Playback(server, directory, max_views=max_views)
     except BaseException:
         server.stop()
         raise
-    print(f"playback of {directory} on http://{host}:{server.get_port()}  (Ctrl+C to stop)")
+    url = url_with_token(f"http://{host}:{server.get_port()}/", access)
+    print(f"playback of {directory} on {url}  (Ctrl+C to stop)")
     try:
         while True:
             time.sleep(1.0)

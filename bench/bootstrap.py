@@ -10,9 +10,9 @@ labels are compared with the renderer's ground truth. The ceiling chain (`--ceil
 same way from the same models with the renderer's true joints on the same accepted frames.
 
     .venv/bin/python bench/bootstrap.py --d0 mediapipe --resolution 320x240 --heldout-look lab-noisy \
-        --work /tmp/mvboot-bench-mp                                        # README table (about 40 min, 2 cores)
+        --work runs/bench-mp                                      # docs/benchmarks.md (24–40 min on 2 cores, by load)
     .venv/bin/python bench/bootstrap.py --resolution 320x240 --singles 6000 --d0-epochs 40 \
-        --work /tmp/mvboot-bench-boot6000                                 # the CPM from scratch (about 26 min)
+        --work runs/bench-boot6000                                        # the CPM from scratch (about 26 min)
     .venv/bin/python bench/bootstrap.py --frames 40 --views 10 --rounds 1 --quick   # a smoke run
 """
 
@@ -28,7 +28,17 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app import pipeline, shadow  # noqa: E402
+from app.loop.detectors import resolve_model  # noqa: E402
+from app.loop.finish import (  # noqa: E402
+    BLEND_DEFAULTS,
+    build_labels,
+    default_train_config,
+    finish_round,
+    samples_from_labels,
+)
+from app.loop.review import auto_review, simulated_review  # noqa: E402
+from app.loop.shadow import evaluate_on_captures, shadow_report  # noqa: E402
+from app.loop.start import start_round  # noqa: E402
 from app.models import MEDIAPIPE  # noqa: E402
 from bench.bootstrap_ceiling import truth_samples  # noqa: E402
 from core.detector.blend import blend_checkpoints  # noqa: E402
@@ -73,7 +83,7 @@ def sci(x) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--work", default="/tmp/mvboot-bench-bootstrap")
+    ap.add_argument("--work", default="runs/bench-bootstrap")
     ap.add_argument("--rig", default="dome31")
     ap.add_argument("--views", type=int, default=None)
     ap.add_argument("--frames", type=int, default=150)
@@ -147,35 +157,35 @@ def main() -> None:
         raise SystemExit(f"--heldout {args.heldout}: no 2D ground truth to evaluate on (gt/hands2d.npz, "
                          "docs/conventions.md)")
     import_singles(store, work / "t0_easy")
-    model = pipeline.resolve_model(store, str(d0))
+    model = resolve_model(store, str(d0))
     params = {"window": args.window, "n_best": args.n_best, "sigma": args.sigma,
               "min_avg_inliers": args.min_avg_inliers, "min_label_inliers": args.min_label_inliers,
               "max_avg_reproj_px": args.max_avg_reproj if args.max_avg_reproj is not None else 1.25 * args.sigma}
 
     def evaluate(m) -> dict:
-        out = {"held": shadow.evaluate_on_captures(store, m, [hid])}
+        out = {"held": evaluate_on_captures(store, m, [hid])}
         if extra:
-            out["external"] = shadow.evaluate_on_captures(store, m, extra)
+            out["external"] = evaluate_on_captures(store, m, extra)
         return out
 
     rows = [{"round": "d0", "eval": evaluate(model)}]
     ceiling = model
-    cfg = pipeline.default_train_config(args.epochs, arch=model.architecture)
-    blend = pipeline.BLEND_DEFAULTS.get(model.architecture or "") if args.blend is None else args.blend
+    cfg = default_train_config(args.epochs, arch=model.architecture)
+    blend = BLEND_DEFAULTS.get(model.architecture or "") if args.blend is None else args.blend
     blend = None if blend == 1 else blend
     d0_path = model.path
-    base = pipeline.samples_from_labels(store.training_labels(rounds=[], manual=True))  # T0
+    base = samples_from_labels(store.training_labels(rounds=[], manual=True))  # T0
     for k in range(args.rounds):
         log(f"round {k}: detect, triangulate, rank")
-        rnd = pipeline.start_round(store, model=model.id if k == 0 else None, capture_ids=[cid], params=params)
+        rnd = start_round(store, model=model.id if k == 0 else None, capture_ids=[cid], params=params)
         if args.review == "auto":
-            pipeline.auto_review(store, rnd.index)
+            auto_review(store, rnd.index)
         else:
-            log(f"simulated review: {pipeline.simulated_review(store, rnd.index, max_finger_px=args.reviewer_px)}")
-        n_lab = pipeline.build_labels(store, rnd.index)
-        rep = shadow.shadow_report(store, rnd.index, sigma=args.sigma)
+            log(f"simulated review: {simulated_review(store, rnd.index, max_finger_px=args.reviewer_px)}")
+        n_lab = build_labels(store, rnd.index)
+        rep = shadow_report(store, rnd.index, sigma=args.sigma)
         log(f"round {k}: {n_lab} labels; training d{k + 1}")
-        rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, out_dir=work, blend=blend)
+        rnd = finish_round(store, rnd.index, epochs=args.epochs, out_dir=work, blend=blend)
         after = store.get_model(rnd.model_out_id)
         accepted = len(store.effective_verdicts(rnd.id, decisions=["accept"]))
         row = {"round": f"d{k + 1}", "eval": evaluate(after), "report": rep, "accepted": accepted,
@@ -188,7 +198,7 @@ def main() -> None:
             train(base + truth, tuned, cfg, init=ceiling.path, overwrite=True)
             if blend is not None:  # anchored to d0, as the bootstrapped chain
                 blend_checkpoints(d0_path, tuned, blend, out)
-            ceiling = pipeline.resolve_model(store, str(out))
+            ceiling = resolve_model(store, str(out))
             row["ceiling"] = evaluate(ceiling)
         rows.append(row)
         model = after

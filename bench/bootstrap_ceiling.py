@@ -3,9 +3,9 @@ supervision on every view buys the same network — the numbers that say whether
 
 Runs in the work folder of a finished `bench/bootstrap.py` run (its captures, singles, d0.pt and store):
 
-    .venv/bin/python bench/bootstrap_ceiling.py --work /tmp/mvboot-bench-boot6000 --truth accepted    # ≈ 3 min
-    .venv/bin/python bench/bootstrap_ceiling.py --work /tmp/mvboot-bench-boot6000 --truth every:3     # ≈ 5 min
-    .venv/bin/python bench/bootstrap_ceiling.py --work /tmp/mvboot-bench-boot6000 --full-epochs 15    # ≈ 16 min
+    .venv/bin/python bench/bootstrap_ceiling.py --work runs/bench-boot6000 --truth accepted    # ≈ 3 min
+    .venv/bin/python bench/bootstrap_ceiling.py --work runs/bench-boot6000 --truth every:3     # ≈ 5 min
+    .venv/bin/python bench/bootstrap_ceiling.py --work runs/bench-boot6000 --full-epochs 15    # ≈ 16 min
 
 `--truth accepted`: d1 fine-tuned from d0 exactly as `round finish` does (T0 ∪ labels, 4 epochs), but with the
 renderer's true joints on the images of the frames round 0 accepted; `every:K` on every K-th frame of the capture.
@@ -23,14 +23,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app import pipeline, shadow  # noqa: E402
+from app.loop.detectors import resolve_model  # noqa: E402
+from app.loop.finish import default_train_config, samples_from_labels  # noqa: E402
+from app.loop.shadow import evaluate_on_captures, gt_samples  # noqa: E402
 from core.train import Sample, TrainConfig, load_singles, train  # noqa: E402
 from db.store import Store  # noqa: E402
 
 
 def truth_samples(store: Store, capture_id: int, round_index: int, which: str) -> list[Sample]:
     """True labels (as training samples, default boxes) on the accepted frames or every K-th frame."""
-    samples = shadow.gt_samples(store, capture_id)
+    samples = gt_samples(store, capture_id)
     if which == "accepted":
         rnd = store.get_round(round_index)
         frames = {int(v.frame_id) for v in store.effective_verdicts(rnd.id, decisions=["accept"])}
@@ -65,17 +67,17 @@ def main() -> None:
     t0 = time.time()
     if args.truth:
         extra = truth_samples(store, cid, 0, args.truth)
-        base = pipeline.samples_from_labels(store.training_labels(rounds=[], manual=True))
+        base = samples_from_labels(store.training_labels(rounds=[], manual=True))
         out = work / f"ceiling-truth-{args.truth.replace(':', '')}-e{args.epochs}.pt"
         what = f"truth labels on {args.truth} ({len(extra)} views) + T0 ({len(base)}), {args.epochs} epochs from d0"
-        train(base + extra, out, pipeline.default_train_config(args.epochs), init=work / "d0.pt", overwrite=True)
+        train(base + extra, out, default_train_config(args.epochs), init=work / "d0.pt", overwrite=True)
     else:
         singles = load_singles(work / "singles")
         out = work / f"ceiling-full-e{args.full_epochs}.pt"
         what = f"every view of {len(singles)} singles, {args.full_epochs} epochs from scratch"
         train(singles, out, TrainConfig(epochs=args.full_epochs, seed=0), overwrite=True)
-    rows = {"d0": shadow.evaluate_on_captures(store, pipeline.resolve_model(store, str(work / "d0.pt")), [hid]),
-            "ceiling": shadow.evaluate_on_captures(store, pipeline.resolve_model(store, str(out)), [hid])}
+    rows = {"d0": evaluate_on_captures(store, resolve_model(store, str(work / "d0.pt")), [hid]),
+            "ceiling": evaluate_on_captures(store, resolve_model(store, str(out)), [hid])}
     print(f"\n{what}; trained in {time.time() - t0:.0f} s\n")
     print("| model | PCK@0.1 hard | PCK@0.2 hard | PCK@0.1 all | PCK@0.2 all |\n|--|--|--|--|--|")
     for name, e in rows.items():

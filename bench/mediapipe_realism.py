@@ -4,8 +4,8 @@ MediaPipe's two networks, converted and run in process (`mvboot models fetch med
 them on a still image: the palm detector proposes hands, the landmark network places 21 keypoints in each
 proposal's box.
 
-    .venv/bin/mvboot synth capture --rig dome10 --frames 60 --out /tmp/cap
-    .venv/bin/python bench/mediapipe_realism.py /tmp/cap [--every 2] [--model mediapipe-lite]
+    .venv/bin/mvboot synth capture --rig dome10 --frames 60 --out runs/cap
+    .venv/bin/python bench/mediapipe_realism.py runs/cap [--every 2] [--model mediapipe-lite]
 
 For every view of every frame (or every `--every`-th frame) and every ground-truth hand with at least 15
 keypoints inside the image, it matches the detection nearest to the ground truth, and reports per view class --

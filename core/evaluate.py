@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from core.formats.jsonable import jsonable as _jsonable
+from core.samples import iter_eval_batches
 from core.skeleton import JOINT_TYPE_OF, JOINT_TYPES
 
 SIGMAS = np.round(np.linspace(0.0, 0.5, 51), 4)
@@ -158,18 +160,6 @@ def summarize(pred: np.ndarray, gt: np.ndarray, norm: np.ndarray, mask: np.ndarr
     return _jsonable(out)
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    if isinstance(x, np.floating | np.integer):
-        return _jsonable(x.item())
-    return x
-
-
 def write_json(summary: dict, path: str | Path) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(_jsonable(summary), indent=1))
@@ -234,13 +224,11 @@ def _fmt(v) -> str:
 
 
 def evaluate_detector(detector, samples, box: str = "test", batch_size: int = 64) -> tuple[np.ndarray, dict]:
-    """Run `detector` on `samples` (core.train.Sample) and summarise; returns predictions `(N, P, 2)` and metrics.
+    """Run `detector` on `samples` (core.samples.Sample) and summarise; returns predictions `(N, P, 2)` and metrics.
 
     `box` "test" uses each sample's test-time box (2.2 × its normaliser, e.g. hand_size_px), "train" its training
     box (2.2 × the tight box of the joints).
     """
-    from core.train import iter_eval_batches
-
     preds, confs = [], []
     for images, boxes, hands in iter_eval_batches(samples, box=box, batch_size=batch_size):
         kp, cf = detector.detect(images, boxes, hands)

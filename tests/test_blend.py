@@ -56,7 +56,7 @@ def test_cli_blend_flag(capsys):
 
 
 def test_blends_are_anchored_to_the_first_model_of_the_lineage(tmp_path):
-    from app.pipeline import chain_root
+    from app.loop.finish import chain_root
     from db.store import Store
 
     with Store(tmp_path / "m.db") as store:

@@ -20,8 +20,11 @@ import numpy as np
 import pytest
 import torch
 
-from app import pipeline
 from app.cli import main
+from app.loop import start as loop_start
+from app.loop.detectors import resolve_model
+from app.loop.finish import build_labels
+from app.loop.start import start_round
 from core.bootstrap import PARAM_BOUNDS, BootstrapParams, param_flag
 from core.detector.checkpoint import save_checkpoint
 from core.detector.config import make_config
@@ -76,7 +79,7 @@ def world(tmp_path_factory):
     base = root / "base.db"
     with Store(base) as store:
         cid = import_panoptic(store, cap).capture_id
-        model = pipeline.resolve_model(store, str(d0))
+        model = resolve_model(store, str(d0))
         gt_detections(store, cid, model.id)
     return {"root": root, "cap": cap, "d0": d0, "base": base}
 
@@ -232,15 +235,15 @@ def test_a_failed_detection_does_not_leave_the_round_detecting(db, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("detector crashed")
 
-    monkeypatch.setattr(pipeline, "detect_capture", boom)
+    monkeypatch.setattr(loop_start, "detect_capture", boom)
     with Store(db) as store:
         with pytest.raises(RuntimeError):
-            pipeline.start_round(store, params={"window": 2, "n_best": 5})
+            start_round(store, params={"window": 2, "n_best": 5})
         rnd = store.get_round(0)
         assert rnd.status == "started" and "detector crashed" in rnd.metrics["start_error"]
     monkeypatch.undo()
     with Store(db) as store:
-        assert pipeline.start_round(store).status == "review"
+        assert start_round(store).status == "review"
 
 
 # -- a typo creates no store -----------------------------------------------------------------------------------------
@@ -362,7 +365,7 @@ def test_status_shows_the_labels_of_the_round_that_made_them(db, capsys):
     assert run_cli(["round", "start", "--db", str(db), *GOOD], capsys)[0] == 0
     assert run_cli(["review", "--auto", "--db", str(db)], capsys)[0] == 0
     with Store(db) as store:
-        n = pipeline.build_labels(store, 0)
+        n = build_labels(store, 0)
         assert n > 0 and len(store.training_labels(rounds=[0], manual=False).label_ids) == n
         assert len(store.training_labels(rounds=[1], manual=False).label_ids) == 0
     capsys.readouterr()
@@ -382,7 +385,7 @@ def test_an_old_store_with_training_set_indices_is_read_as_the_producing_round(d
     assert run_cli(["round", "start", "--db", str(db), *GOOD], capsys)[0] == 0
     assert run_cli(["review", "--auto", "--db", str(db)], capsys)[0] == 0
     with Store(db) as store:
-        n = pipeline.build_labels(store, 0)
+        n = build_labels(store, 0)
     con = sqlite3.connect(db)
     con.execute("UPDATE label SET round_index = round_index + 1 WHERE source = 'bootstrap'")  # the old meaning
     con.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
@@ -391,7 +394,7 @@ def test_an_old_store_with_training_set_indices_is_read_as_the_producing_round(d
     with Store(db, create=False) as store:
         assert len(store.training_labels(rounds=[0], manual=False).label_ids) == n
         assert store.status()["rounds"][0]["labels"] == n
-        assert pipeline.build_labels(store, 0) == n  # the rebuild reuses the same rows
+        assert build_labels(store, 0) == n  # the rebuild reuses the same rows
     assert table_counts(db)["label"] == n and integrity(db) == "ok"
 
 

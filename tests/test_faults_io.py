@@ -17,8 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app import pipeline
 from app.cli import main
+from app.loop import finish as loop_finish
+from app.loop.common import PipelineError
+from app.loop.detectors import resolve_model
+from app.loop.finish import finish_round
 from core.calibration import write_panoptic
 from core.formats import atomic
 from core.formats.tracks import load_tracks_npz, save_tracks_npz
@@ -80,7 +83,7 @@ def round_in_review(tmp_path, tiny, copy_singles: bool = False):
     db = tmp_path / "r.db"
     store = Store(db)
     import_singles(store, singles)
-    model = pipeline.resolve_model(store, str(d0))
+    model = resolve_model(store, str(d0))
     rnd = store.add_round(0, model_in_id=model.id, params={})
     store.update_round(rnd.id, status="review")
     return store, db, singles
@@ -91,13 +94,13 @@ def round_in_review(tmp_path, tiny, copy_singles: bool = False):
 def test_round_finish_refuses_non_positive_epochs_and_writes_nothing(tmp_path, tiny, epochs):
     store, db, _ = round_in_review(tmp_path, tiny)
     before = table_counts(db)
-    with pytest.raises(pipeline.PipelineError, match=f"--epochs {epochs}: must be a whole number of at least 1"):
-        pipeline.finish_round(store, epochs=epochs, out_dir=tmp_path / "models")
-    with pytest.raises(pipeline.PipelineError, match="--epochs 0"):
-        pipeline.finish_round(store, config=TrainConfig(epochs=0), out_dir=tmp_path / "models")
+    with pytest.raises(PipelineError, match=f"--epochs {epochs}: must be a whole number of at least 1"):
+        finish_round(store, epochs=epochs, out_dir=tmp_path / "models")
+    with pytest.raises(PipelineError, match="--epochs 0"):
+        finish_round(store, config=TrainConfig(epochs=0), out_dir=tmp_path / "models")
     assert table_counts(db) == before and integrity(db) == "ok"
     assert store.get_round(0).status == "review" and not (tmp_path / "models").exists()
-    rnd = pipeline.finish_round(store, config=CFG, out_dir=tmp_path / "models")  # the rerun
+    rnd = finish_round(store, config=CFG, out_dir=tmp_path / "models")  # the rerun
     assert rnd.status == "finished" and Path(store.get_model(rnd.model_out_id).path).is_file()
 
 
@@ -118,8 +121,8 @@ def test_training_marks_and_skips_missing_and_corrupt_images(tmp_path, tiny, cap
     images = sorted((singles / "images").iterdir())
     (images[1]).unlink()
     garble_inside(images[2])  # after the import, which probed it 'ok'
-    caplog.set_level(logging.WARNING, logger="mvboot.pipeline")
-    rnd = pipeline.finish_round(store, config=CFG, out_dir=tmp_path / "models")
+    caplog.set_level(logging.WARNING, logger="mvboot.loop")
+    rnd = finish_round(store, config=CFG, out_dir=tmp_path / "models")
     assert rnd.status == "finished" and rnd.counts["unreadable_images"] == 2
     assert rnd.counts["train_samples"] == 16 - 2
     rows = {Path(r.path).name: r for r in store.images()}
@@ -136,15 +139,15 @@ def test_an_image_that_breaks_during_training_is_marked_and_the_rerun_succeeds(t
     store, db, singles = round_in_review(tmp_path, tiny, copy_singles=True)
     victim = sorted((singles / "images").iterdir())[3]
     victim.write_bytes(b"\xff\xd8 not really a JPEG")
-    monkeypatch.setattr(pipeline, "image_problem", lambda path: None)
+    monkeypatch.setattr(loop_finish, "image_problem", lambda path: None)
     with pytest.raises(ValueError, match=victim.name):
-        pipeline.finish_round(store, config=CFG, out_dir=tmp_path / "models")
+        finish_round(store, config=CFG, out_dir=tmp_path / "models")
     rnd = store.get_round(0)
     assert rnd.status == "review" and victim.name in rnd.metrics["train_error"]
     assert next(r for r in store.images() if Path(r.path) == victim).status == "corrupt"
     assert integrity(db) == "ok"
     monkeypatch.undo()
-    rnd = pipeline.finish_round(store, config=CFG, out_dir=tmp_path / "models")
+    rnd = finish_round(store, config=CFG, out_dir=tmp_path / "models")
     assert rnd.status == "finished" and "train_error" not in rnd.metrics
     assert rnd.counts["train_samples"] == 15
 
@@ -160,15 +163,15 @@ def test_a_second_round_finish_is_refused_while_one_runs(tmp_path, tiny):
             con.execute("INSERT INTO meta (key, value) VALUES (?, ?)", ("lock:round_finish:0", json.dumps(
                 {"pid": holder.pid, "host": socket.gethostname(), "since": "2026-01-01T00:00:00"})))
         before = table_counts(db)
-        with pytest.raises(pipeline.PipelineError, match=f"already running \\(process {holder.pid} on "):
-            pipeline.finish_round(store, config=CFG, out_dir=tmp_path / "models")
+        with pytest.raises(PipelineError, match=f"already running \\(process {holder.pid} on "):
+            finish_round(store, config=CFG, out_dir=tmp_path / "models")
         assert table_counts(db) == before and integrity(db) == "ok"
         assert store.get_round(0).status == "review" and not (tmp_path / "models").exists()
     finally:
         holder.kill()
         holder.wait()
     # its holder is gone: the lock is taken over, the round finishes and the lock row goes
-    rnd = pipeline.finish_round(store, config=CFG, out_dir=tmp_path / "models")
+    rnd = finish_round(store, config=CFG, out_dir=tmp_path / "models")
     assert rnd.status == "finished"
     with sqlite3.connect(db) as con:
         assert con.execute("SELECT COUNT(*) FROM meta WHERE key LIKE 'lock:%'").fetchone()[0] == 0

@@ -152,14 +152,14 @@ def mocap_store(tmp_path):
 def test_mocap_outputs_round_trip(mocap_store, tmp_path):
     import trimesh
 
-    from app.commands.mocap import run_mocap
+    from app.loop.mocap import MocapOptions, run_mocap
     from core.formats.glb import read_glb_animation
     from core.formats.tracks import load_tracks_csv, load_tracks_npz
     from db.panoptic import read_hand_file
 
     store, cap, X, rig = mocap_store
     out = tmp_path / "out"
-    s = run_mocap(store, "gt", smooth=2.0, bones=True, out_dir=out)
+    s = run_mocap(store, MocapOptions(model="gt", smooth=2.0, bones=True, out_dir=out))
     assert s["frames"] == 40 and s["detected_now"] == 0 and s["frames_with_hand"]["right"] == 40
     z = load_tracks_npz(out / "tracks.npz")
     P = z["points"][:, 0].astype(np.float64)
@@ -245,3 +245,21 @@ def test_playback_binds_loopback_unless_told():
     assert parser.parse_args(["play", "DIR"]).host == "127.0.0.1"
     assert parser.parse_args(["mocap", "--db", "x.db"]).host == "127.0.0.1"
     assert parser.parse_args(["play", "DIR", "--host", "0.0.0.0"]).host == "0.0.0.0"
+
+
+def test_mocap_bad_options_are_one_line(mocap_store, tmp_path, capsys):
+    from app.cli import main
+    from app.loop.common import PipelineError
+    from app.loop.mocap import MocapOptions, run_mocap
+
+    store, cap, X, rig = mocap_store
+    with pytest.raises(PipelineError, match="--hands: expected right and/or left, got middle"):
+        run_mocap(store, MocapOptions(model="gt", hands=("middle",), out_dir=tmp_path / "o"))
+    with pytest.raises(PipelineError, match=r"no multiview capture with id 99 \(have \[1\]\)"):
+        run_mocap(store, MocapOptions(model="gt", capture_id=99, out_dir=tmp_path / "o"))
+    assert not (tmp_path / "o").exists()
+    for argv, why in ((["--hands", "middle"], "--hands 'middle': use right, left or right,left"),
+                      (["--model", "nope"], "nope: neither a registered model nor a checkpoint file")):
+        assert main(["mocap", "--db", str(tmp_path / "m.db"), "--out", str(tmp_path / "o"), *argv]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and why in err[0], err

@@ -2,11 +2,21 @@
 (so the test checks the pipeline, not a detector) and a tiny detector trained for real in `finish_round`."""
 
 import json
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from app import pipeline, shadow
+from app.loop import detect as loop_detect
+from app.loop.common import PipelineError
+from app.loop.detect import detect_capture
+from app.loop.detectors import load_detector, resolve_model
+from app.loop.finish import build_labels, finish_round
+from app.loop.review import auto_review, simulated_review
+from app.loop.shadow import shadow_report
+from app.loop.start import start_round
+from core.bootstrap import BootstrapParams
 from core.synth.capture import write_capture, write_singles
 from core.train import TrainConfig, load_singles, train
 from db.panoptic import import_panoptic
@@ -44,20 +54,20 @@ def test_round_queue_review_labels_and_training(world, tmp_path):
     with Store(tmp_path / "m.db") as store:
         cid = import_panoptic(store, cap).capture_id
         import_singles(store, singles)
-        model = pipeline.resolve_model(store, str(d0))
+        model = resolve_model(store, str(d0))
         gt = gt_detections(store, cid, model.id, np.random.default_rng(0))
-        rnd = pipeline.start_round(store, model=str(d0), params={"window": 2, "n_best": 5})
+        rnd = start_round(store, model=str(d0), params={"window": 2, "n_best": 5})
         assert rnd.status == "review" and rnd.index == 0
         cands = store.candidates(rnd.id)
         assert 1 <= len(cands) <= 5
         assert len({c.frame_number // 2 for c in cands}) == len(cands)  # at most one frame per window
         # rerunning is idempotent: same queue
-        pipeline.start_round(store, params={"window": 2, "n_best": 5})
+        start_round(store, params={"window": 2, "n_best": 5})
         assert [c.id for c in store.candidates(rnd.id)] == [c.id for c in cands]
-        out = pipeline.auto_review(store)
+        out = auto_review(store)
         assert out["accepted"] == len(cands)
-        n = pipeline.build_labels(store)
-        assert n > 0 and pipeline.build_labels(store) == n  # idempotent
+        n = build_labels(store)
+        assert n > 0 and build_labels(store) == n  # idempotent
         labels = store.training_labels(rounds=[0], manual=False)
         grid = store.image_grid(cid)
         pos = {int(i): (f, v) for (f, v), i in np.ndenumerate(grid.image_ids)}
@@ -68,18 +78,18 @@ def test_round_queue_review_labels_and_training(world, tmp_path):
             errs.append(np.linalg.norm(labels.keypoints[i][m] - gt["points"][f, v, 0][m], axis=-1))
         errs = np.concatenate(errs)
         assert np.median(errs) < 1.5 and np.mean(errs > 4.0) < 0.01  # labels agree with the truth
-        report = shadow.shadow_report(store, 0)
+        report = shadow_report(store, 0)
         assert report["labels"] == len(labels.label_ids) and report["false_triangulation_rate"] < 0.01
         assert report["queued_frames"] == len(cands) and report["queue_false_triangulation_rate"] < 0.01
         steps = []
-        rnd = pipeline.finish_round(store, config=TrainConfig(epochs=1, batch_size=8, augment=None),
+        rnd = finish_round(store, config=TrainConfig(epochs=1, batch_size=8, augment=None),
                                     out_dir=tmp_path, progress=lambda s, d, t: steps.append((s, d, t)),
                                     max_samples=40)
         assert rnd.status == "finished" and rnd.model_out_id is not None
         assert steps and steps[-1][1] == steps[-1][2]
         d1 = store.get_model(rnd.model_out_id)
         assert d1.parent_id == model.id and (tmp_path / "m-d1.pt").is_file()
-        assert pipeline.resolve_model(store, None).id == d1.id  # the next round starts from d1
+        assert resolve_model(store, None).id == d1.id  # the next round starts from d1
 
 
 def test_label_support_gate_drops_weakly_supported_joints(world, tmp_path):
@@ -87,12 +97,12 @@ def test_label_support_gate_drops_weakly_supported_joints(world, tmp_path):
     root, cap, singles, d0 = world
     with Store(tmp_path / "g.db") as store:
         cid = import_panoptic(store, cap).capture_id
-        model = pipeline.resolve_model(store, str(d0))
+        model = resolve_model(store, str(d0))
         gt_detections(store, cid, model.id, np.random.default_rng(1), wrong=0.35)
-        rnd = pipeline.start_round(store, model=str(d0), params={"window": 2, "n_best": 5, "min_avg_inliers": 3,
+        rnd = start_round(store, model=str(d0), params={"window": 2, "n_best": 5, "min_avg_inliers": 3,
                                                                  "min_label_inliers": 6})
-        pipeline.auto_review(store)
-        assert pipeline.build_labels(store) > 0
+        auto_review(store)
+        assert build_labels(store) > 0
         labels = store.training_labels(rounds=[0], manual=False)
         tris = store.get_triangulations(rnd.id, ids=sorted({int(t) for t in labels.triangulation_ids}))
         support = tris.inliers.sum(axis=1)  # (N, 21) inlier views per joint
@@ -106,22 +116,22 @@ def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, t
     root, cap, singles, d0 = world
     with Store(tmp_path / "s.db") as store:
         cid = import_panoptic(store, cap).capture_id
-        model = pipeline.resolve_model(store, str(d0))
+        model = resolve_model(store, str(d0))
         gt_detections(store, cid, model.id, np.random.default_rng(2))
-        rnd = pipeline.start_round(store, model=str(d0), params={"window": 2, "n_best": 5})
+        rnd = start_round(store, model=str(d0), params={"window": 2, "n_best": 5})
         tris = store.get_triangulations(rnd.id)
         n = len(store.candidates(rnd.id))
-        out = pipeline.simulated_review(store, max_finger_px=6.0)
+        out = simulated_review(store, max_finger_px=6.0)
         assert out == {"accepted": n, "rejected": 0, "fingers_rejected": 0}  # labels from the truth look right
         assert {v.reviewer for v in store.effective_verdicts(rnd.id)} == {"simulated"}
-        assert pipeline.simulated_review(store) == {"accepted": 0, "rejected": 0, "fingers_rejected": 0}
+        assert simulated_review(store) == {"accepted": 0, "rejected": 0, "fingers_rejected": 0}
         assert len(tris.ids) >= n
     # a reviewer stricter than the detections' noise rejects fingers or frames, and says why
     with Store(tmp_path / "s2.db") as store:
         cid = import_panoptic(store, cap).capture_id
-        model = pipeline.resolve_model(store, str(d0))
+        model = resolve_model(store, str(d0))
         gt_detections(store, cid, model.id, np.random.default_rng(3), noise=2.0)
-        rnd = pipeline.start_round(store, model=str(d0), params={"window": 2, "n_best": 5, "sigma": 8.0})
+        rnd = start_round(store, model=str(d0), params={"window": 2, "n_best": 5, "sigma": 8.0})
         from app.cli import main
 
         assert main(["review", "--simulated", "0.5", "--db", str(tmp_path / "s2.db")]) == 0  # the CLI's way in
@@ -140,7 +150,7 @@ def test_cli_bootstrap_runs_headless_rounds_with_the_simulated_reviewer(world, t
     assert main(["import", "panoptic", str(cap), "--db", db]) == 0
     assert main(["import", "singles", str(singles), "--db", db]) == 0
     with Store(db) as store:  # d0's detections, derived from the truth, stored before the round (it reuses them)
-        gt_detections(store, 1, pipeline.resolve_model(store, str(d0)).id, np.random.default_rng(4))
+        gt_detections(store, 1, resolve_model(store, str(d0)).id, np.random.default_rng(4))
     capsys.readouterr()
     assert main(["bootstrap", "--db", db, "--rounds", "1", "--simulated", "8", "--model", str(d0), "--epochs", "1",
                  "--window", "2", "--no-progress"]) == 0
@@ -156,16 +166,53 @@ def test_cli_bootstrap_runs_headless_rounds_with_the_simulated_reviewer(world, t
     assert "not both" in capsys.readouterr().err
 
 
+def test_cli_round_end_to_end_on_each_backend(world, db_url, tmp_path, capsys, monkeypatch):
+    """init, import, round start, review --auto, round finish and status through the CLI, on SQLite and on a
+    PostgreSQL server (`--db postgresql+psycopg://...`)."""
+    from app.cli import main
+
+    root, cap, singles, d0 = world
+    monkeypatch.chdir(tmp_path)  # wherever a command puts its files by default stays in this test's folder
+    db = ["--db", db_url]
+    assert main(["init", *db, "--models-dir", "models"]) == 0  # a server store needs the setting; SQLite takes it
+    assert main(["import", "panoptic", str(cap), *db]) == 0
+    assert main(["import", "singles", str(singles), *db]) == 0
+    with Store(db_url) as store:  # d0's detections from the truth, stored before the round (it reuses them)
+        gt_detections(store, 1, resolve_model(store, str(d0)).id, np.random.default_rng(5))
+    capsys.readouterr()
+    assert main(["round", "start", *db, "--model", str(d0), "--window", "2", "--n-best", "5", "--no-progress"]) == 0
+    started = json.loads(capsys.readouterr().out)
+    assert started["status"] == "review" and started["counts"]["candidates"] > 0
+    assert main(["review", "--auto", *db]) == 0
+    reviewed = json.loads(capsys.readouterr().out)
+    assert reviewed["accepted"] > 0
+    assert main(["round", "finish", *db, "--epochs", "1", "--no-progress"]) == 0
+    finished = json.loads(capsys.readouterr().out)
+    assert finished["status"] == "finished" and finished["model_out"] is not None
+    assert main(["status", "--json", *db]) == 0
+    st = json.loads(capsys.readouterr().out)
+    rnd = st["rounds"][0]
+    assert rnd["status"] == "finished" and rnd["by_decision"].get("accept") == reviewed["accepted"]
+    assert rnd["candidates"] == started["counts"]["candidates"] == sum(rnd["by_decision"].values())
+    assert rnd["labels"] > 0 and st["captures"][0]["images"] == 12 * 10
+    assert main(["status", *db]) == 0  # the table form too
+    assert "finished" in capsys.readouterr().out
+    with Store(db_url) as store:
+        d1 = store.get_model(finished["model_out"])
+        assert d1.parent_id == started["model_in"] and Path(d1.path).is_file()
+        assert Path(d1.path).parent == tmp_path / "models"
+
+
 def test_errors_are_clear(tmp_path, mediapipe_models):
     with Store(tmp_path / "e.db") as store:
-        with pytest.raises(pipeline.PipelineError, match="no multiview capture"):
-            pipeline.start_round(store)
-        d0 = pipeline.resolve_model(store, None)  # nothing registered: MediaPipe's network is the default d0
+        with pytest.raises(PipelineError, match="no multiview capture"):
+            start_round(store)
+        d0 = resolve_model(store, None)  # nothing registered: MediaPipe's network is the default d0
         assert d0.architecture == "mediapipe" and d0.path == str(mediapipe_models["mediapipe"])
-        with pytest.raises(pipeline.PipelineError, match="neither a registered model"):
-            pipeline.resolve_model(store, str(tmp_path / "nope.pt"))
-        with pytest.raises(pipeline.PipelineError, match="no round"):
-            pipeline.auto_review(store)
+        with pytest.raises(PipelineError, match="neither a registered model"):
+            resolve_model(store, str(tmp_path / "nope.pt"))
+        with pytest.raises(PipelineError, match="no round"):
+            auto_review(store)
 
 
 class FlakyDetector:
@@ -188,27 +235,27 @@ def test_detection_resumes_after_a_kill_and_skips_corrupt_images(world, tmp_path
     root, cap, _, d0 = world
     with Store(tmp_path / "k.db") as store:
         cid = import_panoptic(store, cap).capture_id
-        model = pipeline.resolve_model(store, str(d0))
+        model = resolve_model(store, str(d0))
         grid = store.image_grid(cid)
         broken = grid.paths[5][2]
         (tmp_path / "keep.jpg").write_bytes(open(broken, "rb").read())
         try:
             open(broken, "wb").write(b"\xff\xd8 not really a jpeg")  # corrupt after import
             flaky = FlakyDetector(fail_at=3)
-            monkeypatch.setattr(pipeline, "load_detector", lambda m, threads=None: flaky)
-            params = pipeline.BootstrapParams()
+            monkeypatch.setattr(loop_detect, "load_detector", lambda m, threads=None: flaky)
+            params = BootstrapParams()
             with pytest.raises(KeyboardInterrupt):
-                pipeline.detect_capture(store, model, cid, params)
+                detect_capture(store, model, cid, params)
             partial = store.detected_image_ids(model.id, cid)
             assert 0 < len(partial) < grid.image_ids.size
             again = FlakyDetector()
-            monkeypatch.setattr(pipeline, "load_detector", lambda m, threads=None: again)
-            n = pipeline.detect_capture(store, model, cid, params)
+            monkeypatch.setattr(loop_detect, "load_detector", lambda m, threads=None: again)
+            n = detect_capture(store, model, cid, params)
             done = store.detected_image_ids(model.id, cid)
             assert len(done) == grid.image_ids.size - 1 and n == len(done) - len(partial)
             assert int(grid.image_ids[5, 2]) not in done
             assert store.image_grid(cid).status[5][2] == "corrupt"
-            assert pipeline.detect_capture(store, model, cid, params) == 0  # nothing left to do
+            assert detect_capture(store, model, cid, params) == 0  # nothing left to do
         finally:
             open(broken, "wb").write((tmp_path / "keep.jpg").read_bytes())
 
@@ -240,11 +287,11 @@ def test_a_mediapipe_round_detects_fine_tunes_and_survives_a_diverged_fine_tune(
     with Store(tmp_path / "mp.db") as store:
         import_panoptic(store, cap)
         import_singles(store, singles)
-        rnd = pipeline.start_round(store, params={"window": 2, "n_best": 4, "sigma": 6.0})  # default d0
+        rnd = start_round(store, params={"window": 2, "n_best": 4, "sigma": 6.0})  # default d0
         d0 = store.get_model(int(rnd.model_in_id))
-        assert d0.architecture == "mediapipe" and isinstance(pipeline.load_detector(d0), LandmarkDetector)
+        assert d0.architecture == "mediapipe" and isinstance(load_detector(d0), LandmarkDetector)
         assert rnd.counts["triangulated"] > 0
-        pipeline.auto_review(store)
+        auto_review(store)
         import torch
 
         from core.train_tasks import LandmarkTask
@@ -253,17 +300,17 @@ def test_a_mediapipe_round_detects_fine_tunes_and_survives_a_diverged_fine_tune(
         with monkeypatch.context() as m:  # a fine-tune that diverges (the trigger itself: tests/test_mediapipe.py)
             m.setattr(LandmarkTask, "loss", lambda *a, **k: (torch.tensor(float("nan")), [0.0, 0.0]))
             with pytest.raises(ValueError, match="loss became nan"):
-                pipeline.finish_round(store, rnd.index, config=cfg, max_samples=12, out_dir=tmp_path)
+                finish_round(store, rnd.index, config=cfg, max_samples=12, out_dir=tmp_path)
         r = store.get_round(rnd.index)
         assert r.status == "review" and "loss became" in r.metrics["train_error"] and r.model_out_id is None
-        assert pipeline.resolve_model(store, None).id == d0.id  # d0 is still the model in use
-        r = pipeline.finish_round(store, rnd.index, config=cfg, max_samples=12, out_dir=tmp_path)
+        assert resolve_model(store, None).id == d0.id  # d0 is still the model in use
+        r = finish_round(store, rnd.index, config=cfg, max_samples=12, out_dir=tmp_path)
         d1 = store.get_model(int(r.model_out_id))
         assert r.status == "finished" and d1.architecture == "mediapipe" and d1.parent_id == d0.id
-        det = pipeline.load_detector(d1)
+        det = load_detector(d1)
         assert isinstance(det, LandmarkDetector)
         assert any((a != b).any() for a, b in zip(det.model.net.parameters(),
-                                                   pipeline.load_detector(d0).model.net.parameters(), strict=True))
+                                                   load_detector(d0).model.net.parameters(), strict=True))
         # d1 is the default blend of the fine-tuned weights with d0's; the fine-tuned checkpoint is kept beside it
         from core.detector.blend import effective_weights
         from core.detector.checkpoint import load_raw
@@ -277,16 +324,16 @@ def test_a_mediapipe_round_detects_fine_tunes_and_survives_a_diverged_fine_tune(
 
 def _auto_review_in_process(db: str) -> None:
     with Store(db) as store:
-        pipeline.auto_review(store)
+        auto_review(store)
 
 
 def _queued_store(world, db, seed):
     root, cap, singles, d0 = world
     store = Store(db)
     cid = import_panoptic(store, cap).capture_id
-    model = pipeline.resolve_model(store, str(d0))
+    model = resolve_model(store, str(d0))
     gt_detections(store, cid, model.id, np.random.default_rng(seed))
-    rnd = pipeline.start_round(store, model=str(d0), params={"window": 1, "n_best": 8})
+    rnd = start_round(store, model=str(d0), params={"window": 1, "n_best": 8})
     return store, rnd
 
 
@@ -302,27 +349,27 @@ def test_auto_review_never_overrides_a_persons_verdict(world, tmp_path):
         assert len(written) == len(open_ids) - 1
         standing = {v.candidate_id: (v.reviewer, v.decision) for v in store.effective_verdicts(rnd.id)}
         assert standing[open_ids[0]] == ("person", "reject")
-        assert pipeline.auto_review(store) == {"accepted": 0, "rejected": 0, "skipped": 0}  # nothing open is left
+        assert auto_review(store) == {"accepted": 0, "rejected": 0, "skipped": 0}  # nothing open is left
 
 
-def test_concurrent_auto_reviews_leave_one_verdict_per_candidate(world, tmp_path):
+def test_concurrent_auto_reviews_leave_one_verdict_per_candidate(world, db_url):
     import multiprocessing as mp
 
     from sqlalchemy import func, select
 
     from db.models import Verdict
 
-    store, rnd = _queued_store(world, tmp_path / "b.db", 2)
+    store, rnd = _queued_store(world, db_url, 2)
     n = len(store.candidates(rnd.id))
     store.close()
     ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_auto_review_in_process, args=(str(tmp_path / "b.db"),)) for _ in range(2)]
+    procs = [ctx.Process(target=_auto_review_in_process, args=(db_url,)) for _ in range(2)]
     for p in procs:
         p.start()
     for p in procs:
         p.join(120)
         assert p.exitcode == 0
-    with Store(tmp_path / "b.db") as store, store.session() as s:
+    with Store(db_url) as store, store.session() as s:
         counts = dict(s.execute(select(Verdict.candidate_id, func.count()).group_by(Verdict.candidate_id)).all())
     assert len(counts) == n and set(counts.values()) == {1}  # no run wrote over the other
 
@@ -330,14 +377,14 @@ def test_concurrent_auto_reviews_leave_one_verdict_per_candidate(world, tmp_path
 def test_a_verdict_changed_after_labels_were_built_retires_its_labels(world, tmp_path):
     store, rnd = _queued_store(world, tmp_path / "c.db", 3)
     with store:
-        pipeline.auto_review(store)
-        n = pipeline.build_labels(store, rnd.index)
+        auto_review(store)
+        n = build_labels(store, rnd.index)
         accepted = store.effective_verdicts(rnd.id, decisions=["accept"])
         assert n > 0 and len(accepted) >= 2
         before = len(store.training_labels(rounds=[rnd.index], manual=False).label_ids)
         changed = accepted[0]
         store.add_verdict(changed.candidate_id, "person", "reject", reason="two fingers on one")
-        assert pipeline.build_labels(store, rnd.index) < n  # the rejected frame is no longer labelled
+        assert build_labels(store, rnd.index) < n  # the rejected frame is no longer labelled
         live = store.training_labels(rounds=[rnd.index], manual=False)
         assert len(live.label_ids) < before
         with store.session() as s:  # kept, flagged, with the reason; nothing deleted
@@ -348,4 +395,69 @@ def test_a_verdict_changed_after_labels_were_built_retires_its_labels(world, tmp
             rows = s.execute(select(Label.superseded, Label.superseded_reason)
                              .where(Label.verdict_id == changed.verdict_id)).all()
         assert rows and all(sup and f"verdict {changed.verdict_id} no longer stands" in why for sup, why in rows)
-        assert pipeline.build_labels(store, rnd.index) == pipeline.build_labels(store, rnd.index)  # idempotent
+        assert build_labels(store, rnd.index) == build_labels(store, rnd.index)  # idempotent
+
+
+def test_checkpoints_live_in_the_stores_models_folder_wherever_commands_run(world, db_url, tmp_path, capsys,
+                                                                           monkeypatch):
+    """`init --models-dir` records the folder in the store; `round finish` run from another folder writes there,
+    and a third folder finds the model (by the store, and by its file name inside the models folder)."""
+    from app.cli import main
+    from app.loop.models_home import stored_models_dir
+
+    root, cap, singles, d0 = world
+    first, second, third = (tmp_path / n for n in ("first", "second", "third"))
+    for d in (first, second, third):
+        d.mkdir()
+    db = ["--db", db_url]
+    monkeypatch.chdir(first)
+    assert main(["init", *db, "--models-dir", "shared/models"]) == 0
+    assert main(["import", "panoptic", str(cap), *db]) == 0
+    assert main(["import", "singles", str(singles), *db]) == 0
+    with Store(db_url) as store:
+        gt_detections(store, 1, resolve_model(store, str(d0)).id, np.random.default_rng(6))
+    assert main(["round", "start", *db, "--model", str(d0), "--window", "2", "--n-best", "5", "--no-progress"]) == 0
+    assert main(["review", "--auto", *db]) == 0
+    monkeypatch.chdir(second)
+    capsys.readouterr()
+    assert main(["round", "finish", *db, "--epochs", "1", "--no-progress"]) == 0
+    finished = json.loads(capsys.readouterr().out)
+    home = first / "shared" / "models"
+    assert not (second / "models").exists() and not list(second.iterdir())
+    monkeypatch.chdir(third)
+    with Store(db_url) as store:
+        assert stored_models_dir(store) == home
+        d1 = resolve_model(store, None)  # the next round's model
+        assert d1.id == finished["model_out"] and Path(d1.path).parent == home
+        assert load_detector(d1).num_keypoints == 21
+        assert resolve_model(store, Path(d1.path).name).id == d1.id  # a file name inside the models folder
+    assert not list(third.iterdir())
+
+
+def test_models_folder_setting_default_and_refusals(db_url, tmp_path, capsys, monkeypatch):
+    """SQLite keeps models beside the store file unless set; a server store needs the setting (one clear line); a
+    --models-dir that contradicts the setting is refused; `init --models-dir` moves it."""
+    from app.cli import main
+    from app.loop.models_home import models_dir
+
+    monkeypatch.chdir(tmp_path)
+    with Store(db_url) as store:
+        if store.path is not None:
+            assert models_dir(store) == store.path.resolve().parent / "models"
+        else:
+            with pytest.raises(PipelineError, match=r"no models folder: run `mvboot init --models-dir DIR` once"):
+                models_dir(store)
+        assert models_dir(store, "lab") == tmp_path / "lab"  # first use: recorded
+        assert models_dir(store) == tmp_path / "lab"
+        with pytest.raises(PipelineError, match=re.escape(f"--models-dir other: this store keeps its models in "
+                                                          f"{tmp_path / 'lab'}; to move them, run `mvboot init")):
+            models_dir(store, "other")
+        assert models_dir(store, tmp_path / "lab") == tmp_path / "lab"  # the same folder, however written
+    (tmp_path / "afile").write_text("")
+    assert main(["init", "--db", db_url, "--models-dir", "afile"]) == 1
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert main(["init", "--db", db_url, "--models-dir", "moved"]) == 0
+    out = capsys.readouterr().out
+    assert f"models folder changed from {tmp_path / 'lab'} to {tmp_path / 'moved'}" in out
+    with Store(db_url) as store:
+        assert models_dir(store) == tmp_path / "moved"

@@ -160,7 +160,7 @@ class BlobDetector:
 
 
 def test_detect_video_tracks_and_writes_openpose(tmp_path):
-    from app.commands.video import detect_video
+    from app.loop.video import detect_video
 
     path = tmp_path / "clip.avi"
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (160, 120))

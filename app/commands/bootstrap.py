@@ -5,11 +5,23 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from contextlib import contextmanager
 
-from app.commands.store import EPOCHS, ID, PIXELS, ROUND, add_db_argument, bound_type, number, open_store
+from app.cluster.options import add_ray_arguments, ray_detection
+from app.commands.common import (
+    EPOCHS,
+    ID,
+    PIXELS,
+    ROUND,
+    TqdmProgress,
+    add_db_argument,
+    add_models_dir_argument,
+    bound_type,
+    loop_errors,
+    number,
+    open_store,
+    parse_hands,
+)
 from core.bootstrap import PARAM_BOUNDS, param_flag
-from core.skeleton import HANDS
 
 _BLEND_NUMBER = number(float, 0.0, 1.0, lo_open=True)
 
@@ -24,46 +36,6 @@ BLEND_HELP = ("d_{i+1} = (1 - A) d0 + A (d_i fine-tuned), A in (0, 1]; 1: the fi
 
 _PARAM_FLAGS = tuple(PARAM_BOUNDS)  # every numeric BootstrapParams field is a flag, checked by its bound
 ROUNDS = number(int, 1, 1000)
-
-
-class TqdmProgress:
-    """progress(stage, done, total) drawn as one tqdm bar per stage."""
-
-    def __init__(self, enabled: bool = True):
-        self.enabled = enabled
-        self.bars: dict[str, object] = {}
-
-    def __call__(self, stage: str, done: int, total: int) -> None:
-        if not self.enabled:
-            return
-        from tqdm import tqdm
-
-        bar = self.bars.get(stage)
-        if bar is None or bar.total != total:
-            if bar is not None:
-                bar.close()
-            bar = self.bars[stage] = tqdm(total=total, desc=stage, unit="it", leave=False, file=sys.stderr)
-        bar.n = done
-        bar.refresh()
-
-    def close(self) -> None:
-        for bar in self.bars.values():
-            bar.close()
-        self.bars.clear()
-
-
-@contextmanager
-def _pipeline_errors(progress: TqdmProgress | None = None):
-    """PipelineError → ValueError (the CLI prints one line); progress bars closed either way."""
-    from app.pipeline import PipelineError
-
-    try:
-        yield
-    except PipelineError as exc:
-        raise ValueError(str(exc)) from None
-    finally:
-        if progress is not None:
-            progress.close()
 
 
 def _params(args) -> dict:
@@ -89,6 +61,7 @@ def register(subparsers) -> None:
     q.add_argument("--round", type=ROUND, default=None, help="round index (default: the latest open, else next)")
     q.add_argument("--model", default=None, help="detector: model id, name or checkpoint path (default: previous)")
     _add_params(q)
+    add_ray_arguments(q)
     q.set_defaults(func=cmd_round_start)
     q = sub.add_parser("finish", help="build T_{i+1} from accepted frames and train d_{i+1} on T0 ∪ T_{i+1}")
     add_db_argument(q)
@@ -97,6 +70,7 @@ def register(subparsers) -> None:
     q.add_argument("--blend", type=BLEND, default="auto", metavar="A", help=BLEND_HELP)
     q.add_argument("--eval-capture", type=ID, action="append", default=None,
                    help="synthetic capture id to measure PCK before/after on (repeat)")
+    add_models_dir_argument(q)
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=cmd_round_finish)
     q = sub.add_parser("report", help="shadow mode: labels and false triangulations against ground truth")
@@ -124,16 +98,10 @@ def register(subparsers) -> None:
     p.add_argument("--epochs", type=EPOCHS, default=4)
     p.add_argument("--blend", type=BLEND, default="auto", metavar="A", help=BLEND_HELP)
     p.add_argument("--eval-capture", type=ID, action="append", default=None)
+    add_models_dir_argument(p)
     _add_params(p)
+    add_ray_arguments(p)
     p.set_defaults(func=cmd_bootstrap)
-
-
-def _hands(args) -> tuple[str, ...]:
-    hands = tuple(h.strip() for h in args.hands.split(",") if h.strip())
-    bad = [h for h in hands if h not in HANDS]
-    if bad or not hands:
-        raise ValueError(f"--hands {args.hands!r}: use right, left or right,left")
-    return hands
 
 
 def _print_round(rnd) -> None:
@@ -141,51 +109,61 @@ def _print_round(rnd) -> None:
                       "model_out": rnd.model_out_id, "counts": rnd.counts, "metrics": rnd.metrics}, indent=1))
 
 
-def cmd_round_start(args) -> int:
-    from app import pipeline
+# The loop's modules load torch and OpenCV: imported when a command runs, so `mvboot --help` stays quick.
+def _start(store, args, progress, model=None, cluster=None):
+    from app.loop.start import start_round
 
+    return start_round(store, round_index=getattr(args, "round", None), model=model, capture_ids=args.capture,
+                       params=_params(args), hands=parse_hands(args.hands), progress=progress,
+                       backends=cluster.for_model if cluster is not None else None)
+
+
+def _finish(store, args, progress, round_index):
+    from app.loop.finish import finish_round
+
+    return finish_round(store, round_index, epochs=args.epochs, progress=progress, eval_capture_ids=args.eval_capture,
+                        blend=args.blend, models_dir=args.models_dir)
+
+
+def cmd_round_start(args) -> int:
     prog = TqdmProgress(not args.no_progress)
-    with open_store(args) as store, _pipeline_errors(prog):
-        rnd = pipeline.start_round(store, round_index=args.round, model=args.model, capture_ids=args.capture,
-                                   params=_params(args), hands=_hands(args), progress=prog)
+    with ray_detection(args) as cluster, open_store(args) as store, loop_errors(prog):
+        rnd = _start(store, args, prog, model=args.model, cluster=cluster)
     _print_round(rnd)
     return 0
 
 
 def cmd_round_finish(args) -> int:
-    from app import pipeline
-
     prog = TqdmProgress(not args.no_progress)
-    with open_store(args) as store, _pipeline_errors(prog):
-        rnd = pipeline.finish_round(store, args.round, epochs=args.epochs, progress=prog,
-                                    eval_capture_ids=args.eval_capture, blend=args.blend)
+    with open_store(args) as store, loop_errors(prog):
+        rnd = _finish(store, args, prog, args.round)
     _print_round(rnd)
     return 0
 
 
 def cmd_round_report(args) -> int:
-    from app import shadow
+    from app.loop.shadow import shadow_report
 
-    with open_store(args) as store:
+    with open_store(args) as store, loop_errors():
         rnd = store.get_round(args.round) if args.round is not None else store.get_round()
         if rnd is None:
             raise ValueError("no round yet")
-        print(json.dumps(shadow.shadow_report(store, rnd.index), indent=1))
+        print(json.dumps(shadow_report(store, rnd.index), indent=1))
     return 0
 
 
 def _headless_review(args, command: str):
     """review(store, round_index) for --auto or --simulated PX; None when neither is given (a person reviews)."""
-    from app import pipeline
+    from app.loop.review import auto_review, simulated_review
 
     if args.auto and args.simulated is not None:
         raise ValueError(f"{command}: choose --auto or --simulated PX, not both")
     name = getattr(args, "reviewer", None)
     if args.auto:
-        return lambda store, index: pipeline.auto_review(store, index, reviewer=name or "auto")
+        return lambda store, index: auto_review(store, index, reviewer=name or "auto")
     if args.simulated is not None:
-        return lambda store, index: pipeline.simulated_review(store, index, max_finger_px=args.simulated,
-                                                              reviewer=name or "simulated")
+        return lambda store, index: simulated_review(store, index, max_finger_px=args.simulated,
+                                                     reviewer=name or "simulated")
     return None
 
 
@@ -194,27 +172,23 @@ def cmd_review(args) -> int:
     if review is None:
         print("interactive review runs in the browser: mvboot serve --db PATH", file=sys.stderr)
         return 2
-    with open_store(args) as store, _pipeline_errors():
+    with open_store(args) as store, loop_errors():
         out = review(store, args.round)
     print(json.dumps(out))
     return 0
 
 
 def cmd_bootstrap(args) -> int:
-    from app import pipeline
-
     review = _headless_review(args, "bootstrap")
     if review is None:
         raise ValueError("bootstrap without --auto (or --simulated PX) needs a person: run `mvboot round start`, "
                          "review in `mvboot serve`, then `mvboot round finish`")
     prog = TqdmProgress(not getattr(args, "no_progress", False))
-    with open_store(args) as store, _pipeline_errors(prog):
+    with ray_detection(args) as cluster, open_store(args) as store, loop_errors(prog):
         for k in range(args.rounds):
-            rnd = pipeline.start_round(store, model=args.model if k == 0 else None, capture_ids=args.capture,
-                                       params=_params(args), hands=_hands(args), progress=prog)
+            rnd = _start(store, args, prog, model=args.model if k == 0 else None, cluster=cluster)
             review(store, rnd.index)
-            rnd = pipeline.finish_round(store, rnd.index, epochs=args.epochs, progress=prog,
-                                        eval_capture_ids=args.eval_capture, blend=args.blend)
+            rnd = _finish(store, args, prog, rnd.index)
             prog.close()
             _print_round(rnd)
     return 0

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from app.commands.store import add_db_argument, open_store
+from app.commands.common import add_db_argument, open_store
 
 
 def register(subparsers) -> None:

@@ -24,7 +24,7 @@ STATIC_D0 = ROOT / "static" / "d0.pt"
 
 
 def register(subparsers) -> None:
-    from app.commands.store import COUNT, EPOCHS, PORT, SEED, bound_type, number
+    from app.commands.common import COUNT, EPOCHS, PORT, SEED, add_models_dir_argument, bound_type, number
     from core.bootstrap import PARAM_BOUNDS
 
     p = subparsers.add_parser("demo", help="synthetic capture, d0, one bootstrapping round, then the review UI")
@@ -46,6 +46,7 @@ def register(subparsers) -> None:
                    help="d0: a checkpoint or pretrained name (default mediapipe; static/d0.pt is the paper's CPM)")
     p.add_argument("--t0", type=COUNT, default=150, help="synthetic singles imported as T0 (default 150)")
     p.add_argument("--epochs", type=EPOCHS, default=2, help="epochs of the UI's Retrain button (default 2)")
+    add_models_dir_argument(p)
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=PORT, default=8080)
@@ -55,37 +56,15 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_demo)
 
 
-class Bars:
-    """progress(stage, done, total) → one tqdm bar per stage on stderr."""
-
-    def __init__(self):
-        from tqdm import tqdm
-
-        self._tqdm = tqdm
-        self.bars: dict[str, object] = {}
-
-    def __call__(self, stage: str, done: int, total: int) -> None:
-        bar = self.bars.get(stage)
-        if bar is None:
-            bar = self.bars[stage] = self._tqdm(total=total, desc=f"  {stage}", unit="it", dynamic_ncols=True,
-                                                leave=True)
-        bar.total = total
-        bar.n = done
-        bar.refresh()
-        if done >= total:
-            bar.close()
-            self.bars.pop(stage, None)
-
-    def iterate(self, it, total, desc):
-        return self._tqdm(it, total=total, desc=f"  {desc}", dynamic_ncols=True, leave=True)
-
-
 def step(i: int, text: str, t0: float) -> None:
     print(f"[{i}/5 {time.time() - t0:5.1f} s] {text}", flush=True)
 
 
 def run_demo(args) -> dict:
-    from app import pipeline
+    from app.commands.common import TqdmProgress, loop_errors
+    from app.loop.detectors import resolve_model
+    from app.loop.models_home import models_dir
+    from app.loop.start import start_round
     from core.synth.capture import write_capture, write_singles
     from db.panoptic import import_panoptic
     from db.singles import import_singles
@@ -95,7 +74,7 @@ def run_demo(args) -> dict:
     work = Path(args.dir).expanduser().resolve()
     work.mkdir(parents=True, exist_ok=True)
     w, h = (int(x) for x in str(args.resolution).lower().split("x"))
-    bars = Bars()
+    bars = TqdmProgress(leave=True)
 
     cap_dir = work / "capture"
     if (cap_dir / "meta.json").exists() and (cap_dir / "gt" / "hands2d.npz").exists():
@@ -110,6 +89,9 @@ def run_demo(args) -> dict:
 
     step(2, f"store: {work / 'mvboot.db'}", t0)
     store = Store.open(work / "mvboot.db")
+    if args.models_dir is not None:
+        with loop_errors():
+            models_dir(store, args.models_dir)  # where the UI's Retrain writes d1, recorded in the store
     rep = import_panoptic(store, cap_dir)
     print("  " + rep.summary(), flush=True)
     if args.t0 > 0:
@@ -135,7 +117,7 @@ def run_demo(args) -> dict:
     else:
         model = None
         if latest is None:
-            model = pipeline.resolve_model(store, d0).id
+            model = resolve_model(store, d0).id
             if args.simulate:
                 from app.ui.sample import fake_detections
 
@@ -144,9 +126,9 @@ def run_demo(args) -> dict:
                 n = fake_detections(store, rep.capture_id, model, seed=args.seed)
                 print(f"  --simulate: {n} detections from ground truth + 1.5 px noise + 5 % outliers", flush=True)
         step(4, "round 0: detect on every view, triangulate per finger, filter, score, queue", t0)
-        rnd = pipeline.start_round(store, model=model,
-                                   params={"window": args.window, "n_best": args.n_best, "sigma": args.sigma,
-                                           "min_avg_inliers": args.min_avg_inliers}, progress=bars)
+        rnd = start_round(store, model=model, params={"window": args.window, "n_best": args.n_best,
+                                                      "sigma": args.sigma, "min_avg_inliers": args.min_avg_inliers},
+                          progress=bars)
     cands = store.candidates(rnd.id)
     open_n = sum(c.decision is None for c in cands)
     print(f"  round {rnd.index}: {len(cands)} frames in the queue ({open_n} to review); "

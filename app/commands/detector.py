@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.commands.store import EPOCHS, POSITIVE_INT, SEED, THREADS, number
+from app.commands.common import EPOCHS, POSITIVE_INT, SEED, THREADS, number
 from core.skeleton import HANDS
 
 # Before torch is imported (lazily, below): see core/detector/__init__.py.
@@ -101,22 +101,51 @@ def _load_samples(dirs: list[str], limit: int | None):
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from app.models import MEDIAPIPE, resolve_pretrained
-    from core.detector.checkpoint import export_checkpoint
-    from core.detector.graph_model import export_tflite
-    from core.detector.loading import checkpoint_summary
-    from core.train import NO_AUGMENT, train, train_config_for
+    from core.train import train
 
     samples = _load_samples(args.data, args.limit)
     val = _load_samples(args.val_data, None) if args.val_data else None
+    init = _init_checkpoint(args)
+    cfg = _train_config(args, init)
+    progress, done = _epoch_printer(args.quiet)
+    t0 = time.perf_counter()
+    try:
+        result = train(samples, args.out, cfg, val_samples=val, progress=progress, resume=args.resume, init=init,
+                       overwrite=args.force)
+    finally:
+        done()
+    if args.export:
+        _export(args.out, args.export)
+    last = result["metrics"][-1] if result["metrics"] else {}
+    print(json.dumps({"out": result["out"], "epochs_done": result["epochs_done"], "best_epoch": result["best_epoch"],
+                      "stopped": result["stopped"], "wall_s": round(time.perf_counter() - t0, 1),
+                      "train_samples": len(samples), "last": {k: v for k, v in last.items()
+                                                              if not isinstance(v, list)}}, indent=1))
+    return 0
+
+
+def _init_checkpoint(args: argparse.Namespace) -> str | None:
+    """The checkpoint training starts from: --init (a pretrained name or a file), else MediaPipe's converted
+    weights for --arch mediapipe[-lite] (fine-tuned, not trained afresh), else None."""
+    from app.models import MEDIAPIPE, resolve_pretrained
+
+    if args.init:
+        return str(resolve_pretrained(args.init, log=print) or args.init)
+    if args.arch in MEDIAPIPE and not args.resume:
+        return str(resolve_pretrained(args.arch, log=print))
+    return None
+
+
+def _train_config(args: argparse.Namespace, init: str | None):
+    """The training settings of the flags, on the defaults of the network being trained (that of --init if any)."""
+    from core.detector.loading import checkpoint_summary
+    from core.train import NO_AUGMENT, train_config_for
+
     model = {"input_size": args.input_size} if args.input_size else {}
     if args.out_stride == 8:
         model.update(out_stride=None, sigma=1.0)  # no head: the paper's maps at the stages' stride
     elif args.out_stride:
         model["out_stride"] = args.out_stride
-    init = str(resolve_pretrained(args.init, log=print) or args.init) if args.init else None  # a name or a file
-    if args.arch in MEDIAPIPE and not args.resume and init is None:
-        init = str(resolve_pretrained(args.arch, log=print))  # fine-tuned from the converted weights
     arch_of_init = checkpoint_summary(init)["arch"] if init and Path(init).is_file() else args.arch
     cfg = train_config_for(arch_of_init, arch=args.arch, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                            seed=args.seed, val_fraction=args.val_fraction, patience=args.patience,
@@ -128,8 +157,13 @@ def run_train(args: argparse.Namespace) -> int:
         if (args.arch or "cpu") != "paper":
             raise ValueError("--vgg19 needs --arch paper")
         cfg.model["vgg19"] = args.vgg19
+    return cfg
+
+
+def _epoch_printer(quiet: bool):
+    """(progress(info), close()): a tqdm bar over each epoch's batches and one line per epoch (no bar if quiet)."""
     bar = None
-    if not args.quiet:
+    if not quiet:
         from tqdm import tqdm
 
         bar = tqdm(total=0, unit="batch", dynamic_ncols=True)
@@ -142,30 +176,31 @@ def run_train(args: argparse.Namespace) -> int:
             bar.update(1)
             bar.set_postfix(loss=f"{info['loss']:.3g}", sps=f"{info['samples_per_s']:.0f}")
         elif info["kind"] == "epoch":
-            m = info["metrics"]
-            val_txt = (f" val PCK@0.2 {m['val_pck@0.2']:.3f} @0.1 {m['val_pck@0.1']:.3f}"
-                       if "val_pck@0.2" in m else "")
-            say = bar.write if bar is not None else print
-            say(f"epoch {m['epoch']}: loss {m['train_loss']:.3g}{val_txt} "
-                f"({m['train_samples_per_s']:.0f} samples/s, {m['epoch_s']:.0f} s)"
-                + (" *best*" if info["best"] else "") + (f" stopped ({info['stopped']})" if info["stopped"] else ""))
+            (bar.write if bar is not None else print)(_epoch_line(info))
 
-    t0 = time.perf_counter()
-    result = train(samples, args.out, cfg, val_samples=val, progress=progress, resume=args.resume,
-                   init=init, overwrite=args.force)
-    if bar is not None:
-        bar.close()
-    if args.export:
-        if checkpoint_summary(args.out)["arch"] in MEDIAPIPE:
-            export_tflite(args.out, args.export)  # the original graph with the fine-tuned weights
-        else:
-            export_checkpoint(args.out, args.export)
-    last = result["metrics"][-1] if result["metrics"] else {}
-    print(json.dumps({"out": result["out"], "epochs_done": result["epochs_done"], "best_epoch": result["best_epoch"],
-                      "stopped": result["stopped"], "wall_s": round(time.perf_counter() - t0, 1),
-                      "train_samples": len(samples), "last": {k: v for k, v in last.items()
-                                                              if not isinstance(v, list)}}, indent=1))
-    return 0
+    return progress, (bar.close if bar is not None else lambda: None)
+
+
+def _epoch_line(info: dict) -> str:
+    m = info["metrics"]
+    val = f" val PCK@0.2 {m['val_pck@0.2']:.3f} @0.1 {m['val_pck@0.1']:.3f}" if "val_pck@0.2" in m else ""
+    return (f"epoch {m['epoch']}: loss {m['train_loss']:.3g}{val} ({m['train_samples_per_s']:.0f} samples/s, "
+            f"{m['epoch_s']:.0f} s)" + (" *best*" if info["best"] else "")
+            + (f" stopped ({info['stopped']})" if info["stopped"] else ""))
+
+
+def _export(checkpoint: str, out: str) -> None:
+    """A small inference copy: the original graph with the fine-tuned weights (.tflite) for MediaPipe's networks,
+    an fp16 checkpoint otherwise."""
+    from app.models import MEDIAPIPE
+    from core.detector.checkpoint import export_checkpoint
+    from core.detector.graph_model import export_tflite
+    from core.detector.loading import checkpoint_summary
+
+    if checkpoint_summary(checkpoint)["arch"] in MEDIAPIPE:
+        export_tflite(checkpoint, out)
+    else:
+        export_checkpoint(checkpoint, out)
 
 
 def run_eval(args: argparse.Namespace) -> int:

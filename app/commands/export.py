@@ -1,5 +1,5 @@
 """`mvboot export coco --out DIR [--crops]`, `mvboot export openpose --model M [--capture ID] --out DIR`, and
-`mvboot import coco FILE` (registered in the `import` group by app/commands/store.py through `register_import`).
+`mvboot import coco FILE` (added to the `import` group by app/cli.py through `register_import`).
 Formats: docs/formats.md."""
 
 from __future__ import annotations
@@ -8,7 +8,8 @@ import argparse
 import json
 import sys
 
-from app.commands.store import add_db_argument, open_store
+from app.commands.common import add_db_argument, loop_errors, open_store
+from app.loop.common import PipelineError, pick_capture
 
 
 def register(subparsers) -> None:
@@ -54,17 +55,15 @@ def cmd_export_coco(args: argparse.Namespace) -> int:
 
 
 def cmd_export_openpose(args: argparse.Namespace) -> int:
-    from app import pipeline
-    from app.commands.mocap import _pick_capture
+    from app.loop.detectors import resolve_model
     from db.coco import export_detections_openpose
 
-    store = open_store(args, create=False)
-    try:
-        model = pipeline.resolve_model(store, args.model)
-    except pipeline.PipelineError as exc:
-        raise ValueError(f"--model {args.model}: {exc}") from None
-    cid = _pick_capture(store, args.capture)
-    r = export_detections_openpose(store, model.id, cid, args.out)
+    with open_store(args, create=False) as store, loop_errors():
+        try:
+            model = resolve_model(store, args.model)
+        except PipelineError as exc:
+            raise PipelineError(f"--model {args.model}: {exc}") from None
+        r = export_detections_openpose(store, model.id, pick_capture(store, args.capture), args.out)
     print(json.dumps(r) if not sys.stdout.isatty() else
           f"wrote {r['files']} OpenPose files ({r['detections']} detections) under {r['path']}")
     return 0

@@ -1,8 +1,4 @@
-"""`mvboot init`, `mvboot import panoptic DIR`, `mvboot import singles DIR`, `mvboot status`.
-
-Other command modules reuse `add_db_argument(parser)`, `open_store(args)` (an existing store: only `init`, `import`
-and `demo` create one) and the checked number types (`number`, `POSITIVE_INT`, ...).
-"""
+"""`mvboot init [--models-dir DIR]`, `mvboot import panoptic DIR`, `mvboot import singles DIR`, `mvboot status`."""
 
 from __future__ import annotations
 
@@ -11,58 +7,27 @@ import json
 import sys
 from typing import Any
 
-from core.bootstrap import Bound
-from db.store import DEFAULT_DB, ENV_VAR, Store, resolve_url
-
-
-def number(kind: type, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
-           hi_open: bool = False, unit: str = ""):
-    """An argparse type for a finite int or float in a range: a value outside it is refused with one line
-    ("argument --x: '-1': must be a finite number > 0") before the command runs."""
-    return bound_type(Bound(kind, lo, hi, lo_open, hi_open, unit))
-
-
-def bound_type(bound: Bound):
-    def parse(text: str) -> int | float:
-        try:
-            return bound.parse(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-
-    parse.__name__ = bound.kind.__name__
-    return parse
-
-
-POSITIVE_INT = number(int, 1, 10**9)
-COUNT = number(int, 0, 10**9)  # zero allowed
-ID = number(int, 1, 2**62)  # a row id
-ROUND = number(int, 0, 10**6)  # a round index
-EPOCHS = number(int, 1, 100_000)
-SEED = number(int, 0, 2**32 - 1)
-PORT = number(int, 0, 65535)
-THREADS = number(int, 1, 1024)
-FRACTION = number(float, 0.0, 1.0)
-SECONDS = number(float, 0.0, 10**7, lo_open=True, unit="s")
-PIXELS = number(float, 0.0, 10**5, lo_open=True, unit="px")
-
-
-def add_db_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--db", metavar="PATH", default=None,
-                        help=f"database file or SQLAlchemy URL (default: ${ENV_VAR}, else ./{DEFAULT_DB})")
-
-
-def open_store(args: argparse.Namespace, create: bool = False) -> Store:
-    """The store named by --db; a missing one is an error naming `mvboot init` unless `create` (init, import)."""
-    return Store.open(getattr(args, "db", None), create=create)
+from app.commands.common import add_db_argument, loop_errors, open_store
+from app.loop.models_home import set_models_dir, stored_models_dir
+from db.store import resolve_url
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("init", help="create the database (or check an existing one)")
     add_db_argument(p)
+    p.add_argument("--models-dir", metavar="DIR", default=None,
+                   help="folder for the store's trained checkpoints (a folder every machine that opens the store "
+                        "reaches; default models/ beside a SQLite store)")
     p.set_defaults(func=cmd_init)
 
-    p = subparsers.add_parser("import", help="import a capture into the database")
-    sub = p.add_subparsers(dest="import_kind", metavar="KIND", required=True)
+    p = subparsers.add_parser("status", help="counts per capture, model, round and label source")
+    p.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    add_db_argument(p)
+    p.set_defaults(func=cmd_status)
+
+
+def register_import(sub) -> None:
+    """`mvboot import panoptic DIR` and `mvboot import singles DIR` (the `import` group is made by app/cli.py)."""
     q = sub.add_parser("panoptic", help="a CMU Panoptic directory (or a synthetic capture in that layout)")
     q.add_argument("directory", metavar="DIR")
     q.add_argument("--frames", metavar="START:STOP[:STEP]", default=None,
@@ -75,21 +40,21 @@ def register(subparsers) -> None:
     q.add_argument("--created-by", default="import", help="recorded as the labels' creator")
     add_db_argument(q)
     q.set_defaults(func=cmd_import_singles)
-    from app.commands import export, video  # `import videos` and `import coco` live with their features
-
-    video.register_import(sub)
-    export.register_import(sub)
-
-    p = subparsers.add_parser("status", help="counts per capture, model, round and label source")
-    p.add_argument("--json", action="store_true", help="print JSON instead of tables")
-    add_db_argument(p)
-    p.set_defaults(func=cmd_status)
 
 
 def cmd_init(args: argparse.Namespace) -> int:
-    with open_store(args, create=True) as store:
+    with open_store(args, create=True) as store, loop_errors():
+        if args.models_dir is not None:
+            before = stored_models_dir(store)
+            folder = set_models_dir(store, args.models_dir)
+            if before is not None and before != folder:
+                print(f"models folder changed from {before} to {folder} (checkpoints already trained stay where "
+                      "they are)")
         print(f"database {store.url} ready (schema version {store.schema_version()}"
               + (f", journal {store.journal_mode()}" if store.engine.dialect.name == "sqlite" else "") + ")")
+        folder = stored_models_dir(store)
+        if folder is not None:
+            print(f"models folder {folder}")
     return 0
 
 

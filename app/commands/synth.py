@@ -7,7 +7,7 @@ import time
 
 from tqdm import tqdm
 
-from app.commands.store import COUNT, SEED, THREADS, number
+from app.commands.common import COUNT, SEED, THREADS, number
 
 
 def _progress(it, total, desc):

@@ -8,12 +8,12 @@ from __future__ import annotations
 import base64
 import html
 import io
-import warnings
 from typing import Any
 
 import numpy as np
 
 from app.ui.retrain import pck_of
+from core.reprojection import median_per_view
 
 _RED = "color:#ff6b6b;font-weight:bold"
 FAULT_FACTOR = 2.5  # a camera whose median residual is this many times the rig's median is flagged
@@ -24,10 +24,7 @@ def camera_residuals(store, round_id: int, capture_id: int) -> dict[str, Any]:
     tris = store.get_triangulations(round_id, capture_id=capture_id)
     if len(tris.ids) == 0:
         return {"names": [], "median": np.zeros(0), "flagged": []}
-    res = tris.residuals  # (N, V, 21)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(res.transpose(1, 0, 2).reshape(res.shape[1], -1), axis=1)
+    med = median_per_view(tris.residuals)  # (N, V, 21) -> (V,)
     names = store.rig(capture_id).names
     overall = float(np.nanmedian(med)) if np.isfinite(med).any() else float("nan")
     flagged = [names[v] for v in range(len(med))

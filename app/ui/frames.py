@@ -12,7 +12,6 @@ from __future__ import annotations
 import base64
 import html
 import threading
-import warnings
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ import numpy as np
 
 from core.camera import Rig
 from core.draw import draw_hand
+from core.reprojection import median_per_view
 from core.skeleton import FINGER_COLORS, FINGERS, keypoint_colors
 
 TILE = 144
@@ -261,10 +261,7 @@ class FrameData:
     @property
     def view_residual(self) -> np.ndarray:
         """(V,) median residual (px) over the view's triangulated keypoints with a detection; NaN where none."""
-        r = np.where(np.isfinite(self.residuals), self.residuals, np.nan)
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            return np.nanmedian(r, axis=1)
+        return median_per_view(self.residuals)
 
     @property
     def mean_error(self) -> float:

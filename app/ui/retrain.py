@@ -1,6 +1,7 @@
-"""Background jobs of the UI: finish the round and retrain (pipeline.finish_round), or start the next round
-(pipeline.start_round). One job at a time (a lock); progress and ETA go to every listener (each browser's bar).
-A failed job leaves the store as the pipeline leaves it (the previous model stays active) and reports the error."""
+"""Background jobs of the UI: finish the round and retrain (app.loop.finish.finish_round), or start the next
+round (app.loop.start.start_round). One job at a time (a lock); progress and ETA go to every listener (each
+browser's bar). A failed job leaves the store as the loop leaves it (the previous model stays active) and reports
+the error."""
 
 from __future__ import annotations
 
@@ -115,15 +116,16 @@ class JobRunner:
                 self._push(force=True)
 
     def _run(self, kind: str, round_index: int | None) -> None:
-        from app import pipeline
+        from app.loop.finish import finish_round  # torch: loaded with the first job
+        from app.loop.start import start_round
 
         st = self.state
         try:
             if kind == "retrain":
-                fn = self._finish_fn or pipeline.finish_round
+                fn = self._finish_fn or finish_round
                 rnd = fn(self.store, round_index, progress=self._progress, **self.finish_kwargs)
             elif kind == "next_round":
-                fn = self._start_fn or pipeline.start_round
+                fn = self._start_fn or start_round
                 prev = self.store.get_round()
                 kw = {"params": dict(prev.params or {})} if prev is not None else {}  # same W, N, thresholds
                 rnd = fn(self.store, progress=self._progress, **{**kw, **self.start_kwargs})

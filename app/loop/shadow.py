@@ -8,10 +8,14 @@ from typing import Any
 
 import numpy as np
 
-from app.pipeline import _grid_rows, _open_round, load_detector
+from app.loop.common import grid_rows, open_round
+from app.loop.detectors import load_detector
 from core.bootstrap import false_triangulations, label_errors
+from core.evaluate import evaluate_detector
+from core.samples import Sample
 from core.skeleton import FINGERS, HANDS, NUM_KEYPOINTS
-from core.train import Sample
+from core.theory import predict
+from core.triangulate import Triangulation
 from db.store import Store
 
 
@@ -53,8 +57,6 @@ def evaluate_on_captures(store: Store, model_row, capture_ids: Sequence[int], st
                          exclude_frames: dict[int, set[int]] | None = None) -> dict[str, Any]:
     """PCK@0.1/@0.2 and pixel error of a model on ground-truth views of synthetic captures, easy / hard / all;
     `exclude_frames` {capture id: frame numbers} leaves out frames (e.g. those labelled for training)."""
-    from core.evaluate import evaluate_detector
-
     skip = exclude_frames or {}
     samples = [s for cid in capture_ids for s in gt_samples(store, int(cid), stride=stride)
                if s.meta["frame"] not in skip.get(int(cid), ())]
@@ -69,9 +71,7 @@ def evaluate_on_captures(store: Store, model_row, capture_ids: Sequence[int], st
 def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[str, Any]:
     """Shadow mode for a round on synthetic captures: accepted labels against ground truth, and the observed
     false-triangulation rate beside the Section 5 prediction for this rig and the input detector's PCK_σ."""
-    from core.theory import predict
-
-    rnd = _open_round(store, round_index)
+    rnd = open_round(store, round_index)
     report: dict[str, Any] = {"round": rnd.index}
     labels = store.training_labels(rounds=[rnd.index], manual=False)
     errs, rel, n_false, n_tri, pck_hits, pck_total, widths, views, n_points = [], [], 0, 0, 0, 0, [], 0, 0
@@ -92,9 +92,7 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
         rig = store.rig(cid)
         views = len(rig)
         tris = store.get_triangulations(rnd.id, capture_id=cid)
-        rows = _grid_rows(grid, tris.frame_ids)
-        from core.triangulate import Triangulation
-
+        rows = grid_rows(grid, tris.frame_ids)
         for h in np.unique(tris.hands):
             m = tris.hands == h
             tri = Triangulation(tris.points[m], tris.inliers[m], tris.reproj_error[m],

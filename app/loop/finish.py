@@ -1,0 +1,310 @@
+"""Step e: the round's labels T_{i+1} from accepted frames, training d_{i+1} on T0 ∪ T_{i+1} (fine-tuned from d_i),
+blending with d0, and the round's end. A failure leaves the round in review with the error recorded and d_i still in
+use; a rerun resumes training from its own per-epoch checkpoint."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy.engine import make_url
+
+from app.locks import LockHeld, store_lock
+from app.loop import models_home
+from app.loop.common import PipelineError, bodies_on_grid, grid_rows, open_round
+from app.loop.shadow import evaluate_on_captures
+from core.bootstrap import BootstrapParams, finger_mask, occlusion_by_body, reprojected_labels, supported_joints
+from core.detector.blend import blend_checkpoints
+from core.detector.checkpoint import load_raw
+from core.progress import Progress
+from core.skeleton import FINGER_NAMES, HANDS
+from core.train import ImageReadError, Sample, TrainConfig, image_problem, split_indices, train, train_config_for
+from core.visibility import elbows_from_body, self_occlusion
+from db.models import RoundStatus
+from db.store import Store
+
+log = logging.getLogger("mvboot.loop")
+
+
+def build_labels(store: Store, round_index: int | None = None, created_by: str = "bootstrap") -> int:
+    """T_{i+1}: accepted 3D hands reprojected into every view where triangulated, in the image and not occluded
+    by the body; rejected fingers get weight 0. Each joint's visibility in each view comes from the hand itself
+    (core.visibility: rays against its finger, palm and forearm capsules); hidden joints keep their weight and are
+    stored as not visible. Stored with round_index i, the round that produced them (its triangulations and
+    verdicts). Labels whose verdict no longer stands are retired first (kept, flagged).
+    Idempotent. Returns the number of labels (images) written."""
+    rnd = open_round(store, round_index)
+    accepted = store.effective_verdicts(rnd.id, decisions=["accept"])
+    # A verdict changed since the labels were built (rejected, undone, re-judged): its labels leave training.
+    retired = store.retire_stale_bootstrap_labels(rnd.index, [v.verdict_id for v in accepted])
+    if retired:
+        log.info("round %d: %d labels retired (their verdicts no longer stand)", rnd.index, retired)
+    if not accepted:
+        return 0
+    tris = store.get_triangulations(rnd.id, ids=[v.triangulation_id for v in accepted if v.triangulation_id])
+    by_id = {int(t): i for i, t in enumerate(tris.ids)}
+    params = BootstrapParams.from_dict(rnd.params)
+    total = 0
+    for cid in np.unique(tris.capture_ids):
+        rig = store.rig(int(cid))
+        cap = store.get_capture(int(cid))
+        grid = store.image_grid(int(cid))
+        sel = [(v, by_id[v.triangulation_id]) for v in accepted
+               if v.triangulation_id in by_id and tris.capture_ids[by_id[v.triangulation_id]] == cid]
+        if not sel:
+            continue
+        idx = np.array([i for _, i in sel])
+        rej = np.array([[name in (v.rejected_fingers or {}) for name in FINGER_NAMES] for v, _ in sel])
+        body = bodies_on_grid(store, int(cid), tris.frame_ids[idx])
+        # The synthetic renderer draws the forearm but no torso or head: only its elbows take part there.
+        torso = None if cap.kind == "synthetic" else body
+        occ = occlusion_by_body(rig, tris.points[idx], torso, cap.metres_per_unit, params)
+        keep = finger_mask(rej) & supported_joints(tris.inliers[idx], params.min_label_inliers)
+        hidden = self_occlusion(rig, tris.points[idx], elbows_from_body(body, tris.hands[idx]))
+        kp, w, vis = reprojected_labels(rig, tris.points[idx], occ, keep, hidden)
+        rows = grid_rows(grid, tris.frame_ids[idx])
+        img = grid.image_ids[rows]  # (n, V)
+        use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)
+        n, V = img.shape
+        fi, vi = np.nonzero(use)
+        if not len(fi):
+            continue
+        store.add_labels(img[fi, vi], kp[fi, vi], w[fi, vi], vis[fi, vi], source="bootstrap",
+                         round_index=rnd.index, triangulation_ids=[int(tris.ids[idx[f]]) for f in fi],
+                         verdict_ids=[sel[f][0].verdict_id for f in fi], created_by=created_by,
+                         hands=[int(tris.hands[idx[f]]) for f in fi])
+        total += len(fi)
+    return total
+
+
+def samples_from_labels(labels, occluded_weight: float = 1.0) -> list[Sample]:
+    """core.train samples from the store's LabelArrays. The loss mask is the label's weight (0 = missing: not
+    triangulated, rejected, outside the image, behind the body), × `occluded_weight` on labelled joints stored as
+    not visible — 1 by default: the detector learns to place hidden joints too, as T0's singles teach it
+    (core.train.load_singles). The visibility travels in `meta["visible"]`."""
+    if not occluded_weight >= 0:
+        raise ValueError(f"occluded_weight {occluded_weight}: must be a number >= 0")
+    out = []
+    for i in range(len(labels.label_ids)):
+        kp = np.where(labels.weight[i][:, None] > 0, labels.keypoints[i], np.nan)
+        if not np.isfinite(kp).any():
+            continue
+        vis = np.asarray(labels.visible[i], bool)
+        w = np.where(vis, 1.0, float(occluded_weight)) * labels.weight[i]
+        if not (w > 0).any():
+            continue
+        out.append(Sample(labels.paths[i], kp, w, hand=HANDS[int(labels.hands[i])],
+                          meta={"label_id": int(labels.label_ids[i]), "source": labels.sources[i], "visible": vis}))
+    return out
+
+
+def default_train_config(epochs: int = 4, arch: str | None = None, **kw) -> TrainConfig:
+    """Fine-tuning settings for d_{i+1} from a d_i of architecture `arch` (see `core.train_tasks`)."""
+    return train_config_for(arch, epochs=epochs, **kw)
+
+
+def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 4, out_dir: str | Path | None = None,
+                 models_dir: str | Path | None = None, config: TrainConfig | None = None,
+                 progress: Progress | None = None, eval_capture_ids: Sequence[int] | None = None,
+                 max_samples: int | None = None, blend: float | None | str = "auto"):
+    """Step e: build T_{i+1} and train d_{i+1} on T0 ∪ T_{i+1}, fine-tuning from d_i. The round is finished only
+    when training succeeded; a failure leaves it in review with the error recorded and d_i still in use.
+
+    The checkpoint goes to `out_dir` when given, else to the store's models folder (`models_dir` sets it on first
+    use: app.loop.models_home). `blend` α ∈ (0, 1]: d_{i+1} = (1 − α) · d0 + α · (d_i fine-tuned), anchored to the
+    chain's first model d0 (core.detector.blend; the fine-tuned checkpoint is kept beside it as `…-tuned.pt`); None
+    or 1: the fine-tuned network itself; "auto": the architecture's default (`BLEND_DEFAULTS`).
+
+    One finish per round at a time (a lock row in the store; a second is refused). Training images that are missing
+    or cannot be decoded are marked in the store, counted in the round's `counts` and left out."""
+    _check_epochs(config.epochs if config is not None else epochs)
+    rnd = open_round(store, round_index)
+    if rnd.status == RoundStatus.FINISHED:
+        return rnd
+    if blend == "auto":
+        blend = BLEND_DEFAULTS.get(store.get_model(int(rnd.model_in_id)).architecture or "")
+    check_blend(blend)
+    folder = Path(out_dir) if out_dir else models_home.models_dir(store, models_dir)
+    try:
+        with store_lock(store, f"round_finish:{rnd.index}", f"`round finish` of round {rnd.index}"):
+            return _finish_locked(store, rnd.index, epochs=epochs, out_dir=folder, config=config,
+                                  progress=progress, eval_capture_ids=eval_capture_ids, max_samples=max_samples,
+                                  blend=None if blend == 1 else blend)
+    except LockHeld as exc:
+        raise PipelineError(str(exc)) from None
+
+
+# Fine-tuned pretrained networks are blended with d0 (measured in docs/bootstrap.md, "Blending"); a CPM
+# trained from scratch on synthetic data has no robustness of its own to keep.
+BLEND_DEFAULTS: dict[str, float] = {"mediapipe": 0.5, "mediapipe-lite": 0.5}
+
+
+def chain_root(store: Store, model):
+    """The first model of `model`'s lineage (parent links up to d0): what blends are anchored to, so the rounds'
+    fine-tunes do not drift ever further from the pretrained weights."""
+    seen = {model.id}
+    while model.parent_id is not None and model.parent_id not in seen:
+        parent = store.get_model(int(model.parent_id))
+        if parent is None or not parent.path or parent.architecture != model.architecture:
+            break
+        seen.add(parent.id)
+        model = parent
+    return model
+
+
+def check_blend(blend) -> None:
+    if blend is not None and (isinstance(blend, bool) or not isinstance(blend, int | float)
+                              or not 0.0 < float(blend) <= 1.0):
+        raise PipelineError(f"--blend {blend}: must be a number in (0, 1] (1 = the fine-tuned network alone)")
+
+
+def _check_epochs(epochs) -> None:
+    if isinstance(epochs, bool) or not isinstance(epochs, int | np.integer) or epochs < 1:
+        raise PipelineError(f"--epochs {epochs}: must be a whole number of at least 1")
+
+
+def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: Path, config: TrainConfig | None,
+                   progress: Progress | None, eval_capture_ids: Sequence[int] | None, max_samples: int | None,
+                   blend: float | None):
+    rnd = open_round(store, round_index)
+    if rnd.status == RoundStatus.FINISHED:  # finished by another process while this one waited
+        return rnd
+    open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
+    n_labels = build_labels(store, rnd.index)
+    model_in = store.get_model(int(rnd.model_in_id))
+    labels = store.training_labels(rounds=[rnd.index], manual=True)  # T_{i+1}: the labels round i produced
+    samples, n_unreadable = _readable_samples(store, samples_from_labels(labels), labels)
+    samples = _subsample(samples, max_samples, seed=rnd.index)
+    if not samples:
+        raise PipelineError(f"round {rnd.index}: no training labels (accept some frames, or import T0)")
+    out = checkpoint_path(store, out_dir, rnd.index + 1)
+    tuned = out if blend is None else out.with_name(f"{out.stem}-tuned.pt")  # what training writes and resumes
+    anchor = chain_root(store, model_in)
+    cfg = config or default_train_config(epochs, arch=model_in.architecture)
+    store.update_round(rnd.id, status=RoundStatus.TRAINING, counts={
+        "labels": n_labels, "train_samples": len(samples), "open_candidates": len(open_c),
+        "unreadable_images": n_unreadable})
+    resume = tuned.exists() and _resumable(tuned, cfg, len(samples))
+    t0 = time.time()
+    try:
+        summary = train(samples, tuned, cfg, init=model_in.path, resume=resume, progress=_train_progress(progress),
+                        overwrite=not resume)
+        if blend is not None:
+            blend_checkpoints(anchor.path, tuned, blend, out)
+    except Exception as exc:
+        if isinstance(exc, ImageReadError):  # unreadable since the check: marked, so a rerun leaves it out
+            _mark_unreadable(store, labels, exc.path, "missing" if exc.missing else "corrupt", str(exc))
+        store.update_round(rnd.id, status=RoundStatus.REVIEW, metrics={"train_error": f"{type(exc).__name__}: {exc}"})
+        raise
+    model_out = _register_output(store, rnd, model_in, out, tuned, anchor, blend, len(samples), summary)
+    metrics: dict[str, Any] = {"train_seconds": round(time.time() - t0, 1)}
+    if eval_capture_ids:
+        metrics.update(_before_after(store, model_in, model_out, labels.image_ids, eval_capture_ids))
+    # Replaces the metrics (not merged): a train_error of an earlier failed try does not describe this round.
+    earlier = {k: v for k, v in (store.get_round(rnd.index).metrics or {}).items() if k != "train_error"}
+    return store.update_round(rnd.id, status=RoundStatus.FINISHED, model_out_id=model_out.id,
+                              metrics={**earlier, **metrics}, merge=False)
+
+
+def checkpoint_path(store: Store, folder: Path, model_index: int) -> Path:
+    """`folder/<store>-d<i>.pt` (the folder made on the way). Named after the store too: a checkpoint left by another
+    store's round in a shared folder must never be resumed as ours."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tag = store.path.stem if store.path is not None else (make_url(store.url).database or "store")
+    return folder / f"{Path(tag).stem}-d{model_index}.pt"
+
+
+def _subsample(samples: list[Sample], max_samples: int | None, seed: int) -> list[Sample]:
+    if max_samples is None or len(samples) <= max_samples:
+        return samples
+    keep = np.random.default_rng(seed).choice(len(samples), max_samples, replace=False)
+    return [samples[i] for i in np.sort(keep)]
+
+
+def _train_progress(progress: Progress | None):
+    """core.train's per-step reports as progress("train", done, total)."""
+
+    def on_train(info: dict) -> None:
+        if progress and info.get("kind") == "step":
+            total = info.get("steps", 1) * info.get("epochs", 1)
+            done = (info.get("epoch", 1) - 1) * info.get("steps", 1) + info.get("step", 0)
+            progress("train", int(done), int(max(total, 1)))
+
+    return on_train
+
+
+def _register_output(store: Store, rnd, model_in, out: Path, tuned: Path, anchor, blend: float | None,
+                     n_samples: int, summary: dict):
+    """d_{i+1} as a model row: its lineage (parent d_i, the round, the blend) and training summary."""
+    blended = {} if blend is None else {"blend": {"alpha": blend, "with": anchor.name, "tuned": str(tuned.resolve())}}
+    return store.add_model(f"{out.stem}-r{rnd.index}", path=str(out.resolve()), architecture=model_in.architecture,
+                           parent_id=model_in.id, training_set={"T0": "manual labels", "bootstrap_round": rnd.index,
+                                                                "samples": n_samples, **blended},
+                           metrics={"train": _small(summary)})
+
+
+def _before_after(store: Store, model_in, model_out, label_image_ids, capture_ids: Sequence[int]) -> dict[str, Any]:
+    """PCK of d_i and d_{i+1} on ground-truth views, on frames not used for training (T_{i+1}'s are left out)."""
+    used = _labelled_frames(store, label_image_ids, capture_ids)
+    n_left = sum(len(v) for v in used.values())
+    return {"pck_before": evaluate_on_captures(store, model_in, capture_ids, exclude_frames=used),
+            "pck_after": evaluate_on_captures(store, model_out, capture_ids, exclude_frames=used),
+            "pck_measured_on": f"ground-truth views of capture(s) {', '.join(str(c) for c in capture_ids)} without "
+                               f"the {n_left} frame(s) labelled for training"}
+
+
+def _readable_samples(store: Store, samples: list[Sample], labels) -> tuple[list[Sample], int]:
+    """The samples whose image decodes, and the number of images left out. Each missing or corrupt image is marked
+    in the store (so later label queries skip it) and warned about once, as detection does."""
+    problems: dict[str, tuple[str, str] | None] = {}
+    for s in samples:
+        path = str(s.image)
+        if path not in problems:
+            problems[path] = image_problem(path)
+            if problems[path] is not None:
+                status, why = problems[path]
+                _mark_unreadable(store, labels, path, status, f"{why} when training")
+    return [s for s in samples if problems[str(s.image)] is None], sum(p is not None for p in problems.values())
+
+
+def _mark_unreadable(store: Store, labels, path: str | None, status: str, message: str) -> None:
+    ids = {p: int(i) for p, i in zip(labels.paths, labels.image_ids, strict=True)}
+    if path is None or path not in ids:
+        return
+    log.warning("training image %s is %s (%s); left out", path, status, message)
+    store.mark_image(ids[path], status, message)
+
+
+def _resumable(out: Path, cfg: TrainConfig, n_samples: int) -> bool:
+    """Whether the checkpoint at `out` is a run of this very training set (seed and sample count); one of another
+    set (images left out since, a changed --max-samples) cannot be resumed and is trained afresh."""
+    try:
+        state = load_raw(out).get("train_state") or {}
+    except ValueError as exc:
+        log.warning("%s; training afresh", exc)
+        return False
+    n_train = len(split_indices(n_samples, cfg.val_fraction, cfg.seed)[0])
+    if state.get("seed") == cfg.seed and state.get("n_train") == n_train:
+        return True
+    log.warning("%s was trained on %s samples (seed %s), not %d (seed %d); training afresh", out,
+                state.get("n_train"), state.get("seed"), n_train, cfg.seed)
+    return False
+
+
+def _labelled_frames(store: Store, image_ids, capture_ids: Sequence[int]) -> dict[int, set[int]]:
+    """{capture id: frame numbers} of the frames whose images carry training labels."""
+    ids = {int(i) for i in np.asarray(image_ids).ravel()}
+    out: dict[int, set[int]] = {}
+    for cid in capture_ids:
+        grid = store.image_grid(int(cid))
+        hit = np.isin(grid.image_ids, list(ids)).any(axis=1)
+        out[int(cid)] = {int(n) for n in grid.frame_numbers[hit]}
+    return out
+
+
+def _small(summary: dict) -> dict:
+    return {k: v for k, v in (summary or {}).items() if isinstance(v, (int, float, str, bool)) or v is None}

@@ -1,0 +1,96 @@
+"""Where checkpoints live: the store's `models_dir` setting, so every machine that opens the store (each reviewer's,
+the trainer's) writes and finds the same models whatever folder its command ran in.
+
+The setting is a row of the store's `meta` table holding an absolute folder. It is set by
+`mvboot init --models-dir DIR`, or by the first command that trains with `--models-dir DIR`; a later `--models-dir`
+that names another folder is refused (change the setting with `init`). Without a setting, a SQLite store keeps its
+models in `models/` beside the store file; a server database (PostgreSQL) has no such place, so training there
+needs the setting.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from sqlalchemy.engine import make_url
+
+from app.loop.common import PipelineError
+from db.models import Meta
+from db.store import Store
+
+MODELS_DIR_KEY = "models_dir"
+
+
+def stored_models_dir(store: Store) -> Path | None:
+    """The store's `models_dir` setting, or None when it has none."""
+    with store.session() as s:
+        row = s.get(Meta, MODELS_DIR_KEY)
+        return Path(row.value) if row is not None and row.value else None
+
+
+def set_models_dir(store: Store, directory: str | os.PathLike) -> Path:
+    """Record `directory` (made absolute against the current folder) as the store's models folder."""
+    folder = _absolute_folder(directory)
+    with store.session(write=True) as s:
+        row = s.get(Meta, MODELS_DIR_KEY)
+        if row is None:
+            s.add(Meta(key=MODELS_DIR_KEY, value=str(folder)))
+        else:
+            row.value = str(folder)
+    return folder
+
+
+def default_models_dir(store: Store) -> Path | None:
+    """`models/` beside a SQLite store file; None for a store without a file (a server, or in memory)."""
+    return store.path.resolve().parent / "models" if store.path is not None else None
+
+
+def models_dir(store: Store, requested: str | os.PathLike | None = None) -> Path:
+    """The folder new checkpoints go to: the store's setting, else `requested` (recorded as the setting: its first
+    use), else the default beside a SQLite file. PipelineError when `requested` contradicts the setting or a server
+    store has neither."""
+    stored = stored_models_dir(store)
+    if requested is not None:
+        folder = _absolute_folder(requested)
+        if stored is not None and stored != folder:
+            raise PipelineError(f"--models-dir {requested}: this store keeps its models in {stored}; to move them, "
+                                f"run `mvboot init --models-dir {folder}`")
+        return stored or set_models_dir(store, folder)
+    if stored is not None:
+        return stored
+    default = default_models_dir(store)
+    if default is None:
+        raise PipelineError(f"{_shown(store.url)}: this store has no models folder: run `mvboot init --models-dir "
+                            "DIR` once, with a folder every machine that opens the store can reach")
+    return default
+
+
+def known_models_dir(store: Store) -> Path | None:
+    """The models folder when one is known (the setting or the SQLite default), for finding models by file name."""
+    return stored_models_dir(store) or default_models_dir(store)
+
+
+def checkpoint_file(store: Store, spec: str) -> Path:
+    """The file a `--model` path names: as given (relative to the current folder) when it exists there, else a
+    relative path inside the store's models folder when it exists there, else as given."""
+    path = Path(spec).expanduser()
+    if path.is_file() or path.is_absolute():
+        return path
+    home = known_models_dir(store)
+    return home / path if home is not None and (home / path).is_file() else path
+
+
+def _shown(url: str) -> str:
+    """The store's URL as it may be printed (no password)."""
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def _absolute_folder(directory: str | os.PathLike) -> Path:
+    text = str(directory)
+    if not text.strip():
+        raise PipelineError("--models-dir: give a folder")
+    folder = Path(text).expanduser().resolve()
+    if folder.exists() and not folder.is_dir():
+        raise PipelineError(f"--models-dir {directory}: {folder} is a file, not a folder")
+    return folder

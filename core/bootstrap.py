@@ -24,12 +24,11 @@ import numpy as np
 from core.camera import Rig
 from core.crop import hand_center_from_arm, metric_boxes
 from core.finger_checks import FingerFlags, check_fingers
+from core.progress import Progress
 from core.reprojection import mean_error, pixel_distance, reprojection_error
 from core.segments import segment_closest
 from core.skeleton import BONES, FINGERS, NUM_KEYPOINTS, bones_over_limit
 from core.triangulate import Triangulation, triangulate
-
-Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
 # Panoptic coco19 joint indices.
 COCO19 = {"neck": 0, "nose": 1, "body_center": 2, "l_shoulder": 3, "l_elbow": 4, "l_wrist": 5, "l_hip": 6,

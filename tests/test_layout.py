@@ -88,6 +88,17 @@ def test_the_loop_never_imports_the_commands():
     assert not bad, "\n".join(bad)
 
 
+def test_a_command_imports_no_other_command():
+    """Commands share only app.commands.common (flag types, --db, progress); what two commands both need lives in
+    the loop, the UI or core."""
+    graph = import_graph()
+    shared = {"app.commands", "app.commands.common"}
+    bad = sorted(f"{m} imports {sorted(d for d in deps if d.startswith('app.commands.') and d not in shared)}"
+                 for m, deps in graph.items() if m.startswith("app.commands.") and m not in shared
+                 and any(d.startswith("app.commands.") and d not in shared for d in deps))
+    assert not bad, "\n".join(bad)
+
+
 def test_the_checks_see_circles_and_forbidden_imports(tmp_path):
     """The graph and the circle search on a small tree: a function-level import closes a circle, a relative import
     counts, and a core module importing db is seen."""

@@ -149,7 +149,7 @@ def cmd_demo(args) -> int:
         step(5, f"ready in {out['seconds']:.1f} s (--no-serve): `mvboot serve --db {out['dir'] / 'mvboot.db'}`", t0)
         out["store"].close()
         return 0
-    from app.commands.serve import serve
+    from app.ui.launch import serve
 
     step(5, f"serving the UI (queue ready in {out['seconds']:.1f} s)", t0)
     serve(out["store"], args.host, args.port, epochs=args.epochs)

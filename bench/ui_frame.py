@@ -1,6 +1,6 @@
 """Server-side preparation of the next Verify frame for V = 31 views (target ≤ 50 ms), against a naive baseline.
 
-    .venv/bin/python bench/ui_frame.py [--views 31] [--frames 8] [--dir /tmp/mvboot-bench-ui] [--browser]
+    .venv/bin/python bench/ui_frame.py [--views 31] [--frames 8] [--dir runs/bench-ui] [--browser]
         [--screenshot docs/img]
 
 Measured per frame, same process, same candidates:
@@ -46,7 +46,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--width", type=int, default=480)
     ap.add_argument("--height", type=int, default=360)
-    ap.add_argument("--dir", default="/tmp/mvboot-bench-ui")
+    ap.add_argument("--dir", default="runs/bench-ui")
     ap.add_argument("--browser", action="store_true", help="also measure key -> frame in headless chromium")
     ap.add_argument("--screenshot", default=None, metavar="DIR",
                     help="folder for the docs' UI pictures (Verify, enlarged view, Dashboard, Annotate)")

@@ -1,6 +1,6 @@
 """Import a CMU Panoptic capture directory (or a core/synth capture in the same layout) into the store.
 
-Layout (shared/notes/panoptic-formats.md, docs/conventions.md):
+Layout (the Panoptic toolbox's, https://github.com/CMU-Perceptual-Computing-Lab/panoptic-toolbox; docs/conventions.md):
     calibration_<seq>.json
     hdImgs/{PP_NN}/{PP_NN}_{frame:08d}.jpg
     hdHand3d/handRecon3D_hd{frame:08d}.json               (optional)

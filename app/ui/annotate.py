@@ -1,7 +1,7 @@
 """The Annotate view of one browser: click the 21 keypoints of a hand on an image (T0 labels, source 'manual').
 
 The image is a scene image; viser reports a click in the scene as a ray, so the pixel is the ray's intersection with
-the image plane (shared/notes/viser.md §2). Images are chosen from the store by id (never by a browser-sent path).
+the image plane. Images are chosen from the store by id (never by a browser-sent path).
 
 Every action (a click, a key, a button, a joint picked in the list, loading, saving) runs on one worker in the order
 it arrived, so a click always sets the joint the panel named when it was made. Clicks are taken on viser's event loop

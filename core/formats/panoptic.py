@@ -6,7 +6,8 @@
         "left_hand": {...}}]}
 
 (the Panoptic toolbox's hand format,
-https://github.com/CMU-Perceptual-Computing-Lab/panoptic-toolbox; read back by `db.panoptic.read_hand_file`.) Missing joints are written as 0
+https://github.com/CMU-Perceptual-Computing-Lab/panoptic-toolbox; read back by `db.panoptic.read_hand_file`.)
+Missing joints are written as 0
 coordinates with averageScore 0, empty visibility and an extra `validity` list of 0/1 (Panoptic's
 `m_bValid`), so `mean(averageScore) < 0.001` loaders drop wholly missing hands. A hand missing in every joint of
 a frame is left out of the person.

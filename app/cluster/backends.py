@@ -1,0 +1,103 @@
+"""Detection backends: where the chunks of a detection pass run (in this process, or on Ray actors), and the grid
+methods the loop's `detect_capture` calls in place of its in-process `detect_frames`.
+
+A backend takes `WorkItems` and yields `(indices, Detections)` chunk by chunk as they finish (any order); the driver
+alone writes to the store.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterator
+
+import numpy as np
+
+from app.cluster.work import BATCH, Detections, DetectorSpec, DetectWorker, WorkItems, split
+from core.skeleton import HANDS, NUM_KEYPOINTS
+from db.store import Store
+
+log = logging.getLogger("mvboot.cluster")
+
+
+class DetectionBackend:
+    """Where chunks run: subclasses yield `(indices into items, their Detections)` per finished chunk from `run`
+    (every item once, any order). The loop's `detect_capture` calls `detect_frames` and `frames_per_call`."""
+
+    workers: int
+    chunk: int
+
+    def run(self, items: WorkItems) -> Iterator[tuple[np.ndarray, Detections]]:
+        raise NotImplementedError
+
+    def frames_per_call(self, views: int) -> int:
+        """Frames of body boxes to hand over at once: about two chunks per worker, so every worker is busy."""
+        return max(1, math.ceil(2 * self.workers * self.chunk / max(1, views)))
+
+    def detect_frames(self, store: Store, grid, rows: np.ndarray, boxes: np.ndarray, hand: str
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As the loop's in-process `detect_frames`: keypoints (b, V, P, 2), confidences (b, V, P) and done (b, V)
+        for grid rows `rows` with boxes `(b, V, 3)`; images no worker could read are marked corrupt in the store
+        (and in `grid`)."""
+        b, V = boxes.shape[:2]
+        kp = np.full((b, V, NUM_KEYPOINTS, 2), np.nan)
+        cf = np.zeros((b, V, NUM_KEYPOINTS))
+        done = np.zeros((b, V), bool)
+        items, cells = grid_items(grid, rows, boxes, hand)
+        for idx, part in self.run(items):
+            f, v = cells[idx, 0], cells[idx, 1]
+            kp[f, v], cf[f, v], done[f, v] = part.keypoints, part.confidence, part.detected
+            for i in np.flatnonzero(part.unreadable):
+                _mark_unreadable(store, grid, int(rows[f[i]]), int(v[i]))
+        return kp, cf, done
+
+    def close(self) -> None:
+        """Release the workers (and the Ray connection this backend opened)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class LocalBackend(DetectionBackend):
+    """The chunks in this process, one after another, on one `DetectWorker` (the reference the Ray backend equals)."""
+
+    workers = 1
+
+    def __init__(self, spec: DetectorSpec, chunk: int = BATCH):
+        self.chunk = chunk
+        self.worker = DetectWorker(spec)
+        _, error = self.worker.ready()
+        if error is not None:
+            raise error
+
+    def run(self, items: WorkItems) -> Iterator[tuple[np.ndarray, Detections]]:
+        for idx in split(len(items), 1, self.chunk):
+            yield idx, self.worker.run(items.take(idx))
+
+
+def detect_all(backend: DetectionBackend, items: WorkItems) -> Detections:
+    """Every item's detections, in item order."""
+    out = Detections.empty(len(items))
+    for idx, part in backend.run(items):
+        out.put(idx, part)
+    return out
+
+
+def grid_items(grid, rows: np.ndarray, boxes: np.ndarray, hand: str) -> tuple[WorkItems, np.ndarray]:
+    """The work items of grid rows `rows` with boxes `(b, V, 3)` (NaN: none), and their (frame, view) cells
+    `(N, 2)` into the boxes' axes; images the store holds as not ok are left out."""
+    usable = np.isfinite(boxes).all(axis=-1) & grid.ok[rows]
+    cells = np.argwhere(usable)
+    f, v = cells[:, 0], cells[:, 1]
+    paths = [grid.paths[int(rows[a])][int(b)] for a, b in cells]
+    items = WorkItems.of(grid.image_ids[rows[f], v], paths, boxes[f, v], HANDS.index(hand))
+    return items, cells
+
+
+def _mark_unreadable(store: Store, grid, row: int, view: int) -> None:
+    log.warning("image %s is missing or corrupt; skipped", grid.paths[row][view])
+    store.mark_image(int(grid.image_ids[row, view]), "corrupt", "could not be decoded when detecting")
+    grid.ok[row, view] = False

@@ -21,7 +21,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app import pipeline  # noqa: E402
+from app.loop.detect import detect_capture  # noqa: E402
+from app.loop.detectors import resolve_model  # noqa: E402
 from core.bootstrap import (  # noqa: E402
     BootstrapParams,
     finger_mask,
@@ -53,21 +54,21 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def prepare(work: Path, preset: str, frames: int | None, model: str):
-    """The capture rendered, imported and detected with `model` (all reused when present)."""
+def prepare(work: Path, preset: str, overrides: dict, model: str):
+    """The capture rendered (the preset's settings with `overrides`: frames, seed, rig), imported and detected with
+    `model` (all reused when present)."""
     spec = dict(PRESETS[preset]["capture"])
-    if frames:
-        spec["frames"] = int(frames)
+    spec.update({k: v for k, v in overrides.items() if v is not None})
     cap = work / "capture"
     if not (cap / "meta.json").exists():
         log(f"rendering {spec['rig']} × {spec['frames']} frames at {spec['width']}x{spec['height']}")
         write_capture(cap, force=True, **spec)
     store = Store(work / "ff.db")
     cid = import_panoptic(store, cap).capture_id
-    model_row = pipeline.resolve_model(store, model)
+    model_row = resolve_model(store, model)
     p = BootstrapParams.from_dict(PRESETS[preset]["params"])
     t = time.time()
-    n = pipeline.detect_capture(store, model_row, cid, p)
+    n = detect_capture(store, model_row, cid, p)
     if n:
         log(f"detected {n} views in {time.time() - t:.0f} s")
     return store, cid, model_row, p
@@ -128,18 +129,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", choices=tuple(PRESETS), default="demo")
     ap.add_argument("--frames", type=int, default=None, help="frames to render (default: the preset's)")
+    ap.add_argument("--seed", type=int, default=None, help="capture seed (default: the preset's)")
+    ap.add_argument("--rig", default=None, help="rig preset (core.synth.rigs; default: the preset's)")
     ap.add_argument("--model", default="mediapipe", help="d0: mediapipe (default), or a checkpoint (static/d0.pt)")
     ap.add_argument("--work", default=None, help="folder for the capture and the store (default /tmp/mvboot-ff-*)")
     args = ap.parse_args()
     work = Path(args.work or f"/tmp/mvboot-ff-{args.preset}")
     work.mkdir(parents=True, exist_ok=True)
-    store, cid, model_row, p = prepare(work, args.preset, args.frames, args.model)
+    overrides = {"frames": args.frames, "seed": args.seed, "rig": args.rig}
+    store, cid, model_row, p = prepare(work, args.preset, overrides, args.model)
     rig = store.rig(cid)
     cap = store.get_capture(cid)
     det = store.get_detections(cid, model_row.id)
     t = time.time()
     res = triangulate_and_rank(det.keypoints.astype(np.float64), det.confidence.astype(np.float64), rig,
-                               det.frame_numbers, p, float(cap.unit_m or 0.01))
+                               det.frame_numbers, p, cap.metres_per_unit)
     log(f"triangulated and filtered {len(det.frame_ids)} frames in {time.time() - t:.1f} s")
     gt = store.get_gt_hands2d(cid)
     gt2d = gt["points"][:, :, 0].astype(np.float64)

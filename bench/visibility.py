@@ -6,7 +6,9 @@ the renderer's depth test (gt/hands2d.npz `visible`, which includes `in_image`).
 the work folder and reused:
 
 - demo: the `mvboot demo` capture (dome31, 60 frames, 320×240, seed 0);
-- bench: the shadow-mode bench's bootstrap capture (bench/bootstrap.py: dome31, 150 frames, 320×240, seed 11).
+- bench: the shadow-mode bench's bootstrap capture (bench/bootstrap.py: dome31, 150 frames, 320×240, seed 11);
+- seed23: a third capture (dome31, 60 frames, 320×240, seed 23), kept out of every choice of the model's
+  parameters, to show the numbers hold on a capture nothing was tuned on.
 
 Three sources of 3D hands:
 
@@ -44,7 +46,8 @@ from core.synth.capture import write_capture  # noqa: E402
 from core.triangulate import triangulate  # noqa: E402
 from core.visibility import agreement, elbows_from_body, joint_visibility  # noqa: E402
 
-CAPTURES = {"demo": {"frames": 60, "seed": 0}, "bench": {"frames": 150, "seed": 11}}
+CAPTURES = {"demo": {"frames": 60, "seed": 0}, "bench": {"frames": 150, "seed": 11},
+            "seed23": {"frames": 60, "seed": 23}}
 
 
 def log(msg: str) -> None:
@@ -128,7 +131,9 @@ def run_truth(folder: Path, name: str, args) -> list[str]:
 
 
 def run_d0(folder: Path, name: str, args) -> list[str]:
-    from app import pipeline
+    from app.loop.finish import build_labels
+    from app.loop.review import auto_review
+    from app.loop.start import start_round
     from db.panoptic import import_panoptic
     from db.store import Store
 
@@ -136,10 +141,10 @@ def run_d0(folder: Path, name: str, args) -> list[str]:
     store = Store(Path(args.work) / f"{name}-d0.db")
     cid = import_panoptic(store, folder).capture_id
     log(f"{name}: round 0 with {args.model} (detect every view, triangulate, queue)")
-    rnd = pipeline.start_round(store, model=args.model, capture_ids=[cid],
+    rnd = start_round(store, model=args.model, capture_ids=[cid],
                                params={"window": 2, "n_best": 40, "sigma": 4.0, "min_avg_inliers": 5.0})
-    pipeline.auto_review(store, rnd.index)
-    n = pipeline.build_labels(store, rnd.index)
+    auto_review(store, rnd.index)
+    n = build_labels(store, rnd.index)
     labels = store.training_labels(rounds=[rnd.index], manual=False)
     gt = store.get_gt_hands2d(cid)
     grid = store.image_grid(cid)
@@ -168,13 +173,15 @@ def run_d0(folder: Path, name: str, args) -> list[str]:
 def compare_occluded_weights(store, cid: int, rnd, labels, args) -> str:
     """Fine-tune d0 on the round's labels once per occluded-joint weight and score each model on the capture's
     frames without labels: PCK@0.1 of the hand length on joints the truth shows and on those it hides."""
-    from app import pipeline, shadow
+    from app.loop.detectors import load_detector, resolve_model
+    from app.loop.finish import default_train_config, samples_from_labels
+    from app.loop.shadow import gt_samples
     from core.evaluate import evaluate_detector
     from core.train import train
 
     labelled = {int(f) for f in np.asarray(store.image_grid(cid).frame_numbers)[
         np.isin(store.image_grid(cid).image_ids, labels.image_ids).any(axis=1)]}
-    test = [s for s in shadow.gt_samples(store, cid, stride=args.eval_stride) if s.meta["frame"] not in labelled]
+    test = [s for s in gt_samples(store, cid, stride=args.eval_stride) if s.meta["frame"] not in labelled]
     gt = store.get_gt_hands2d(cid)
     grid = store.image_grid(cid)
     rows = {int(n): i for i, n in enumerate(grid.frame_numbers)}
@@ -189,15 +196,15 @@ def compare_occluded_weights(store, cid: int, rnd, labels, args) -> str:
         model = d0
         share = "–"
         if w is not None:
-            samples = pipeline.samples_from_labels(labels, occluded_weight=w)
+            samples = samples_from_labels(labels, occluded_weight=w)
             ws = np.concatenate([s.weights for s in samples])
             share = f"{100 * np.mean(ws > 0):.0f} %"
             ckpt = Path(args.work) / f"occluded-weight-{w:g}.pt"
             log(f"fine-tuning d0 for {args.epochs} epochs on {len(samples)} labels, occluded weight {w:g}")
-            train(samples, ckpt, pipeline.default_train_config(args.epochs, arch=d0.architecture), init=d0.path,
+            train(samples, ckpt, default_train_config(args.epochs, arch=d0.architecture), init=d0.path,
                   overwrite=True)
-            model = pipeline.resolve_model(store, str(ckpt))
-        pred, _ = evaluate_detector(pipeline.load_detector(model), test)
+            model = resolve_model(store, str(ckpt))
+        pred, _ = evaluate_detector(load_detector(model), test)
         ok = np.linalg.norm(pred - truth, axis=-1) / norm[:, None] <= 0.1
         seen = np.isfinite(truth).all(-1)
         out.append(f"| {tag} | {share} | {ok[seen & shown].mean():.3f} | {ok[seen & ~shown].mean():.3f} | "
@@ -209,7 +216,7 @@ def compare_occluded_weights(store, cid: int, rnd, labels, args) -> str:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", required=True, help="folder for the rendered captures (reused) and stores")
-    ap.add_argument("--capture", choices=("demo", "bench", "both"), default="both")
+    ap.add_argument("--capture", choices=(*CAPTURES, "both"), default="both", help="both: demo and bench")
     ap.add_argument("--source", choices=("noise", "truth", "d0"), default="noise")
     ap.add_argument("--rig", default="dome31")
     ap.add_argument("--resolution", default="320x240")

@@ -17,6 +17,9 @@ limits. What such a chain looks like in 3D, and what these checks catch:
 - thumb_through_finger: the thumb closer to another finger's bones than half the width of the two (a thumb drawn
   extended through the curled fingers while the real one is tucked away); thumb tip on fingertip (a pinch) does not
   count.
+- bone_too_long: a phalanx half again as long as the longest such bone of a hand this size in the anthropometric
+  tables, the size taken from the palm and from the hand's own phalanges (a tucked thumb whose tip is drawn out on
+  the index finger).
 
 Every threshold is relative to the hand's own palm length (the median wrist → knuckle distance), so other rigs,
 world units and hand sizes need no tuning. Shapes: F frames, P = 21 keypoints in core.skeleton order.
@@ -31,10 +34,15 @@ from typing import Any
 import numpy as np
 
 from core.skeleton import FINGER_NAMES, FINGERS
+from core.synth.hand import BONE_FRACTION_RANGE  # anthropometric bone lengths, × hand length
 
-FINGER_CHECKS = ("collapsed", "through_palm", "bent_backwards", "thumb_through_finger")
+FINGER_CHECKS = ("collapsed", "through_palm", "bent_backwards", "thumb_through_finger", "bone_too_long")
 KNUCKLES = (5, 9, 13, 17)  # index..little MCPs: with the wrist, the palm
 _CHAINS = np.array(FINGERS)  # (5, 4) keypoints of each finger, base to tip
+_BONE_RANGE = BONE_FRACTION_RANGE.reshape(5, 4, 2)  # (finger, wrist → base and the three phalanges, lo/hi)
+# The longest phalanges (5, 3) in palm lengths: hand-length fractions over the median wrist → MCP fraction.
+LONGEST_PHALANX = _BONE_RANGE[:, 1:, 1] / np.median(_BONE_RANGE[1:, 0].mean(-1))
+PHALANX_NAMES = (("CMC → MCP", "MCP → IP", "IP → tip"),) + (("MCP → PIP", "PIP → DIP", "DIP → tip"),) * 4
 
 
 @dataclass(frozen=True)
@@ -67,6 +75,9 @@ class FingerCheckParams:
     max_bend_deg: tuple[float, float, float] = (130.0, 150.0, 125.0)
     # The thumb's MCP and IP (limits ≈ 60 and 85 degrees, plus room for noise).
     max_thumb_bend_deg: tuple[float, float] = (85.0, 100.0)
+    # A phalanx longer than this × the longest such bone of a hand this size (anthropometric tables) is not a
+    # bone: 99 % of MediaPipe's triangulated right fingers stay within 1.12 ×, noise on a 2 cm fingertip included.
+    max_phalanx_ratio: float = 1.5
 
 
 @dataclass
@@ -290,6 +301,35 @@ def thumb_through_fingers(points3d: np.ndarray, params: FingerCheckParams = Fing
     return flagged, np.where(hit, nearest + 1, -1), dist
 
 
+def long_phalanges(points3d: np.ndarray, params: FingerCheckParams = FingerCheckParams()
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fingers with a phalanx longer than `max_phalanx_ratio` × the longest such bone of a hand this size. The
+    hand's size is taken twice, from its palm (LONGEST_PHALANX) and from the median of its own phalanges against
+    their anthropometric means; a bone counts as too long only against both, so a misplaced wrist (a short palm)
+    or one long finger does not make every bone look too long. Returns flagged (F, 5), the longest bone relative
+    to its limit (F, 5; the smaller of the two; NaN where no bone is known) and which bone it is (F, 5; 0..2)."""
+    P = np.asarray(points3d, np.float64)
+    chains = P[:, _CHAINS]  # (F, 5, 4, 3)
+    length = np.linalg.norm(np.diff(chains, axis=2), axis=-1)  # (F, 5, 3) world units
+    by_palm = length / palm_lengths(P)[:, None, None] / LONGEST_PHALANX
+    typical = _BONE_RANGE[:, 1:].mean(-1)  # (5, 3) mean phalanx lengths, × hand length
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # hands without any phalanx: NaN
+        hand = np.nanmedian((length / typical).reshape(len(P), 15), axis=1)  # (F,) hand length from its bones
+    by_bones = length / (hand[:, None, None] * _BONE_RANGE[:, 1:, 1])
+    ratio = np.minimum(by_palm, by_bones)  # NaN where either is unknown
+    known = np.isfinite(ratio)
+    worst = np.argmax(np.where(known, ratio, -np.inf), axis=-1)
+    top = np.take_along_axis(ratio, worst[..., None], -1)[..., 0]
+    flagged = known.any(-1) & (np.nan_to_num(top, nan=0.0) > params.max_phalanx_ratio)
+    return flagged, np.where(known.any(-1), top, np.nan), worst
+
+
+def _add_reason(reasons: list[dict[str, str]], f: int, name: str, text: str) -> None:
+    """Adds `text` to finger `name`'s reason in frame f (joined with "; " when another check flagged it too)."""
+    reasons[f][name] = f"{reasons[f][name]}; {text}" if name in reasons[f] else text
+
+
 def check_fingers(points3d: np.ndarray, params: FingerCheckParams = FingerCheckParams()) -> FingerFlags:
     """Every per-finger check on triangulated hands (F, 21, 3), vectorised over frames, with readable reasons."""
     P = np.asarray(points3d, np.float64)
@@ -298,23 +338,25 @@ def check_fingers(points3d: np.ndarray, params: FingerCheckParams = FingerCheckP
     palm, depth = through_palm_fingers(P, params)
     bent, joint = bent_backwards_fingers(P, params)
     thumb, through, t_dist = thumb_through_fingers(P, params)
-    by_check = {"collapsed": col, "through_palm": palm, "bent_backwards": bent, "thumb_through_finger": thumb}
+    long, ratio, bone = long_phalanges(P, params)
+    by_check = {"collapsed": col, "through_palm": palm, "bent_backwards": bent, "thumb_through_finger": thumb,
+                "bone_too_long": long}
     reasons: list[dict[str, str]] = [{} for _ in range(F)]
     for f, i in zip(*np.nonzero(col), strict=True):
         reasons[f][FINGER_NAMES[i]] = (f"lies on the {FINGER_NAMES[onto[f, i]]} finger (within "
                                        f"{params.collapse_distance:g} palm lengths along {share[f, i] * 100:.0f} % "
                                        "of both)")
     for f, i in zip(*np.nonzero(palm), strict=True):
-        text = f"passes through the palm ({depth[f, i]:.2f} palm lengths from its plane, over the palm)"
-        name = FINGER_NAMES[i]
-        reasons[f][name] = f"{reasons[f][name]}; {text}" if name in reasons[f] else text
+        _add_reason(reasons, f, FINGER_NAMES[i],
+                    f"passes through the palm ({depth[f, i]:.2f} palm lengths from its plane, over the palm)")
     for f, i in zip(*np.nonzero(bent), strict=True):
-        text = f"bends the wrong way at its {(('CMC', 'MCP', 'IP') if i == 0 else ('MCP', 'PIP', 'DIP'))[joint[f, i]]}"
-        name = FINGER_NAMES[i]
-        reasons[f][name] = f"{reasons[f][name]}; {text}" if name in reasons[f] else text
+        joints = ("CMC", "MCP", "IP") if i == 0 else ("MCP", "PIP", "DIP")
+        _add_reason(reasons, f, FINGER_NAMES[i], f"bends the wrong way at its {joints[joint[f, i]]}")
     for f in np.flatnonzero(thumb[:, 0]):
-        text = (f"passes through the {FINGER_NAMES[through[f]]} finger ({t_dist[f]:.2f} palm lengths from its "
-                "bones)")
-        reasons[f]["thumb"] = f"{reasons[f]['thumb']}; {text}" if "thumb" in reasons[f] else text
+        _add_reason(reasons, f, "thumb", f"passes through the {FINGER_NAMES[through[f]]} finger ({t_dist[f]:.2f} "
+                    "palm lengths from its bones)")
+    for f, i in zip(*np.nonzero(long), strict=True):
+        _add_reason(reasons, f, FINGER_NAMES[i], f"its {PHALANX_NAMES[i][bone[f, i]]} bone is {ratio[f, i]:.1f} × "
+                    "the longest such bone of a hand this size")
     flagged = np.logical_or.reduce([by_check[k] for k in FINGER_CHECKS])
     return FingerFlags(flagged=flagged, by_check=by_check, reasons=reasons)

@@ -6,9 +6,11 @@ import warnings
 import numpy as np
 import pytest
 
-from app import pipeline
+from app.loop.finish import build_labels
+from app.loop.review import auto_review
+from app.loop.start import start_round
 from core.bootstrap import BootstrapParams, filter_frames
-from core.finger_checks import check_fingers, collapsed_fingers, through_palm_fingers
+from core.finger_checks import check_fingers, collapsed_fingers, long_phalanges, through_palm_fingers
 from core.skeleton import FINGER_NAMES, FINGERS
 from core.synth.capture import write_capture
 from core.synth.hand import POSE_NAMES, HandShape, forward_kinematics, sample_pose
@@ -195,6 +197,28 @@ def test_a_thumb_drawn_through_the_curled_fingers_is_flagged_but_a_pinch_is_not(
         assert check_fingers(pinches).by_check["thumb_through_finger"][:, THUMB].mean() <= 0.05
 
 
+def test_a_bone_drawn_too_long_is_flagged():
+    """A tucked thumb whose tip the detector draws out on the extended fingers (its last bone twice as long), or an
+    index fingertip drawn 2.5 × as far from its DIP: flagged as bone_too_long, naming the bone; bones within
+    anthropometric ranges, noisy or scaled to a child's hand, are not."""
+    P = hands(60, seed=12)
+    Q = P.copy()
+    Q[:, 4] = P[:, 3] + 2.0 * (P[:, 4] - P[:, 3])
+    Q[:, 8] = P[:, 7] + 2.5 * (P[:, 8] - P[:, 7])
+    flags = check_fingers(Q)
+    assert flags.by_check["bone_too_long"][:, [THUMB, INDEX]].all()
+    assert all("its IP → tip bone is" in r["thumb"] and "its DIP → tip bone is" in r["index"] for r in flags.reasons)
+    assert not flags.by_check["bone_too_long"][:, [MIDDLE, RING, LITTLE]].any()
+    _, ratio, bone = long_phalanges(Q)
+    assert (ratio[:, THUMB] > 1.5).all() and (bone[:, [THUMB, INDEX]] == 2).all()
+    for units_per_cm in (0.01, 0.6):
+        assert not long_phalanges(hands(300, seed=13, units_per_cm=units_per_cm, noise_cm=0.25))[0].any()
+    # a wrist triangulated 40 % of the way towards the knuckles shortens the palm, not every bone
+    short_palm = P.copy()
+    short_palm[:, 0] += 0.4 * (P[:, 9] - P[:, 0])
+    assert not long_phalanges(short_palm)[0].any()
+
+
 def test_thresholds_are_relative_to_the_hand():
     """The same wrong hand in centimetres, metres, or scaled to a child's hand: the same flags."""
     P = np.array([lay_along(h, LITTLE, INDEX) for h in hands(10, seed=6, pose="point")])
@@ -246,16 +270,16 @@ def test_auto_review_rejects_the_flagged_finger_and_its_labels_drop_it(capture, 
         kp = store.rig(cid).project(X) + np.random.default_rng(0).normal(0, 0.5, gt["points"][:, :, 0].shape)
         conf = np.where(gt["in_image"][:, :, 0], 0.9, 0.05)
         store.bulk_add_detections(model.id, grid.image_ids.ravel(), kp.reshape(-1, 21, 2), conf.reshape(-1, 21))
-        rnd = pipeline.start_round(store, model=model.id, params={"window": 1, "n_best": 8, "min_avg_inliers": 3})
+        rnd = start_round(store, model=model.id, params={"window": 1, "n_best": 8, "min_avg_inliers": 3})
         tris = store.get_triangulations(rnd.id)
         recs = [r["fingers"] for r, ok in zip(tris.filters, tris.passed, strict=True) if ok]
         assert recs and all(set(r["flagged"]) == {"little"} for r in recs)
-        out = pipeline.auto_review(store)
+        out = auto_review(store)
         assert out["accepted"] == len(store.candidates(rnd.id)) > 0 and out["fingers_rejected"] == out["accepted"]
         vs = store.effective_verdicts(rnd.id)
         assert all(set(v.rejected_fingers) == {"little"} and "lies on the index" in v.rejected_fingers["little"]
                    for v in vs)
-        assert pipeline.build_labels(store) > 0
+        assert build_labels(store) > 0
         labels = store.training_labels(rounds=[0], manual=False)
         assert (labels.weight[:, list(FINGERS[LITTLE])] == 0).all()
         assert (labels.weight[:, list(FINGERS[INDEX])] > 0).any()

@@ -6,7 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from app import pipeline
+from app.loop.finish import build_labels, samples_from_labels
+from app.loop.review import auto_review
+from app.loop.start import start_round
 from core.bootstrap import reprojected_labels
 from core.camera import Camera, Rig, intrinsics, look_at
 from core.formats.coco import visibility_flags
@@ -88,9 +90,9 @@ def labelled_round(tmp_path_factory):
     kp = np.where(np.isfinite(pts), pts + rng.normal(0, 0.8, pts.shape), 0.0)
     conf = np.where(gt["in_image"][:, :, 0], 0.9, 0.05)
     store.bulk_add_detections(model.id, grid.image_ids.ravel(), kp.reshape(-1, 21, 2), conf.reshape(-1, 21))
-    rnd = pipeline.start_round(store, model=model.id, params={"window": 1, "n_best": 8, "min_avg_inliers": 3})
-    pipeline.auto_review(store, rnd.index)
-    assert pipeline.build_labels(store, rnd.index) > 0
+    rnd = start_round(store, model=model.id, params={"window": 1, "n_best": 8, "min_avg_inliers": 3})
+    auto_review(store, rnd.index)
+    assert build_labels(store, rnd.index) > 0
     labels = store.training_labels(rounds=[rnd.index], manual=False)
     pos = {int(i): fv for fv, i in np.ndenumerate(grid.image_ids) if i >= 0}
     fv = np.array([pos[int(i)] for i in labels.image_ids])
@@ -120,14 +122,14 @@ def test_coco_export_writes_hidden_joints_as_v1(labelled_round):
 
 def test_training_keeps_hidden_joints_weighted_and_carries_visibility(labelled_round):
     _, _, _, labels = labelled_round
-    samples = pipeline.samples_from_labels(labels)
+    samples = samples_from_labels(labels)
     w = np.stack([s.weights for s in samples])
     vis = np.stack([s.meta["visible"] for s in samples])
     np.testing.assert_array_equal(vis, labels.visible)
     assert (~vis & (labels.weight > 0)).sum() > 100  # hidden labelled joints to learn from
     np.testing.assert_array_equal(w > 0, labels.weight > 0)  # missing labels (weight 0) stay out of the loss
     assert (w[~vis & (labels.weight > 0)] == 1).all()  # hidden joints are still learnt (the default)
-    half = np.stack([s.weights for s in pipeline.samples_from_labels(labels, occluded_weight=0.25)])
+    half = np.stack([s.weights for s in samples_from_labels(labels, occluded_weight=0.25)])
     np.testing.assert_allclose(half, np.where(labels.visible, 1.0, 0.25) * labels.weight)
     with pytest.raises(ValueError, match="occluded_weight"):
-        pipeline.samples_from_labels(labels, occluded_weight=-1)
+        samples_from_labels(labels, occluded_weight=-1)

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 from sqlalchemy import create_engine, text
 
+from core.triangulate import Triangulation
 from db.models import SCHEMA_VERSION, RoundStatus
 from db.panoptic import import_panoptic
-from db.store import LeaseError, SchemaVersionError, Store, StoreError, resolve_url
+from db.store import LeaseError, SchemaVersionError, Store, StoredTriangulations, StoreError, resolve_url
 from tests.postgres import table_rows
 from tests.test_db_import import make_panoptic
 
@@ -149,19 +150,75 @@ def test_bulk_detection_speed(tmp_path, db_url):
     assert t_insert < 5.0 and t_read < 5.0
 
 
+def _hands3d(n: int, V: int, seed: int = 0) -> Triangulation:
+    """A core Triangulation of n rows as `triangulate` returns one: failed joints NaN, errors float32-exact (the
+    store keeps them as float32), residuals NaN where a view has no detection."""
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(n, 21, 3))
+    pts[0, 5] = np.nan
+    inl = rng.random((n, V, 21)) > 0.3
+    inl[0, :, 5] = False
+    err = rng.random((n, 21)).astype(np.float32).astype(np.float64)
+    err[0, 5] = np.nan
+    res = rng.random((n, V, 21)).astype(np.float32).astype(np.float64)
+    res[0, 1, 7] = np.nan
+    return Triangulation(pts, inl, err, inl.sum(axis=1), res)
+
+
 def _triangulate(store, cid, rid, n_frames=4, V=3):
     fids, _ = store.frames(cid)
-    rng = np.random.default_rng(0)
-    pts = rng.normal(size=(n_frames, 21, 3))
-    inl = rng.random((n_frames, V, 21)) > 0.3
-    err = rng.random((n_frames, 21)).astype(np.float32)
-    res = rng.random((n_frames, V, 21)).astype(np.float32)
+    tri = _hands3d(n_frames, V)
     filters = [{"inliers": {"ok": True, "value": np.float64(5.5), "reason": ""},
                 "bones": {"ok": i != 2, "value": 1.0, "reason": "" if i != 2 else "index bone too long"}}
                for i in range(n_frames)]
-    ids = store.add_triangulations(rid, fids[:n_frames], pts, inl, err, scores=np.arange(n_frames, dtype=float),
-                                   passed=[i != 2 for i in range(n_frames)], filters=filters, residuals=res)
-    return fids, ids, pts, inl
+    ids = store.add_triangulations(rid, fids[:n_frames], tri, scores=np.arange(n_frames, dtype=float),
+                                   passed=[i != 2 for i in range(n_frames)], filters=filters)
+    return fids, ids, tri.points3d, tri.inliers
+
+
+def _assert_same_tri(got: Triangulation, want: Triangulation) -> None:
+    for name in ("points3d", "inliers", "reproj_error", "n_inliers", "residuals"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    assert got.reproj_error.dtype == want.reproj_error.dtype and got.residuals.dtype == want.residuals.dtype
+
+
+def test_triangulations_round_trip_one_record(loaded):
+    """What add_triangulations takes (a core Triangulation and the row keys) comes back from get_triangulations
+    as the same record, bit for bit, on each backend; `rows` selects the same record for a subset."""
+    store, cid, _, rid = loaded
+    fids, numbers = store.frames(cid)
+    frame_ids = fids[[0, 0, 1, 3]]
+    hands, persons = [0, 1, 1, 0], [0, 0, 2, 1]
+    tri = _hands3d(4, 3, seed=1)
+    scores, passed = [3.5, 2.25, 1.0, 0.5], [True, False, True, False]
+    filters = [{"reproj": {"ok": bool(ok), "value": 1.5 * i, "reason": "" if ok else "too far"}}
+               for i, ok in enumerate(passed)]
+    ids = store.add_triangulations(rid, frame_ids, tri, scores, passed, filters, hands=hands, persons=persons)
+    rec = store.get_triangulations(rid)
+    assert isinstance(rec, StoredTriangulations) and len(rec) == 4
+    np.testing.assert_array_equal(rec.ids, ids)
+    np.testing.assert_array_equal(rec.frame_ids, frame_ids)
+    np.testing.assert_array_equal(rec.frame_numbers, np.asarray(numbers)[[0, 0, 1, 3]])
+    np.testing.assert_array_equal(rec.capture_ids, [cid] * 4)
+    np.testing.assert_array_equal(rec.hands, hands)
+    np.testing.assert_array_equal(rec.persons, persons)
+    _assert_same_tri(rec.tri, tri)
+    assert rec.tri.fit_views is None
+    np.testing.assert_array_equal(rec.scores, scores)
+    np.testing.assert_array_equal(rec.passed, passed)
+    assert rec.filters == filters
+    # a subset, by mask or by indices in any order, is the same record for those rows
+    sub = rec.rows(rec.passed)
+    np.testing.assert_array_equal(sub.ids, [ids[0], ids[2]])
+    _assert_same_tri(sub.tri, tri.frames(np.array([0, 2])))
+    assert sub.filters == [filters[0], filters[2]]
+    back = rec.rows([3, 1])
+    np.testing.assert_array_equal(back.hands, [0, 1])
+    np.testing.assert_array_equal(back.tri.points3d, tri.points3d[[3, 1]])
+    _assert_same_tri(store.get_triangulations(rid, ids=[ids[3], ids[1]]).tri, tri.frames(np.array([1, 3])))
+    assert len(store.get_triangulations(rid, ids=[])) == 0
+    with pytest.raises(StoreError, match=r"points3d has shape \(3, 21, 3\)"):
+        store.add_triangulations(rid, frame_ids, tri.frames(np.arange(3)), scores, passed)
 
 
 def test_triangulations(loaded):
@@ -169,13 +226,11 @@ def test_triangulations(loaded):
     fids, ids, pts, inl = _triangulate(store, cid, rid)
     tri = store.get_triangulations(rid, capture_id=cid)
     np.testing.assert_array_equal(tri.ids, ids)
-    np.testing.assert_allclose(tri.points, pts)
-    np.testing.assert_array_equal(tri.inliers, inl)
+    np.testing.assert_array_equal(tri.tri.points3d, pts)
+    np.testing.assert_array_equal(tri.tri.inliers, inl)
     assert tri.filters[2]["bones"]["reason"] == "index bone too long" and tri.filters[0]["inliers"]["value"] == 5.5
     assert list(tri.passed) == [True, True, False, True]
-    assert len(store.get_triangulations(rid, passed_only=True).ids) == 3
-    one = store.get_triangulation(ids[1])
-    assert one.inliers.shape == (3, 21) and one.residuals.shape == (3, 21)
+    assert len(store.get_triangulations(rid, passed_only=True)) == 3
     # rerun is idempotent (same ids), and refused once a verdict exists
     _, ids2, _, _ = _triangulate(store, cid, rid)
     assert ids2 == ids
@@ -183,8 +238,9 @@ def test_triangulations(loaded):
     store.add_verdict(cands[0], "ann", "accept")
     with pytest.raises(StoreError, match="already have verdicts"):
         _triangulate(store, cid, rid)
-    assert store.add_triangulations(rid, fids[:1], pts[:1], inl[:1], np.zeros((1, 21)), [0.0], [True],
-                                    replace=False) == [ids[0]]
+    other = _hands3d(1, 3, seed=5)
+    assert store.add_triangulations(rid, fids[:1], other, [0.0], [True], replace=False) == [ids[0]]
+    np.testing.assert_array_equal(store.get_triangulations(rid, ids=ids[:1]).tri.points3d, pts[:1])  # kept
 
 
 def test_candidates_leases_two_reviewers(loaded):

@@ -105,7 +105,7 @@ def test_label_support_gate_drops_weakly_supported_joints(world, tmp_path):
         assert build_labels(store) > 0
         labels = store.training_labels(rounds=[0], manual=False)
         tris = store.get_triangulations(rnd.id, ids=sorted({int(t) for t in labels.triangulation_ids}))
-        support = tris.inliers.sum(axis=1)  # (N, 21) inlier views per joint
+        support = tris.tri.n_inliers  # (N, 21) inlier views per joint
         row = {int(t): i for i, t in enumerate(tris.ids)}
         s = support[[row[int(t)] for t in labels.triangulation_ids]]
         assert (labels.weight[s < 6] == 0).all()
@@ -125,7 +125,7 @@ def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, t
         assert out == {"accepted": n, "rejected": 0, "fingers_rejected": 0}  # labels from the truth look right
         assert {v.reviewer for v in store.effective_verdicts(rnd.id)} == {"simulated"}
         assert simulated_review(store) == {"accepted": 0, "rejected": 0, "fingers_rejected": 0}
-        assert len(tris.ids) >= n
+        assert len(tris) >= n
     # a reviewer stricter than the detections' noise rejects fingers or frames, and says why
     with Store(tmp_path / "s2.db") as store:
         cid = import_panoptic(store, cap).capture_id

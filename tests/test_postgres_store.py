@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 
+from core.triangulate import Triangulation
 from db.store import Store, StoreError
 from tests.postgres import PASSWORD, PASSWORD_ROLE, ROLE
 
@@ -191,7 +192,8 @@ def test_arrays_are_little_endian_bytes_in_bytea(postgres):
     pts = np.random.default_rng(0).normal(size=(2, 21, 3))
     pts[0, 3] = np.nan
     inl = np.ones((2, 3, 21), bool)
-    ids = store.add_triangulations(rid, fids, pts, inl, np.zeros((2, 21)), [0.0, 1.0], [True, True])
+    tri = Triangulation(pts, inl, np.zeros((2, 21)), inl.sum(axis=1), np.zeros((2, 3, 21)))
+    ids = store.add_triangulations(rid, fids, tri, [0.0, 1.0], [True, True])
     with store.engine.connect() as conn:
         kind = conn.execute(text("SELECT data_type FROM information_schema.columns "
                                  "WHERE table_name = 'triangulation' AND column_name = 'points'")).scalar()
@@ -199,7 +201,7 @@ def test_arrays_are_little_endian_bytes_in_bytea(postgres):
     assert kind == "bytea"
     assert len(blob) == 21 * 3 * 8  # the column's "<f8" (21, 3), nothing else around it
     np.testing.assert_array_equal(np.frombuffer(bytes(blob), dtype="<f8").reshape(21, 3), pts[0])  # NaN kept
-    np.testing.assert_array_equal(store.get_triangulations(rid).points, pts)
+    np.testing.assert_array_equal(store.get_triangulations(rid).tri.points3d, pts)
     store.close()
 
 

@@ -256,6 +256,35 @@ def test_click_or_v_enlarges_a_view_at_full_resolution(browser, server, review):
         ctx.close()
 
 
+def test_a_verify_frame_holds_its_candidate_and_its_row_of_the_store_record(review):
+    """The frame Verify shows is the claimed CandidateInfo and that candidate's row of the store's triangulation
+    record (what get_triangulations returns), drawn where that row's points project; a candidate whose
+    triangulation is gone is named in one clear error."""
+    import dataclasses
+
+    import pytest
+
+    from app.ui.state import App
+
+    store, rid = review["store"], review["round_id"]
+    app = App(store, prefetch=0)
+    cand = store.candidates(rid)[1]
+    fr = app.frame(cand)
+    assert fr.candidate is cand
+    rec = store.get_triangulations(rid)
+    want = rec.rows(rec.ids == cand.triangulation_id)
+    np.testing.assert_array_equal(fr.triangulation.ids, [cand.triangulation_id])
+    np.testing.assert_array_equal(fr.triangulation.frame_ids, [cand.frame_id])
+    for name in ("points3d", "inliers", "reproj_error", "n_inliers", "residuals"):
+        np.testing.assert_array_equal(getattr(fr.triangulation.tri, name), getattr(want.tri, name), err_msg=name)
+    assert fr.filters == want.filters[0] and fr.triangulation.scores[0] == want.scores[0]
+    np.testing.assert_array_equal(fr.proj, app.capture(cand.capture_id).rig.project(want.tri.points3d[0]))
+    np.testing.assert_array_equal(fr.inlier_views, want.tri.inliers[0].any(axis=1))
+    gone = dataclasses.replace(cand, triangulation_id=int(rec.ids.max()) + 1000)
+    with pytest.raises(LookupError, match=f"candidate {cand.id}: its triangulation"):
+        app.frame(gone)
+
+
 def test_enlarged_view_has_thicker_lines_than_a_tile(review):
     import cv2
 

@@ -57,26 +57,26 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
                if v.triangulation_id in by_id and tris.capture_ids[by_id[v.triangulation_id]] == cid]
         if not sel:
             continue
-        idx = np.array([i for _, i in sel])
+        sub = tris.rows([i for _, i in sel])  # in the order of `sel`
         rej = np.array([[name in (v.rejected_fingers or {}) for name in FINGER_NAMES] for v, _ in sel])
-        body = bodies_on_grid(store, int(cid), tris.frame_ids[idx])
+        body = bodies_on_grid(store, int(cid), sub.frame_ids)
         # The synthetic renderer draws the forearm but no torso or head: only its elbows take part there.
         torso = None if cap.kind == "synthetic" else body
-        occ = occlusion_by_body(rig, tris.points[idx], torso, cap.metres_per_unit, params)
-        keep = finger_mask(rej) & supported_joints(tris.inliers[idx], params.min_label_inliers)
-        hidden = self_occlusion(rig, tris.points[idx], elbows_from_body(body, tris.hands[idx]))
-        kp, w, vis = reprojected_labels(rig, tris.points[idx], occ, keep, hidden)
-        rows = grid_rows(grid, tris.frame_ids[idx])
+        X = sub.tri.points3d
+        occ = occlusion_by_body(rig, X, torso, cap.metres_per_unit, params)
+        keep = finger_mask(rej) & supported_joints(sub.tri.inliers, params.min_label_inliers)
+        hidden = self_occlusion(rig, X, elbows_from_body(body, sub.hands))
+        kp, w, vis = reprojected_labels(rig, X, occ, keep, hidden)
+        rows = grid_rows(grid, sub.frame_ids)
         img = grid.image_ids[rows]  # (n, V)
         use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)
-        n, V = img.shape
         fi, vi = np.nonzero(use)
         if not len(fi):
             continue
         store.add_labels(img[fi, vi], kp[fi, vi], w[fi, vi], vis[fi, vi], source="bootstrap",
-                         round_index=rnd.index, triangulation_ids=[int(tris.ids[idx[f]]) for f in fi],
+                         round_index=rnd.index, triangulation_ids=sub.ids[fi].tolist(),
                          verdict_ids=[sel[f][0].verdict_id for f in fi], created_by=created_by,
-                         hands=[int(tris.hands[idx[f]]) for f in fi])
+                         hands=sub.hands[fi].tolist())
         total += len(fi)
     return total
 

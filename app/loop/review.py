@@ -56,19 +56,19 @@ def simulated_review(store: Store, round_index: int | None = None, max_finger_px
             raise PipelineError(f"capture {int(cid)} has no ground truth: the simulated reviewer needs a synthetic "
                                 "capture (use the review UI or `review --auto`)")
         grid = store.image_grid(int(cid))
-        m = np.flatnonzero(tris.capture_ids == cid)
-        rows = grid_rows(grid, tris.frame_ids[m])
-        h = tris.hands[m].astype(int)
+        sub = tris.rows(tris.capture_ids == cid)
+        rows = grid_rows(grid, sub.frame_ids)
+        h = sub.hands.astype(int)
         g2 = gt["points"][rows, :, h].astype(np.float64)  # (n, V, 21, 2)
         vis = gt["visible"][rows, :, h] & gt["in_image"][rows, :, h]
-        fingers, wrist = simulated_finger_rejections(store.rig(int(cid)), tris.points[m], g2, vis, max_finger_px)
+        fingers, wrist = simulated_finger_rejections(store.rig(int(cid)), sub.tri.points3d, g2, vis, max_finger_px)
         why = f"off by > {max_finger_px:g} px (simulated reviewer)"
-        for j, i in enumerate(m):
+        for j, tid in enumerate(sub.ids.tolist()):
             bad = {FINGER_NAMES[f]: why for f in np.flatnonzero(fingers[j])}
             if wrist[j] or len(bad) > max_wrong_fingers:
-                verdict[int(tris.ids[i])] = ("reject", f"{'wrist' if wrist[j] else f'{len(bad)} fingers'} {why}", {})
+                verdict[tid] = ("reject", f"{'wrist' if wrist[j] else f'{len(bad)} fingers'} {why}", {})
             else:
-                verdict[int(tris.ids[i])] = ("accept", "looks right" if not bad else "some fingers wrong", bad)
+                verdict[tid] = ("accept", "looks right" if not bad else "some fingers wrong", bad)
     none = ("reject", "nothing triangulated", {})
     chosen = [verdict.get(int(c.triangulation_id), none) if c.triangulation_id else none for c in open_c]
     store.add_verdicts([c.id for c in open_c], reviewer, [d for d, _, _ in chosen], reasons=[r for _, r, _ in chosen],

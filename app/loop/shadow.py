@@ -15,7 +15,6 @@ from core.evaluate import evaluate_detector
 from core.samples import Sample
 from core.skeleton import FINGERS, HANDS, NUM_KEYPOINTS
 from core.theory import predict
-from core.triangulate import Triangulation
 from db.store import Store
 
 
@@ -95,8 +94,7 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
         rows = grid_rows(grid, tris.frame_ids)
         for h in np.unique(tris.hands):
             m = tris.hands == h
-            tri = Triangulation(tris.points[m], tris.inliers[m], tris.reproj_error[m],
-                                tris.inliers[m].sum(axis=1), tris.residuals[m])
+            tri = tris.tri.frames(m)
             g2 = gt["points"][rows[m], :, int(h)].astype(np.float64)  # (F, V, 21, 2)
             bad, tot = false_triangulations(rig, tri, g2, sigma)
             n_false += bad

@@ -117,9 +117,8 @@ def _detect_and_queue(store: Store, rnd, model_row, caps: Sequence[int], p: Boot
             res, det = triangulate_capture(store, model_row, cid, p, hand)
             if progress:
                 progress("triangulate", 1, 1)
-            tri_ids = store.add_triangulations(
-                rnd.id, det.frame_ids, res.tri.points3d, res.tri.inliers, res.tri.reproj_error, res.scores,
-                res.filters.passed, res.filters.as_records(), residuals=res.tri.residuals, hands=HANDS.index(hand))
+            tri_ids = store.add_triangulations(rnd.id, det.frame_ids, res.tri, res.scores, res.filters.passed,
+                                               res.filters.as_records(), hands=HANDS.index(hand))
             _count(counts, res, det)
             queue += [(float(res.scores[i]), int(det.frame_ids[i]), HANDS.index(hand), tri_ids[i])
                       for i in res.queue]

@@ -22,9 +22,9 @@ FAULT_FACTOR = 2.5  # a camera whose median residual is this many times the rig'
 def camera_residuals(store, round_id: int, capture_id: int) -> dict[str, Any]:
     """Median residual (px) per camera over the round's triangulated keypoints, and the flagged cameras."""
     tris = store.get_triangulations(round_id, capture_id=capture_id)
-    if len(tris.ids) == 0:
+    if len(tris) == 0:
         return {"names": [], "median": np.zeros(0), "flagged": []}
-    med = median_per_view(tris.residuals)  # (N, V, 21) -> (V,)
+    med = median_per_view(tris.tri.residuals)  # (N, V, 21) -> (V,)
     names = store.rig(capture_id).names
     overall = float(np.nanmedian(med)) if np.isfinite(med).any() else float("nan")
     flagged = [names[v] for v in range(len(med))
@@ -132,12 +132,12 @@ def prediction(app, rnd, capture_id: int | None) -> dict | None:
     V = len(cap.rig)
     tris = app.store.get_triangulations(rnd.id, capture_id=capture_id, passed_only=True)
     width = 368.0
-    if len(tris.ids):
+    if len(tris):
         from app.ui.frames import crop_boxes
 
         sides = []
-        for i in range(min(len(tris.ids), 50)):
-            b = crop_boxes(cap.rig.project(tris.points[i]), cap.sizes, scale=2.2 / 1.0)
+        for i in range(min(len(tris), 50)):
+            b = crop_boxes(cap.rig.project(tris.tri.points3d[i]), cap.sizes, scale=2.2 / 1.0)
             sides += [s for s in b[:, 2] if np.isfinite(s)]
         if sides:
             width = float(np.median(sides))

@@ -24,6 +24,7 @@ from core.camera import Rig
 from core.draw import draw_hand
 from core.reprojection import median_per_view
 from core.skeleton import FINGER_COLORS, FINGERS, keypoint_colors
+from db.store import CandidateInfo, StoredTriangulations
 
 TILE = 144
 INLIER_RGB = (40, 200, 70)
@@ -217,31 +218,22 @@ def load_capture(store, capture_id: int) -> CaptureInfo:
 
 @dataclass
 class FrameData:
-    """A candidate with its triangulation, projections, crop boxes and image paths (V views)."""
+    """A claimed candidate and the triangulated hand it shows (its one row of the store's record), with what the
+    Verify view draws of it: projections, crop boxes and image paths (V views)."""
 
-    candidate_id: int
-    round_id: int
-    round_index: int
-    capture_id: int
-    frame_id: int
-    frame_number: int
-    rank: int
-    hand: int
-    triangulation_id: int
-    points: np.ndarray  # (21, 3)
-    inliers: np.ndarray  # (V, 21)
-    residuals: np.ndarray  # (V, 21)
-    reproj_error: np.ndarray  # (21,)
-    score: float
-    passed: bool
-    filters: dict
+    candidate: CandidateInfo
+    triangulation: StoredTriangulations  # one row: the candidate's triangulation
     proj: np.ndarray  # (V, 21, 2)
     boxes: np.ndarray  # (V, 3)
     paths: list[str | None]
     names: list[str]
     detections: np.ndarray | None = None  # (V, 21, 2)
-    verdict_id: int | None = None  # the candidate's verdict head when it was claimed: what a verdict is based on
     sigma: float = 4.0  # the round's inlier threshold (px), for colouring residuals
+
+    @property
+    def filters(self) -> dict:
+        """The filter record of the shown triangulation: {filter name: {"ok", "value", "reason"}}."""
+        return dict(self.triangulation.filters[0] or {})
 
     @property
     def flagged_fingers(self) -> dict[str, str]:
@@ -256,37 +248,36 @@ class FrameData:
 
     @property
     def inlier_views(self) -> np.ndarray:
-        return self.inliers.any(axis=1)
+        return self.triangulation.tri.inliers[0].any(axis=1)
 
     @property
     def view_residual(self) -> np.ndarray:
         """(V,) median residual (px) over the view's triangulated keypoints with a detection; NaN where none."""
-        return median_per_view(self.residuals)
+        return median_per_view(self.triangulation.tri.residuals[0])
 
     @property
     def mean_error(self) -> float:
-        e = self.reproj_error[np.isfinite(self.reproj_error)]
+        e = self.triangulation.tri.reproj_error[0]
+        e = e[np.isfinite(e)]
         return float(e.mean()) if len(e) else float("nan")
 
     @property
     def mean_inliers(self) -> float:
-        valid = np.all(np.isfinite(self.points), axis=-1)
-        return float(self.inliers[:, valid].sum(0).mean()) if valid.any() else 0.0
+        tri = self.triangulation.tri
+        valid = tri.valid[0]
+        return float(tri.inliers[0][:, valid].sum(0).mean()) if valid.any() else 0.0
 
 
-def load_frame(store, cand, cap: CaptureInfo, sigma: float = 4.0) -> FrameData:
-    """FrameData for a claimed candidate (a db.store.CandidateInfo); `sigma` the round's inlier threshold."""
-    tri = store.get_triangulation(int(cand.triangulation_id))
-    pts = np.asarray(tri.points, dtype=np.float64)
-    V = len(cap.rig)
-    res = np.asarray(tri.residuals, dtype=np.float64) if tri.residuals is not None else np.full((V, 21), np.nan)
-    proj = cap.rig.project(np.where(np.isfinite(pts), pts, np.nan))
+def load_frame(store, cand: CandidateInfo, cap: CaptureInfo, sigma: float = 4.0) -> FrameData:
+    """FrameData for a claimed candidate; `sigma` the round's inlier threshold."""
+    rec = store.get_triangulations(cand.round_id, ids=[int(cand.triangulation_id)])
+    if len(rec) != 1:
+        raise LookupError(f"candidate {cand.id}: its triangulation {cand.triangulation_id} is not in round "
+                          f"{cand.round_index}")
+    pts = rec.tri.points3d[0]
+    proj = cap.rig.project(pts)  # NaN joints project to NaN
     row = cap.frame_row[int(cand.frame_id)]
-    return FrameData(cand.id, cand.round_id, cand.round_index, cand.capture_id, cand.frame_id, cand.frame_number,
-                     cand.rank, cand.hand, int(tri.id), pts, np.asarray(tri.inliers, bool), res,
-                     np.asarray(tri.reproj_error, np.float64), float(tri.score), bool(tri.passed),
-                     dict(tri.filters or {}), proj, crop_boxes(proj, cap.sizes), cap.paths[row], cap.names,
-                     verdict_id=getattr(cand, "verdict_id", None), sigma=float(sigma))
+    return FrameData(cand, rec, proj, crop_boxes(proj, cap.sizes), cap.paths[row], cap.names, sigma=float(sigma))
 
 
 @dataclass
@@ -315,9 +306,9 @@ class FrameRenderer:
     def raw_crops(self, fr: FrameData) -> list[np.ndarray | None]:
         """Undrawn tiles (V,) of a frame, cached by triangulation id."""
         with self._lock:
-            got = self._crops.get(fr.triangulation_id)
+            got = self._crops.get(fr.candidate.triangulation_id)
             if got is not None:
-                self._crops.move_to_end(fr.triangulation_id)
+                self._crops.move_to_end(fr.candidate.triangulation_id)
                 return got
         def one(v: int) -> np.ndarray | None:
             if not np.isfinite(fr.boxes[v, 0]):
@@ -335,7 +326,7 @@ class FrameRenderer:
 
         out = list(self._decode_pool.map(one, range(fr.views)))  # cv2 releases the GIL while decoding
         with self._lock:
-            self._crops[fr.triangulation_id] = out
+            self._crops[fr.candidate.triangulation_id] = out
             while len(self._crops) > self._max_crops:
                 self._crops.popitem(last=False)
         return out
@@ -349,25 +340,25 @@ class FrameRenderer:
         """Decode, crop, draw and encode these frames in the background (the next candidates of the queue), so the
         keypress only claims and sends."""
         for fr in frames:
-            if not self.has(fr.triangulation_id):
+            if not self.has(fr.candidate.triangulation_id):
                 self._pool.submit(self.render, fr)
 
     def render(self, fr: FrameData, *, detections: bool = False, columns: int | None = None) -> RenderedFrame:
         """The frame's tiles and HTML grid; cached by (triangulation, detections shown). A grid another thread is
         drawing right now (the prefetch) is waited for, not drawn a second time (two renders would share the
         two cores)."""
-        key = (fr.triangulation_id, bool(detections and fr.detections is not None))
+        key = (fr.candidate.triangulation_id, bool(detections and fr.detections is not None))
         while True:
             with self._lock:
                 got = self._rendered.get(key)
                 if got is not None:
                     self._rendered.move_to_end(key)
                     return RenderedFrame(got.html, got.tiles, {"cached": 1.0, "total_ms": 0.0})
-                busy = self._pending.get(fr.triangulation_id) if not key[1] else None
+                busy = self._pending.get(fr.candidate.triangulation_id) if not key[1] else None
                 if busy is None:
                     mine = threading.Event()
                     if not key[1]:
-                        self._pending[fr.triangulation_id] = mine
+                        self._pending[fr.candidate.triangulation_id] = mine
                     break
             if not busy.wait(timeout=10.0):
                 mine = None
@@ -382,8 +373,8 @@ class FrameRenderer:
         finally:
             if mine is not None:
                 with self._lock:
-                    if self._pending.get(fr.triangulation_id) is mine:
-                        del self._pending[fr.triangulation_id]
+                    if self._pending.get(fr.candidate.triangulation_id) is mine:
+                        del self._pending[fr.candidate.triangulation_id]
                 mine.set()
 
     def render_zoom(self, fr: FrameData, v: int, *, detections: bool = False) -> bytes | None:
@@ -410,7 +401,7 @@ class FrameRenderer:
         t1 = perf_counter()
         inl = fr.inlier_views
         res = fr.view_residual
-        n_inl = fr.inliers.sum(axis=1)
+        n_inl = fr.triangulation.tri.inliers[0].sum(axis=1)
         res_cls = residual_class(res, fr.sigma)
         tiles: list[bytes | None] = []
         for v in range(fr.views):
@@ -449,7 +440,7 @@ class FrameRenderer:
                          f'inlier keypoints; click to enlarge">{img}'
                          f'<div style="font:10px monospace;color:{border};background:#111;padding:1px 3px;'
                          f'white-space:nowrap;overflow:hidden">{name} · {r}{inl_txt(v)}</div></div>')
-        body = (f'<div id="mvb-grid" data-candidate="{fr.candidate_id}" onclick="{_ZOOM_ONCLICK}" style="display:grid;'
+        body = (f'<div id="mvb-grid" data-candidate="{fr.candidate.id}" onclick="{_ZOOM_ONCLICK}" style="display:grid;'
                 f'grid-template-columns:repeat({cols},minmax(0,1fr));gap:3px;background:#111;padding:3px">'
                 + "".join(cells) + "</div>")
         t3 = perf_counter()
@@ -466,11 +457,11 @@ def zoom_html(fr: FrameData, v: int, jpeg: bytes | None) -> str:
     r = "–" if not np.isfinite(res) else f"{res:.1f} px"
     head = (f'<div style="font:12px monospace;color:#ddd;padding:2px 4px">view {v}: {name} · residual '
             f'<span style="color:{RESIDUAL_CSS[cls]}">{r}</span> (σ = {fr.sigma:g} px) · '
-            f'{int(fr.inliers[v].sum())} inlier keypoints · click the image or V to go on</div>')
+            f'{int(fr.triangulation.tri.inliers[0, v].sum())} inlier keypoints · click the image or V to go on</div>')
     img = ('<div style="color:#888;padding:8px">no image for this view</div>' if jpeg is None else
            f'<img src="data:image/jpeg;base64,{base64.b64encode(jpeg).decode("ascii")}" '
            f'style="display:block;max-width:100%;max-height:60vh;margin:auto;cursor:zoom-out" alt="{name}">')
-    return (f'<div id="mvb-zoom" data-candidate="{fr.candidate_id}" data-view="{v}" data-residual="{cls}" '
+    return (f'<div id="mvb-zoom" data-candidate="{fr.candidate.id}" data-view="{v}" data-residual="{cls}" '
             f'onclick="{_UNZOOM_ONCLICK}" style="border:2px solid {RESIDUAL_CSS[cls]};background:#111;'
             f'margin-bottom:4px">{head}{img}</div>')
 

@@ -200,7 +200,7 @@ class ClientUI:
         fr = self.verify.frame
         if fr is not None:  # a closed tab keeps no claim: the frame goes back to the queue at once
             try:
-                self.app.store.release_candidate(fr.candidate_id, self.verify.reviewer)
+                self.app.store.release_candidate(fr.candidate.id, self.verify.reviewer)
             except Exception:  # noqa: BLE001 - the store may be closing with the server
                 traceback.print_exc()
 

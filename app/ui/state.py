@@ -92,16 +92,17 @@ class App:
         """Raw detections (V, 21, 2) of the round's input model for this frame (the capture's loaded once)."""
         if model_id is None:
             return None
-        key = (int(model_id), int(fr.capture_id), int(fr.hand))
+        c = fr.candidate
+        key = (int(model_id), int(c.capture_id), int(c.hand))
         with self._lock:
             got = self._dets.get(key)
         if got is None:
-            det = self.store.get_detections(fr.capture_id, int(model_id), hand=int(fr.hand))
+            det = self.store.get_detections(c.capture_id, int(model_id), hand=int(c.hand))
             kp = np.where(det.found[..., None, None], det.keypoints, np.nan)
             got = ({int(f): i for i, f in enumerate(det.frame_ids)}, kp)
             with self._lock:
                 self._dets[key] = got
-        row = got[0].get(int(fr.frame_id))
+        row = got[0].get(int(c.frame_id))
         return None if row is None else got[1][row]
 
     def prefetch_after(self, round_id: int, current_id: int | None) -> None:

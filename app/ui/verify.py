@@ -100,7 +100,8 @@ class VerifyView:
                                              color="yellow", auto_close_seconds=2)
                 return
             rnd = self.app.current_round()
-            if rnd is None or rnd.id != fr.round_id or rnd.status in (RoundStatus.TRAINING, RoundStatus.FINISHED):
+            c = fr.candidate
+            if rnd is None or rnd.id != c.round_id or rnd.status in (RoundStatus.TRAINING, RoundStatus.FINISHED):
                 self._load_next()  # the round moved on (retrain in another browser): show where it stands
                 return
             rejected = self._rejected_fingers()
@@ -108,10 +109,10 @@ class VerifyView:
                 rejected = {}  # the whole hand is rejected anyway
             secs = time.time() - self.session.shown_at
             try:
-                self.app.store.add_verdict(fr.candidate_id, self.reviewer, decision, rejected_fingers=rejected or None,
-                                           reason=self.reason.value or None, seconds=secs, based_on=fr.verdict_id)
+                self.app.store.add_verdict(c.id, self.reviewer, decision, rejected_fingers=rejected or None,
+                                           reason=self.reason.value or None, seconds=secs, based_on=c.verdict_id)
             except (StaleVerdictError, LeaseError):
-                self.client.add_notification("Verdict not stored", f"frame {fr.frame_number} {self._why_gone(fr)}; "
+                self.client.add_notification("Verdict not stored", f"frame {c.frame_number} {self._why_gone(fr)}; "
                                              "your verdict was not stored. Showing the next frame.",
                                              color="red", auto_close_seconds=8)
             except StoreError as exc:
@@ -133,11 +134,11 @@ class VerifyView:
 
     def _why_gone(self, fr: FrameData) -> str:
         """Why this browser's frame is no longer its to judge: who decided it meanwhile, or who holds it now."""
-        cur = self.app.store.get_candidate(fr.candidate_id)
+        cur = self.app.store.get_candidate(fr.candidate.id)
         if cur is None:
             return "is gone from the store"
-        if cur.verdict_id != fr.verdict_id:
-            hist = self.app.store.verdict_history(fr.candidate_id)
+        if cur.verdict_id != fr.candidate.verdict_id:
+            hist = self.app.store.verdict_history(fr.candidate.id)
             last = hist[-1] if hist else None
             if last is None:
                 return "had its verdict withdrawn meanwhile"
@@ -163,15 +164,15 @@ class VerifyView:
             fr = self.frame
             if fr is None or self._stop.is_set():
                 return True
-            if self.app.store.renew_lease(fr.candidate_id, self.reviewer, self.app.lease_seconds):
+            if self.app.store.renew_lease(fr.candidate.id, self.reviewer, self.app.lease_seconds):
                 return True
             why = self._why_gone(fr)
             self._load_next()
             nxt = self.frame
-            if nxt is not None and nxt.candidate_id == fr.candidate_id and nxt.verdict_id == fr.verdict_id:
+            if nxt is not None and _same_state(nxt, fr):
                 return True  # released by a closed tab of this reviewer and claimed again: nothing changed
-            self.client.add_notification("Frame taken back", f"frame {fr.frame_number} {why}. Showing the next "
-                                         "frame.", color="yellow", auto_close_seconds=8)
+            self.client.add_notification("Frame taken back", f"frame {fr.candidate.frame_number} {why}. Showing the "
+                                         "next frame.", color="yellow", auto_close_seconds=8)
             return False
 
     def stop(self) -> None:
@@ -284,7 +285,7 @@ class VerifyView:
         shown = self.frame
         fr = self._claim_next()
         t1 = time.perf_counter()
-        if fr is None or shown is None or fr.candidate_id != shown.candidate_id or fr.verdict_id != shown.verdict_id:
+        if fr is None or shown is None or not _same_state(fr, shown):
             self._set_fingers_for(fr)  # a new frame (or a new state of it): the checks' marks, no enlarged view
             self.zoom_view = None
             self._show_zoom()
@@ -292,7 +293,7 @@ class VerifyView:
             self.frame = None
             return
         self._show(fr, reclaimed=True, t_load=(t1 - t0) * 1e3)
-        self.app.prefetch_after(fr.round_id, fr.candidate_id)
+        self.app.prefetch_after(fr.candidate.round_id, fr.candidate.id)
 
     def _claim_next(self) -> FrameData | None:
         """The next frame claimed for this reviewer, or None after showing why there is none."""
@@ -326,15 +327,16 @@ class VerifyView:
         t1 = time.perf_counter()
         with self.client.atomic():  # the views first: the browser shows them before it redraws the 3D scene
             self.grid.content = out.html
-            self.header.content = (f"**Round {fr.round_index} · frame {fr.frame_number}** · rank {fr.rank + 1} · "
-                                   f"candidate #{fr.candidate_id}  \nscore {fr.score:.1f} · "
+            c = fr.candidate
+            self.header.content = (f"**Round {c.round_index} · frame {c.frame_number}** · rank {c.rank + 1} · "
+                                   f"candidate #{c.id}  \nscore {fr.triangulation.scores[0]:.1f} · "
                                    f"{int(fr.inlier_views.sum())}/{fr.views} inlier views · mean inliers "
                                    f"{fr.mean_inliers:.1f} · mean error {_fmt(fr.mean_error, 2)} px")
         with self.client.atomic():
             self._update_scene(fr)
             failed = [f"{k}: {v.get('reason')}" for k, v in fr.filters.items()
                       if isinstance(v, dict) and not v.get("ok", True)]
-            missing = untriangulated_fingers(fr.points)
+            missing = untriangulated_fingers(fr.triangulation.tri.points3d[0])
             self.info_md.content = (("Filters: all passed" if not failed else "Filters failed: " + "; ".join(failed))
                                     + ("  \n**Not triangulated:** " + ", ".join(missing) if missing else ""))
             self._progress(self.round)
@@ -361,10 +363,10 @@ class VerifyView:
 
     # -- 3D ---------------------------------------------------------------------------------------------------------
     def _update_scene(self, fr: FrameData) -> None:
-        cap = self.app.capture(fr.capture_id)
+        cap = self.app.capture(fr.candidate.capture_id)
         scene = self.client.scene
         rig = cap.rig
-        if self._scene_built_for != fr.capture_id:
+        if self._scene_built_for != fr.candidate.capture_id:
             for h in self.frustums:
                 h.remove()
             self.frustums = []
@@ -376,14 +378,14 @@ class VerifyView:
                 self.frustums.append(scene.add_camera_frustum(
                     f"{ROOT}/cams/{v:03d}", fov=float(fov), aspect=cam.width / cam.height, scale=0.05 * spread,
                     thickness=1.5, thickness_units="screen", color=(120, 120, 120), wxyz=wxyz, position=centers[v]))
-            self._scene_built_for = fr.capture_id
+            self._scene_built_for = fr.candidate.capture_id
             self._spread = spread
         inl = fr.inlier_views
         for v, h in enumerate(self.frustums):
             col = (40, 200, 70) if inl[v] else (150, 150, 150)
             if tuple(h.color) != col:
                 h.color = col
-        pts = fr.points
+        pts = fr.triangulation.tri.points3d[0]
         ok = np.all(np.isfinite(pts), axis=1)
         segs = [(a, b) for a, b in BONES if ok[a] and ok[b]]
         bcol = bone_colors()
@@ -408,6 +410,11 @@ class VerifyView:
     def set_visible(self, visible: bool) -> None:
         self.scene_root.visible = visible
         self.panel.visible = visible
+
+
+def _same_state(a: FrameData, b: FrameData) -> bool:
+    """Whether two frames show the same candidate in the same state (the same verdict head)."""
+    return a.candidate.id == b.candidate.id and a.candidate.verdict_id == b.candidate.verdict_id
 
 
 def finger_legend_html() -> str:

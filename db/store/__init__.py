@@ -20,7 +20,7 @@ Store is safe to share between threads (the viser UI) and processes. Areas, one 
     db/store/review.py      leases, verdicts, undo
     db/store/labels.py      labels
     db/store/status.py      counts for `mvboot status`
-    db/store/records.py     the plain results (ImageGrid, DetectionArrays, CandidateInfo, ...)
+    db/store/records.py     the plain results (ImageGrid, DetectionArrays, StoredTriangulations, CandidateInfo, ...)
 """
 
 from db.engine import (
@@ -43,7 +43,7 @@ from db.store.records import (
     ImageGrid,
     ImageRow,
     LabelArrays,
-    TriangulationArrays,
+    StoredTriangulations,
 )
 from db.store.review import LEASE_SECONDS, ReviewArea
 from db.store.rounds import RoundsArea
@@ -58,5 +58,5 @@ class Store(TruthArea, DetectionsArea, CapturesArea, RoundsArea, ReviewArea, Lab
 __all__ = [
     "DEFAULT_DB", "ENV_VAR", "LEASE_SECONDS", "CandidateInfo", "DetectionArrays", "EffectiveVerdict", "ImageGrid",
     "ImageRow", "LabelArrays", "LeaseError", "SchemaVersionError", "StaleVerdictError", "Store", "StoreError",
-    "TriangulationArrays", "database_url", "resolve_url",
+    "StoredTriangulations", "database_url", "resolve_url",
 ]

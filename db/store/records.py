@@ -3,12 +3,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
 
 import numpy as np
 
+from core.triangulate import Triangulation
 from db.models import P
 
 
@@ -55,20 +57,34 @@ class DetectionArrays:
 
 
 @dataclass
-class TriangulationArrays:
-    ids: np.ndarray  # (N,)
+class StoredTriangulations:
+    """N triangulated hands of a round as stored: the keys of each row, the geometry (a core `Triangulation` over
+    the N rows, V the capture's views; n_inliers derived from the inliers, no refit views) and the paper's scores.
+    Reprojection errors and residuals are stored as float32 and read back as float64."""
+
+    ids: np.ndarray  # (N,) triangulation ids
     frame_ids: np.ndarray  # (N,)
     frame_numbers: np.ndarray  # (N,)
     capture_ids: np.ndarray  # (N,)
     persons: np.ndarray  # (N,)
-    hands: np.ndarray  # (N,)
-    points: np.ndarray  # (N, 21, 3)
-    inliers: np.ndarray  # (N, V, 21) bool
-    reproj_error: np.ndarray  # (N, 21)
-    residuals: np.ndarray  # (N, V, 21), NaN where not stored
-    scores: np.ndarray  # (N,)
-    passed: np.ndarray  # (N,) bool
-    filters: list[dict[str, Any]]
+    hands: np.ndarray  # (N,) index into core.skeleton.HANDS
+    tri: Triangulation  # points3d (N, 21, 3), inliers (N, V, 21), reproj_error (N, 21), residuals (N, V, 21)
+    scores: np.ndarray  # (N,) Eq. 7
+    passed: np.ndarray  # (N,) bool: every filter passed
+    filters: list[dict[str, Any]]  # per row {filter name: {"ok", "value", "reason"}}
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def rows(self, sel: np.ndarray | Sequence[int]) -> StoredTriangulations:
+        """The same record for a subset of rows (`sel`: indices or a boolean mask over N), in `sel`'s order."""
+        sel = np.asarray(sel)
+        if sel.dtype == bool and sel.shape != (len(self),):
+            raise ValueError(f"rows: a mask needs {len(self)} values, got shape {sel.shape}")
+        idx = np.flatnonzero(sel) if sel.dtype == bool else sel.astype(np.int64).ravel()
+        return StoredTriangulations(self.ids[idx], self.frame_ids[idx], self.frame_numbers[idx],
+                                    self.capture_ids[idx], self.persons[idx], self.hands[idx], self.tri.frames(idx),
+                                    self.scores[idx], self.passed[idx], [self.filters[i] for i in idx])
 
 
 @dataclass

@@ -9,11 +9,12 @@ import numpy as np
 from sqlalchemy import func, select, tuple_, update
 from sqlalchemy.orm import Session
 
+from core.triangulate import Triangulation as CoreTriangulation
 from db.arrays import decode_many, encode_many, raw
 from db.engine import StoreError, upsert
 from db.models import ROUND_STATUSES, Candidate, Frame, P, Round, Triangulation, Verdict, utcnow
 from db.store.base import StoreCore
-from db.store.records import CandidateInfo, TriangulationArrays
+from db.store.records import CandidateInfo, StoredTriangulations
 from db.store.values import check_shape, chunks, jsonable, optional_ids, per_row, set_fields
 
 
@@ -30,6 +31,23 @@ def candidate_info(s: Session, cand: Candidate, head: int | None | object = ...)
     return CandidateInfo(cand.id, cand.round_id, rd.index, fr.capture_id, cand.frame_id, fr.number,
                          cand.person, cand.hand, cand.rank, cand.triangulation_id, cand.decision,
                          cand.lease_reviewer, cand.lease_expires_at, head)
+
+
+def _decode_triangulation(round_id: int, rows) -> CoreTriangulation:
+    """The geometry of `get_triangulations`' rows (points, inliers, reproj_error, residuals at 6..9); residuals
+    NaN where a row has none stored."""
+    lens = {len(r[7]) for r in rows}
+    if len(lens) > 1:
+        raise StoreError(f"round {round_id}: triangulations with different view counts; pass capture_id")
+    V = lens.pop() // P if lens else 0
+    inliers = decode_many([r[7] for r in rows], "|b1", (V, P))
+    res = np.full((len(rows), V, P), np.nan)
+    with_res = [i for i, r in enumerate(rows) if r[9] is not None]
+    if with_res:
+        res[with_res] = decode_many([rows[i][9] for i in with_res], "<f4", (V, P))
+    return CoreTriangulation(points3d=decode_many([r[6] for r in rows], "<f8", (P, 3)), inliers=inliers,
+                             reproj_error=decode_many([r[8] for r in rows], "<f4", (P,)).astype(np.float64),
+                             n_inliers=inliers.sum(axis=1), residuals=res)
 
 
 class RoundsArea(StoreCore):
@@ -79,38 +97,37 @@ class RoundsArea(StoreCore):
             s.flush()
             return r
 
-    def add_triangulations(self, round_id: int, frame_ids: Sequence[int] | np.ndarray, points: np.ndarray,
-                           inliers: np.ndarray, reproj_error: np.ndarray, scores: Sequence[float] | np.ndarray,
-                           passed: Sequence[bool] | np.ndarray, filters: Sequence[dict[str, Any]] | None = None, *,
-                           residuals: np.ndarray | None = None, hands: int | Sequence[int] = 0,
+    def add_triangulations(self, round_id: int, frame_ids: Sequence[int] | np.ndarray, tri: CoreTriangulation,
+                           scores: Sequence[float] | np.ndarray, passed: Sequence[bool] | np.ndarray,
+                           filters: Sequence[dict[str, Any]] | None = None, *, hands: int | Sequence[int] = 0,
                            persons: int | Sequence[int] = 0, replace: bool = True) -> list[int]:
-        """Store N triangulated hands of a round: points (N, 21, 3) world units, inliers (N, V, 21) bool,
-        reproj_error (N, 21) px, residuals (N, V, 21) px, scores (N,), passed (N,), filters: per row
-        {filter name: {"ok": bool, "value": number, "reason": str}}. Returns ids in input order.
+        """Store N triangulated hands of a round: `tri` a core Triangulation over N rows (points3d (N, 21, 3) world
+        units, inliers (N, V, 21), reproj_error (N, 21) px, residuals (N, V, 21) px), one frame id, person and
+        hand per row, scores (N,), passed (N,), filters: per row {filter name: {"ok": bool, "value": number,
+        "reason": str}}. `get_triangulations` reads back the same. Returns ids in input order.
 
         An existing row for (round, frame, person, hand) is overwritten when `replace` (refused when that
         frame's candidate already has a verdict: start a new round instead), else kept."""
         frame_ids = np.asarray(frame_ids, dtype=np.int64).ravel()
         n = len(frame_ids)
-        pts = np.asarray(points, dtype=np.float64)
-        inl = np.asarray(inliers, dtype=bool)
-        err = np.asarray(reproj_error, dtype=np.float32)
+        pts = np.asarray(tri.points3d, dtype=np.float64)
+        inl = np.asarray(tri.inliers, dtype=bool)
+        err = np.asarray(tri.reproj_error, dtype=np.float32)
+        res = np.asarray(tri.residuals, dtype=np.float32)
         sc = np.asarray(scores, dtype=np.float64).ravel()
         ok = np.asarray(passed, dtype=bool).ravel()
-        check_shape("points", pts, (n, P, 3))
+        check_shape("points3d", pts, (n, P, 3))
         check_shape("inliers", inl, (n, None, P))
         check_shape("reproj_error", err, (n, P))
+        check_shape("residuals", res, inl.shape)
         if sc.shape != (n,) or ok.shape != (n,):
             raise StoreError(f"scores and passed need {n} values")
-        res = None if residuals is None else np.asarray(residuals, dtype=np.float32)
-        if res is not None:
-            check_shape("residuals", res, inl.shape)
         filters = list(filters) if filters is not None else [{} for _ in range(n)]
         if len(filters) != n:
             raise StoreError(f"filters needs {n} entries")
         hands_a, persons_a = per_row(hands, n), per_row(persons, n)
         pb, ib, eb = encode_many(pts, "<f8"), encode_many(inl, "|b1"), encode_many(err, "<f4")
-        rb = encode_many(res, "<f4") if res is not None else [None] * n
+        rb = encode_many(res, "<f4")
         now = utcnow()
         rows = [{"round_id": round_id, "frame_id": int(frame_ids[i]), "person": int(persons_a[i]),
                  "hand": int(hands_a[i]), "points": pb[i], "inliers": ib[i], "reproj_error": eb[i],
@@ -142,7 +159,7 @@ class RoundsArea(StoreCore):
         return [have[k] for k in keys]
 
     def get_triangulations(self, round_id: int, *, capture_id: int | None = None, ids: Sequence[int] | None = None,
-                           passed_only: bool = False) -> TriangulationArrays:
+                           passed_only: bool = False) -> StoredTriangulations:
         """A round's triangulations (optionally of one capture, or by id), ordered by capture, frame, person, hand.
         All rows must share the view count V (true within one capture)."""
         q = (select(Triangulation.id, Triangulation.frame_id, Frame.number, Frame.capture_id, Triangulation.person,
@@ -159,28 +176,12 @@ class RoundsArea(StoreCore):
         q = q.order_by(Frame.capture_id, Frame.number, Triangulation.person, Triangulation.hand)
         with self.session() as s:
             rows = s.execute(q).all()
-        n = len(rows)
-        lens = {len(r[7]) for r in rows}
-        if len(lens) > 1:
-            raise StoreError(f"round {round_id}: triangulations with different view counts; pass capture_id")
-        V = lens.pop() // P if lens else 0
-        res = np.full((n, V, P), np.nan, dtype=np.float32)
-        with_res = [i for i, r in enumerate(rows) if r[9] is not None]
-        if with_res:
-            res[with_res] = decode_many([rows[i][9] for i in with_res], "<f4", (V, P))
         col = lambda k, dt: np.array([r[k] for r in rows], dtype=dt)  # noqa: E731
-        return TriangulationArrays(
+        return StoredTriangulations(
             ids=col(0, np.int64), frame_ids=col(1, np.int64), frame_numbers=col(2, np.int64),
             capture_ids=col(3, np.int64), persons=col(4, np.int64), hands=col(5, np.int64),
-            points=decode_many([r[6] for r in rows], "<f8", (P, 3)),
-            inliers=decode_many([r[7] for r in rows], "|b1", (V, P)),
-            reproj_error=decode_many([r[8] for r in rows], "<f4", (P,)), residuals=res,
-            scores=col(10, np.float64), passed=col(11, bool), filters=[r[12] for r in rows])
-
-    def get_triangulation(self, triangulation_id: int) -> Triangulation | None:
-        """One triangulation (ORM row with decoded arrays), e.g. for the review UI."""
-        with self.session() as s:
-            return s.get(Triangulation, triangulation_id)
+            tri=_decode_triangulation(round_id, rows), scores=col(10, np.float64), passed=col(11, bool),
+            filters=[r[12] for r in rows])
 
     def set_candidates(self, round_id: int, frame_ids: Sequence[int] | np.ndarray,
                        ranks: Sequence[int] | np.ndarray | None = None, *, hands: int | Sequence[int] = 0,

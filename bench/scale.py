@@ -30,7 +30,7 @@ from app.cluster.ray_pool import CHUNK, RayBackend  # noqa: E402
 from app.cluster.work import DetectorSpec  # noqa: E402
 from app.loop.detect import detect_capture  # noqa: E402
 from app.loop.detectors import resolve_model  # noqa: E402
-from core.bootstrap import BootstrapParams  # noqa: E402
+from core.params import BootstrapParams  # noqa: E402
 from core.synth.capture import write_capture  # noqa: E402
 from db.panoptic import import_panoptic  # noqa: E402
 from db.store import Store  # noqa: E402

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.bootstrap import BootstrapParams, boxes_from_centers, hand_centers_from_points, usable_boxes
 from core.camera import Rig
 from core.crop import square_box_of_image, training_boxes
+from core.detect import boxes_from_centers, hand_centers_from_points, usable_boxes
+from core.params import BootstrapParams
 from core.triangulate import triangulate
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.bootstrap import COCO19
+from core.body import COCO19
 from core.camera import Rig
 from core.segments import segment_closest
 from core.skeleton import FINGERS, HANDS, NUM_KEYPOINTS
@@ -201,7 +201,7 @@ def joint_visibility(rig: Rig, points3d: np.ndarray, elbows: np.ndarray | None =
                      occluded_by_body: np.ndarray | None = None) -> np.ndarray:
     """(N, V, P) bool: joints of 3D hands (N, 21, 3) that camera v sees — triangulated, projecting inside the
     image, hidden neither by the hand itself (`self_occlusion`) nor by the body (`occluded_by_body` (N, V, P),
-    core.bootstrap.occlusion_by_body, where a body exists)."""
+    core.body.occlusion_by_body, where a body exists)."""
     X = np.asarray(points3d, np.float64)
     vis = rig.in_image(rig.project(X)) & np.all(np.isfinite(X), axis=-1)[:, None, :]
     vis &= ~self_occlusion(rig, X, elbows)

@@ -1,18 +1,13 @@
 import numpy as np
 
-from core.bootstrap import (
-    COCO19,
-    BootstrapParams,
-    false_triangulations,
-    filter_frames,
-    finger_mask,
-    hand_centers_from_body,
-    occlusion_by_body,
-    reprojected_labels,
-    select_candidates,
-    simulated_finger_rejections,
-    triangulate_and_rank,
-)
+from core.body import COCO19, occlusion_by_body
+from core.bootstrap import triangulate_and_rank
+from core.detect import hand_centers_from_body
+from core.filters import filter_frames
+from core.params import BootstrapParams
+from core.relabel import finger_mask, reprojected_labels
+from core.selection import select_candidates
+from core.shadow_metrics import false_triangulations, simulated_finger_rejections
 from core.skeleton import BONES, FINGERS
 from core.triangulate import triangulate
 from tests.conftest import ring_rig
@@ -150,7 +145,7 @@ def test_round_on_arrays_and_false_triangulations():
 
 
 def test_anatomy_filter_rejects_joints_behind_the_wrist():
-    from core.bootstrap import joints_behind_wrist
+    from core.filters import joints_behind_wrist
 
     rng = np.random.default_rng(1)
     rig = ring_rig(12, radius=250.0)

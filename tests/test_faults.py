@@ -25,10 +25,10 @@ from app.loop import start as loop_start
 from app.loop.detectors import resolve_model
 from app.loop.finish import build_labels
 from app.loop.start import start_round
-from core.bootstrap import PARAM_BOUNDS, BootstrapParams, param_flag
 from core.detector.checkpoint import save_checkpoint
 from core.detector.config import make_config
 from core.detector.model import CPM
+from core.params import PARAM_BOUNDS, BootstrapParams, param_flag
 from core.synth.capture import write_capture
 from db.panoptic import import_panoptic
 from db.store import Store, StoreError

@@ -16,7 +16,7 @@ from app.loop.finish import build_labels, finish_round
 from app.loop.review import auto_review, simulated_review
 from app.loop.shadow import shadow_report
 from app.loop.start import start_round
-from core.bootstrap import BootstrapParams
+from core.params import BootstrapParams
 from core.synth.capture import write_capture, write_singles
 from core.train import TrainConfig, load_singles, train
 from db.panoptic import import_panoptic

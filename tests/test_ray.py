@@ -17,7 +17,7 @@ from sqlalchemy import select
 from app.cluster.work import DetectorSpec
 from app.loop.detect import detect_capture
 from app.loop.detectors import resolve_model
-from core.bootstrap import BootstrapParams
+from core.params import BootstrapParams
 from core.synth.capture import write_capture, write_singles
 from core.train import TrainConfig, load_singles, train
 from db.models import Detection

@@ -5,9 +5,11 @@ import warnings
 import cv2
 import numpy as np
 
-from core.bootstrap import BootstrapParams, false_triangulations, filter_frames, simulated_finger_rejections
 from core.camera import Camera, Rig, intrinsics
+from core.filters import filter_frames
+from core.params import BootstrapParams
 from core.reprojection import mean_error, median_per_view, pixel_distance, reprojection_error
+from core.shadow_metrics import false_triangulations, simulated_finger_rejections
 from core.skeleton import FINGERS
 from core.triangulate import Triangulation, triangulate
 from tests.conftest import ring_rig

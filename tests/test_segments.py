@@ -3,7 +3,7 @@
 import numpy as np
 
 from core.segments import line_closest, segment_closest
-from core.triangulate import _midpoints
+from core.triangulate.ransac import _midpoints
 
 
 def test_skew_lines_known_geometry():

@@ -4,7 +4,7 @@ the hand from one frame's detections, and the single-video box tracker."""
 import numpy as np
 import pytest
 
-from core.bootstrap import BootstrapParams
+from core.params import BootstrapParams
 from core.tracking import box_corners, frame_boxes, next_box, parse_box, track_center, whole_image_boxes
 from tests.conftest import ring_rig
 

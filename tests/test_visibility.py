@@ -9,9 +9,9 @@ import pytest
 from app.loop.finish import build_labels, samples_from_labels
 from app.loop.review import auto_review
 from app.loop.start import start_round
-from core.bootstrap import reprojected_labels
 from core.camera import Camera, Rig, intrinsics, look_at
 from core.formats.coco import visibility_flags
+from core.relabel import reprojected_labels
 from core.synth.capture import write_capture
 from core.synth.hand import HandShape, forward_kinematics
 from core.visibility import agreement, hand_length, joint_visibility, self_occlusion

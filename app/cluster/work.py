@@ -15,7 +15,7 @@ import numpy as np
 from app.loop.detect import read_rgb
 from core.skeleton import HANDS, NUM_KEYPOINTS
 
-BATCH = 64  # images per detector call, as core.bootstrap.detect_views (results do not depend on it)
+BATCH = 64  # images per detector call, as core.detect.detect_views (results do not depend on it)
 
 
 @dataclass(frozen=True)

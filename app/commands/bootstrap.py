@@ -21,7 +21,7 @@ from app.commands.common import (
     open_store,
     parse_hands,
 )
-from core.bootstrap import PARAM_BOUNDS, param_flag
+from core.params import PARAM_BOUNDS, param_flag
 
 _BLEND_NUMBER = number(float, 0.0, 1.0, lo_open=True)
 

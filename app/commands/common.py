@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 from app.loop.common import PipelineError
-from core.bootstrap import Bound
+from core.params import Bound
 from core.skeleton import HANDS
 from db.store import DEFAULT_DB, ENV_VAR, Store
 

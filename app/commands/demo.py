@@ -25,7 +25,7 @@ STATIC_D0 = ROOT / "static" / "d0.pt"
 
 def register(subparsers) -> None:
     from app.commands.common import COUNT, EPOCHS, PORT, SEED, add_models_dir_argument, bound_type, number
-    from core.bootstrap import PARAM_BOUNDS
+    from core.params import PARAM_BOUNDS
 
     p = subparsers.add_parser("demo", help="synthetic capture, d0, one bootstrapping round, then the review UI")
     p.add_argument("--dir", default="demo", help="working folder (default ./demo): capture, store, models")

@@ -16,8 +16,9 @@ import numpy as np
 
 from app.loop.common import bodies_on_grid
 from app.loop.detectors import load_detector, load_palm
-from core.bootstrap import BootstrapParams, detect_views, hand_centers_from_body
+from core.detect import detect_views, hand_centers_from_body
 from core.detector.palm_boxes import with_palm_retry
+from core.params import BootstrapParams
 from core.progress import Progress
 from core.skeleton import HANDS
 from core.tracking import box_corners, frame_boxes, track_center

@@ -17,10 +17,12 @@ from app.locks import LockHeld, store_lock
 from app.loop import models_home
 from app.loop.common import PipelineError, bodies_on_grid, grid_rows, open_round
 from app.loop.shadow import evaluate_on_captures
-from core.bootstrap import BootstrapParams, finger_mask, occlusion_by_body, reprojected_labels, supported_joints
+from core.body import occlusion_by_body
 from core.detector.blend import blend_checkpoints
 from core.detector.checkpoint import load_raw
+from core.params import BootstrapParams
 from core.progress import Progress
+from core.relabel import finger_mask, reprojected_labels, supported_joints
 from core.skeleton import FINGER_NAMES, HANDS
 from core.train import ImageReadError, Sample, TrainConfig, image_problem, split_indices, train, train_config_for
 from core.visibility import elbows_from_body, self_occlusion

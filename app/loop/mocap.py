@@ -21,12 +21,12 @@ import numpy as np
 from app.loop.common import PipelineError, pick_capture
 from app.loop.detect import detect_capture
 from app.loop.detectors import resolve_model
-from core.bootstrap import BootstrapParams
 from core.formats.atomic import write_json
 from core.formats.glb import write_skeleton_glb
 from core.formats.panoptic import write_hand_frames
 from core.formats.tracks import save_tracks_csv, save_tracks_npz
 from core.mocap import postprocess
+from core.params import BootstrapParams
 from core.progress import Progress
 from core.skeleton import HANDS, NUM_KEYPOINTS
 from core.triangulate import triangulate

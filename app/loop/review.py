@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from app.loop.common import PipelineError, grid_rows, open_round
-from core.bootstrap import simulated_finger_rejections
+from core.shadow_metrics import simulated_finger_rejections
 from core.skeleton import FINGER_NAMES
 from db.store import Store
 
@@ -41,7 +41,7 @@ def auto_review(store: Store, round_index: int | None = None, reviewer: str = "a
 def simulated_review(store: Store, round_index: int | None = None, max_finger_px: float = 6.0,
                      reviewer: str = "simulated", max_wrong_fingers: int = 2) -> dict[str, int]:
     """Shadow mode's stand-in for the person at the review UI, on synthetic captures: every open candidate is judged
-    against the renderer's truth as a person judges the drawn skeleton (core.bootstrap.simulated_finger_rejections).
+    against the renderer's truth as a person judges the drawn skeleton (simulated_finger_rejections).
     Fingers off by more than `max_finger_px` are rejected; the frame is rejected when the wrist is off or more than
     `max_wrong_fingers` fingers are. The filters are not consulted (a person sees the images)."""
     rnd = open_round(store, round_index)

@@ -10,9 +10,9 @@ import numpy as np
 
 from app.loop.common import grid_rows, open_round
 from app.loop.detectors import load_detector
-from core.bootstrap import false_triangulations, label_errors
 from core.evaluate import evaluate_detector
 from core.samples import Sample
+from core.shadow_metrics import false_triangulations, label_errors
 from core.skeleton import FINGERS, HANDS, NUM_KEYPOINTS
 from core.theory import predict
 from db.store import Store

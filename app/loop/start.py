@@ -12,7 +12,8 @@ import numpy as np
 from app.loop.common import PipelineError, bodies_on_grid, multiview_capture_ids
 from app.loop.detect import detect_capture
 from app.loop.detectors import known_model_id, resolve_model
-from core.bootstrap import BootstrapParams, param_flag, triangulate_and_rank
+from core.bootstrap import triangulate_and_rank
+from core.params import BootstrapParams, param_flag
 from core.progress import Progress
 from core.skeleton import HANDS
 from db.models import RoundStatus

@@ -8,6 +8,7 @@ the view's hand size from the true joint.
 
     .venv/bin/python bench/finger_filters.py --preset demo --work /tmp/mvboot-ff-demo
     .venv/bin/python bench/finger_filters.py --preset bench --frames 60 --work /tmp/mvboot-ff-bench
+    .venv/bin/python bench/finger_filters.py --preset demo --verifier   # with the learned verifier as a check
 """
 
 from __future__ import annotations
@@ -23,14 +24,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.loop.detect import detect_capture  # noqa: E402
 from app.loop.detectors import resolve_model  # noqa: E402
-from core.bootstrap import (  # noqa: E402
-    BootstrapParams,
-    finger_mask,
-    reprojected_labels,
-    supported_joints,
-    triangulate_and_rank,
-)
-from core.finger_checks import FINGER_CHECKS, check_fingers  # noqa: E402
+from core.bootstrap import triangulate_and_rank  # noqa: E402
+from core.finger_checks import FINGER_CHECKS, FingerCheckParams, check_fingers  # noqa: E402
+from core.params import BootstrapParams  # noqa: E402
+from core.relabel import finger_mask, reprojected_labels, supported_joints  # noqa: E402
 from core.skeleton import FINGER_NAMES, FINGERS  # noqa: E402
 from core.synth.capture import write_capture  # noqa: E402
 from core.synth.looks import training_looks  # noqa: E402
@@ -132,6 +129,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=None, help="capture seed (default: the preset's)")
     ap.add_argument("--rig", default=None, help="rig preset (core.synth.rigs; default: the preset's)")
     ap.add_argument("--model", default="mediapipe", help="d0: mediapipe (default), or a checkpoint (static/d0.pt)")
+    ap.add_argument("--verifier", action=argparse.BooleanOptionalAction, default=FingerCheckParams().verifier,
+                    help="run the learned verifier (core.finger_verifier) as one more check")
     ap.add_argument("--work", default=None, help="folder for the capture and the store (default /tmp/mvboot-ff-*)")
     args = ap.parse_args()
     work = Path(args.work or f"/tmp/mvboot-ff-{args.preset}")
@@ -152,7 +151,7 @@ def main() -> None:
     keep = supported_joints(res.tri.inliers, p.min_label_inliers)
     worst, judged = finger_truth(rig, X, keep, gt2d, hand_px)
     wrong = judged & (worst > WRONG_HAND)
-    flags = check_fingers(X)
+    flags = check_fingers(X, FingerCheckParams(verifier=args.verifier), tri=res.tri)
     print(f"per-finger checks: {args.preset} capture ({len(det.frame_ids)} frames, {len(rig)} views), d0 "
           f"{model_row.name}")
     passed = np.flatnonzero(res.filters.passed)

@@ -9,8 +9,17 @@ import pytest
 from app.loop.finish import build_labels
 from app.loop.review import auto_review
 from app.loop.start import start_round
-from core.bootstrap import BootstrapParams, filter_frames
-from core.finger_checks import check_fingers, collapsed_fingers, long_phalanges, through_palm_fingers
+from core.filters import filter_frames
+from core.finger_checks import (
+    FINGER_CHECKS,
+    RULE_CHECKS,
+    FingerCheckParams,
+    check_fingers,
+    collapsed_fingers,
+    long_phalanges,
+    through_palm_fingers,
+)
+from core.params import BootstrapParams
 from core.skeleton import FINGER_NAMES, FINGERS
 from core.synth.capture import write_capture
 from core.synth.hand import POSE_NAMES, HandShape, forward_kinematics, sample_pose
@@ -283,3 +292,11 @@ def test_auto_review_rejects_the_flagged_finger_and_its_labels_drop_it(capture, 
         labels = store.training_labels(rounds=[0], manual=False)
         assert (labels.weight[:, list(FINGERS[LITTLE])] == 0).all()
         assert (labels.weight[:, list(FINGERS[INDEX])] > 0).any()
+
+
+def test_the_verifier_check_is_listed_and_off_by_default():
+    """FINGER_CHECKS lists the rules and the verifier; every check has its flags, the verifier's all False unless
+    asked for (the rules decide by default)."""
+    assert FINGER_CHECKS == RULE_CHECKS + ("verifier",) and not FingerCheckParams().verifier
+    flags = check_fingers(hands(6, seed=2))
+    assert set(flags.by_check) == set(FINGER_CHECKS) and not flags.by_check["verifier"].any()

@@ -389,7 +389,8 @@ def train(samples: Sequence[Sample], out: str | Path, config: TrainConfig | None
             outs = model(task.inputs(bt.crops))
             loss, per_stage = task.loss(outs, bt.keypoints, bt.weights, bt.positive, cfg.foreground_weight)
             if not torch.isfinite(loss):
-                raise TrainingDiverged(f"{out}: training loss became {float(loss)} at epoch {epoch}, step {b + 1}; "
+                bad = float(loss.detach())
+                raise TrainingDiverged(f"{out}: training loss became {bad} at epoch {epoch}, step {b + 1}; "
                                        f"stopped (the checkpoint keeps epoch {state['epoch']}; try a lower lr)")
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -6,8 +6,8 @@ step (cached in a store in --work, so a rerun only analyses), triangulates and f
 A finger is wrong when its worst joint, reprojected into any view where it would be labelled, lies more than 0.2 ×
 the view's hand size from the true joint.
 
-    .venv/bin/python bench/finger_filters.py --preset demo --work /tmp/mvboot-ff-demo
-    .venv/bin/python bench/finger_filters.py --preset bench --frames 60 --work /tmp/mvboot-ff-bench
+    .venv/bin/python bench/finger_filters.py --preset demo --work runs/ff-demo
+    .venv/bin/python bench/finger_filters.py --preset bench --frames 60 --work runs/ff-bench
     .venv/bin/python bench/finger_filters.py --preset demo --verifier   # with the learned verifier as a check
 """
 
@@ -131,9 +131,9 @@ def main() -> None:
     ap.add_argument("--model", default="mediapipe", help="d0: mediapipe (default), or a checkpoint (static/d0.pt)")
     ap.add_argument("--verifier", action=argparse.BooleanOptionalAction, default=FingerCheckParams().verifier,
                     help="run the learned verifier (core.finger_verifier) as one more check")
-    ap.add_argument("--work", default=None, help="folder for the capture and the store (default /tmp/mvboot-ff-*)")
+    ap.add_argument("--work", default=None, help="folder for the capture and the store (default runs/ff-PRESET)")
     args = ap.parse_args()
-    work = Path(args.work or f"/tmp/mvboot-ff-{args.preset}")
+    work = Path(args.work or f"runs/ff-{args.preset}")
     work.mkdir(parents=True, exist_ok=True)
     overrides = {"frames": args.frames, "seed": args.seed, "rig": args.rig}
     store, cid, model_row, p = prepare(work, args.preset, overrides, args.model)

@@ -137,7 +137,7 @@ def table(name: str, d: dict[str, np.ndarray], v: FingerVerifier) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="mediapipe", help="d0: mediapipe (default) or a checkpoint (static/d0.pt)")
-    ap.add_argument("--work", default="/tmp/mvboot-fv", help="folder of the captures' work folders")
+    ap.add_argument("--work", default="runs/fv", help="folder of the captures' work folders")
     ap.add_argument("--test-work", default=None,
                     help="folder of the evaluation captures' work folders (default: --work)")
     ap.add_argument("--l2", type=float, nargs="+", default=[0.3, 1.0, 3.0, 10.0, 30.0, 100.0],

@@ -23,9 +23,9 @@ Agreement is counted on the labels' weighted joints (weight > 0: triangulated, k
 for the noise source, also on every triangulated joint. "all visible" is the old labels' rule (every weighted
 joint visible).
 
-    .venv/bin/python bench/visibility.py --work /tmp/mvboot-vis                       # noise, both captures
-    .venv/bin/python bench/visibility.py --work /tmp/mvboot-vis --source d0 --capture demo
-    .venv/bin/python bench/visibility.py --work /tmp/mvboot-vis --source d0 --capture demo --occluded-weights 1,0
+    .venv/bin/python bench/visibility.py --work runs/vis                       # noise, both captures
+    .venv/bin/python bench/visibility.py --work runs/vis --source d0 --capture demo
+    .venv/bin/python bench/visibility.py --work runs/vis --source d0 --capture demo --occluded-weights 1,0
 """
 
 from __future__ import annotations

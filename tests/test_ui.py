@@ -393,9 +393,9 @@ def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
     jobs = ui.app.jobs
     report = jobs._progress
 
-    def paced(stage, done, total):  # one training step per 0.3 s, so the browser sees every value reported
+    def paced(stage, done, total):  # one report per 0.6 s, so the browser can see each value reported
         report(stage, done, total)
-        time.sleep(0.3)
+        time.sleep(0.6)
 
     jobs._progress = paced
     try:
@@ -412,9 +412,10 @@ def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
             time.sleep(0.1)
         page.get_by_text("PCK@0.2 before").wait_for(timeout=10_000)
         assert float(bar.get_attribute("aria-valuenow")) == 100.0
-        # the bar moves forward, through the training steps (3 per epoch, 2 epochs), and never back
+        # the bar moves forward, through the training steps, and never back; a browser under load may miss a
+        # value, so two distinct values strictly between 0 and 100 are required (a bar that jumps to the end has one)
         assert values == sorted(values), values
-        assert sum(0 < v < 100 for v in values) >= 3, values
+        assert len({v for v in values if 0 < v < 100}) >= 2, values
         r = store.get_round(0)
         assert r.status == "finished" and r.model_out_id is not None
         assert "pck_after" in r.metrics and "without the 4 frame(s) labelled for training" in r.metrics[

@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 
 pytest.importorskip("playwright")
-CHROMIUM = "/usr/bin/chromium"
+from tests.browser import ARGS, CHROMIUM, candidate, open_page  # noqa: E402
+
 if not os.path.exists(CHROMIUM):
     pytest.skip("Debian chromium is not installed (./run.sh test installs it)", allow_module_level=True)
 
@@ -30,8 +31,6 @@ from app.ui.sample import build_review_store, make_capture  # noqa: E402
 from app.ui.server import UIServer  # noqa: E402
 from db.models import RoundStatus  # noqa: E402
 
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync"]
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -72,18 +71,6 @@ def server(review):
     ui = UIServer(review["store"], "127.0.0.1", free_port(), prefetch=3).start()
     yield ui
     ui.stop()
-
-
-def open_page(browser, url, context=None):
-    ctx = context or browser.new_context(viewport={"width": 1400, "height": 900})
-    page = ctx.new_page()
-    page.goto(url)
-    page.wait_for_selector("#mvb-grid[data-candidate]", timeout=30_000)
-    return ctx, page
-
-
-def candidate(page) -> str:
-    return page.locator("#mvb-grid").get_attribute("data-candidate")
 
 
 def press_and_wait(page, key: str, timeout: float = 10.0) -> tuple[str, float]:
@@ -293,7 +280,7 @@ def _screen_xy(cam, X, box):
 
 
 def test_annotate_21_clicks_are_stored_within_2px(browser, server, review):
-    from app.ui.annotate import pixel_to_world
+    from app.ui.annotate_geometry import pixel_to_world
     from core.skeleton import KEYPOINT_NAMES
 
     ctx, page = open_page(browser, server.url)
@@ -462,7 +449,7 @@ def test_failed_job_reports_error_and_keeps_state(review):
 def test_ray_to_pixel_round_trip():
     import viser.transforms as tf
 
-    from app.ui.annotate import ray_to_pixel
+    from app.ui.annotate_geometry import ray_to_pixel
 
     rw, W, H = (160.0, 100.0), 480, 300
     wxyz = tf.SO3.from_x_radians(0.3).wxyz

@@ -15,11 +15,9 @@ from pathlib import Path
 import pytest
 
 from app.ui.access import Access, access_for, read_tokens_file
+from tests.browser import ARGS, CHROMIUM, candidate, open_page
 
 ROOT = Path(__file__).resolve().parents[1]
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync"]
 ALICE, BOB = "alice-token-0123456789abcdef", "bob-token-0123456789abcdef"
 IMAGE_MAGIC = (b"\xff\xd8\xff", b"\x89PNG")
 
@@ -132,18 +130,6 @@ def browser():
         b.close()
 
 
-def open_review(browser, url: str):
-    ctx = browser.new_context(viewport={"width": 1400, "height": 900})
-    page = ctx.new_page()
-    page.goto(url)
-    page.wait_for_selector("#mvb-grid[data-candidate]", timeout=30_000)
-    return ctx, page
-
-
-def candidate(page) -> str:
-    return page.locator("#mvb-grid").get_attribute("data-candidate")
-
-
 def refused_context(browser, url: str, cookie: str | None = None):
     """Open `url` in a fresh context; everything it received: (status of the page, bodies, websockets opened)."""
     ctx = browser.new_context(viewport={"width": 1400, "height": 900})
@@ -161,7 +147,7 @@ def refused_context(browser, url: str, cookie: str | None = None):
 
 def test_browser_without_the_token_gets_nothing(browser, server):
     url = server.url
-    ok_ctx, ok_page = open_review(browser, f"{url}?token={ALICE}")
+    ok_ctx, ok_page = open_page(browser, f"{url}?token={ALICE}")
     try:
         assert ok_page.get_by_role("button", name="Verify").count() == 1  # the token's holder sees the GUI
         for cookie, query, status in ((None, "", 401), (None, "?token=not-the-token-0123456789", 403),
@@ -214,8 +200,8 @@ def test_raw_websocket_needs_the_token(server):
 
 def test_reviewer_names_come_from_the_tokens(browser, server, review):
     store = review["store"]
-    ctx_a, page_a = open_review(browser, f"{server.url}?token={ALICE}")
-    ctx_b, page_b = open_review(browser, f"{server.url}?token={BOB}")
+    ctx_a, page_a = open_page(browser, f"{server.url}?token={ALICE}")
+    ctx_b, page_b = open_page(browser, f"{server.url}?token={BOB}")
     try:
         claims = {c.lease_reviewer: c.id for c in store.candidates(review["round_id"]) if c.lease_reviewer}
         assert set(claims) == {"alice", "bob"}

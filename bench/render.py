@@ -24,7 +24,8 @@ from core.synth import scene as sc  # noqa: E402
 from core.synth.capture import write_capture  # noqa: E402
 from core.synth.hand import forward_kinematics  # noqa: E402
 from core.synth.motion import make_sequence  # noqa: E402
-from core.synth.render import Renderer, Scene  # noqa: E402
+from core.synth.primitives import Scene  # noqa: E402
+from core.synth.render import Renderer  # noqa: E402
 from core.synth.rigs import CENTER, DEFAULT_HEIGHT, DEFAULT_WIDTH, UP, make_rig  # noqa: E402
 
 

@@ -25,7 +25,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from core import binomial  # noqa: E402
 from core import theory as th  # noqa: E402
+from core import theory_montecarlo as tmc  # noqa: E402
 
 
 def bench_speed() -> None:
@@ -53,7 +55,7 @@ def bench_speed() -> None:
     k = rng.integers(0, 501, 200_000)
     p = rng.random(200_000) ** 4
     t = time.perf_counter()
-    ours = th.log_binom_sf(k, N, p)
+    ours = binomial.log_binom_sf(k, N, p)
     t_ours = time.perf_counter() - t
     t = time.perf_counter()
     ref = binom.logsf(k - 1, N, p)
@@ -106,19 +108,19 @@ def bench_mc(scale: float) -> None:
           f"{'ratio [3σ]':>17} {'MC 60 hyp':>10} {'ratio':>6} {'exhaustive':>11} {'ratio':>6} {'s':>5}")
     for V, n, s, w, T in MC_CASES:
         T = max(200, int(T * scale))
-        rig = th.dome_rig(V, w)
+        rig = tmc.dome_rig(V, w)
         t = time.perf_counter()
-        mc = th.monte_carlo_false_triangulation(rig, n, s, T, seed=0)
+        mc = tmc.monte_carlo_false_triangulation(rig, n, s, T, seed=0)
         dt = time.perf_counter() - t
         ft = mc.theory
         lo, hi = mc.interval(3.0)
         if V * (V - 1) // 2 > 60:
-            mc60 = th.monte_carlo_false_triangulation(rig, n, s, T, seed=0, all_pairs=False)
+            mc60 = tmc.monte_carlo_false_triangulation(rig, n, s, T, seed=0, all_pairs=False)
             r60 = f"{mc60.rate:10.4g} {mc60.rate / ft:6.2f}"
         else:
             r60 = f"{'(=all)':>10} {'':>6}"
         if V <= 12:
-            ex = th.exhaustive_false_triangulation(rig, n, s, T, seed=0)
+            ex = tmc.exhaustive_false_triangulation(rig, n, s, T, seed=0)
             rex = f"{ex.rate:11.4g} {ex.rate / ft:6.2f}"
         else:
             rex = f"{'-':>11} {'':>6}"
@@ -143,7 +145,7 @@ def _decompose(rig, sigma: float, n: int, trials: int, seed: int = 0, batch: int
     n_pair = n_pairs_ok = n_support = n_inimg = n_other = 0
     Ys = []
     for _ in range(0, trials, batch):
-        x = th.random_detections(rig, batch, rng)
+        x = tmc.random_detections(rig, batch, rng)
         rows = x[..., :, None] * Pn[None, :, 2:3, :] - Pn[None, :, :2, :]
         A = np.concatenate([rows[:, ia], rows[:, ib]], axis=2)
         Xh = np.linalg.svd(A)[2][..., -1, :]
@@ -175,7 +177,7 @@ def bench_decomposition(scale: float) -> None:
     for V, n, s, w, T in [(10, 3, 10.0, 200, 6000), (10, 4, 10.0, 200, 20000), (12, 4, 14.0, 200, 10000),
                           (12, 5, 16.0, 200, 20000), (20, 3, 6.0, 300, 2000)]:
         T = max(200, int(T * scale))
-        d = _decompose(th.dome_rig(V, w), s, n, T)
+        d = _decompose(tmc.dome_rig(V, w), s, n, T)
         q2 = 2 * s / w
         sup = math.pi * s * s / w**2
         EY_th = math.comb(V, 2) * math.exp(float(th.log_q_n(V, n, s, w)))
@@ -192,10 +194,10 @@ def bench_field(scale: float) -> None:
     for field in (20.0, 40.0, 100.0, 400.0):
         ratios = []
         for V, n, s, w, T in ((5, 2, 4.0, 368, 6000), (10, 3, 10.0, 200, 6000), (10, 4, 10.0, 200, 30000)):
-            rig = th.dome_rig(V, w, field=field)
-            mc = th.monte_carlo_false_triangulation(rig, n, s, max(200, int(T * scale)), seed=0)
+            rig = tmc.dome_rig(V, w, field=field)
+            mc = tmc.monte_carlo_false_triangulation(rig, n, s, max(200, int(T * scale)), seed=0)
             ratios.append(mc.rate / mc.theory)
-        d = _decompose(th.dome_rig(10, 200, field=field), 10.0, 3, max(200, int(3000 * scale)))
+        d = _decompose(tmc.dome_rig(10, 200, field=field), 10.0, 3, max(200, int(3000 * scale)))
         print(f"  {field:8.0f} {ratios[0]:10.2f} {ratios[1]:10.2f} {ratios[2]:10.2f} {d['pair'] / (2 * 10 / 200):8.2f} "
               f"{d['support'] / (math.pi * 100 / 200**2):17.2f} {d['in_image']:9.2f}")
 

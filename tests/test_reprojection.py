@@ -158,10 +158,10 @@ def test_per_view_medians_agree_with_the_ui_formulas():
 
 
 def test_theory_reference_counter_inliers_as_before():
-    import core.theory as th
+    import core.theory_montecarlo as tmc
 
-    rig = th.dome_rig(6, 368)
-    x = th.random_detections(rig, 400, np.random.default_rng(0))  # (m, V, 2)
+    rig = tmc.dome_rig(6, 368)
+    x = tmc.random_detections(rig, 400, np.random.default_rng(0))  # (m, V, 2)
     ia, ib = np.triu_indices(len(rig), 1)
     c0 = rig.centers.mean(axis=0)
     s0 = float(np.sqrt(np.mean(np.sum((rig.centers - c0) ** 2, axis=1))))

@@ -36,7 +36,8 @@ from core.synth.hand import (
     view_angles,
 )
 from core.synth.motion import make_sequence
-from core.synth.render import Renderer, Scene
+from core.synth.primitives import Scene
+from core.synth.render import Renderer
 from core.synth.rigs import CENTER, make_rig
 
 SMALL = dict(rig="dome10", views=4, frames=3, width=160, height=120, seed=3)

@@ -11,7 +11,9 @@ import pytest
 from scipy.stats import binom
 
 from app.cli import main
+from core import binomial, theory_inverse
 from core import theory as th
+from core import theory_montecarlo as tmc
 
 mpmath = pytest.importorskip("mpmath")
 
@@ -30,29 +32,29 @@ def test_log_binom_sf_matches_scipy_on_moderate_values():
     k = rng.integers(-2, 505, 3000)
     p = rng.random(3000) ** 2
     k[:500] = np.round(N[:500] * p[:500]) + rng.integers(-3, 4, 500)  # around the mean, where both sides matter
-    ours = np.exp(th.log_binom_sf(k, N, p))
+    ours = np.exp(binomial.log_binom_sf(k, N, p))
     ref = binom.sf(k - 1, N, p)  # scipy's sf is Pr(X > k − 1) = Pr(X ≥ k)
     m = ref > 1e-200  # scipy itself loses digits deep in the subnormal-adjacent range
     np.testing.assert_allclose(ours[m], ref[m], rtol=1e-9, atol=0)
     assert np.all(ours[k <= 0] == 1.0)
     assert np.all(ours[k > N] == 0.0)
-    below = np.exp(th.log_binom_cdf_below(k, N, p))
+    below = np.exp(binomial.log_binom_cdf_below(k, N, p))
     ref_below = binom.cdf(k - 1, N, p)
     m = ref_below > 1e-200
     np.testing.assert_allclose(below[m], ref_below[m], rtol=1e-9, atol=0)
 
 
 def test_log_binom_sf_broadcasts_and_keeps_shape():
-    out = th.log_binom_sf(np.arange(4)[:, None], 10, np.array([0.1, 0.5, 0.9]))
+    out = binomial.log_binom_sf(np.arange(4)[:, None], 10, np.array([0.1, 0.5, 0.9]))
     assert out.shape == (4, 3)
-    assert np.ndim(th.log_binom_sf(2, 10, 0.3)) == 0
+    assert np.ndim(binomial.log_binom_sf(2, 10, 0.3)) == 0
     np.testing.assert_allclose(out[2, 1], np.log(binom.sf(1, 10, 0.5)), rtol=1e-12)
 
 
 @pytest.mark.parametrize("k,N,p", [(3, 498, 1e-9), (2, 498, 3.7e-13), (30, 500, 1e-6), (250, 500, 1e-8),
                                    (498, 500, 0.5), (1, 124750, 1e-20)])
 def test_log_tail_stable_at_V500_with_tiny_probabilities(k, N, p):
-    ours = float(th.log_binom_sf(k, N, p))
+    ours = float(binomial.log_binom_sf(k, N, p))
     with mpmath.workdps(80):
         exact = float(mpmath.log(_exact_sf(k, N, p, dps=80))) if N <= 500 else \
             float(mpmath.log(-mpmath.expm1(N * mpmath.log1p(-mpmath.mpf(p)))))
@@ -63,7 +65,7 @@ def test_log_tail_stable_at_V500_with_tiny_probabilities(k, N, p):
 
 def test_lower_tail_accurate_when_it_is_tiny():
     # 1 − TP_p for a good detector: Pr(B(500, 0.999999) < 3), far below 1e-2000; computed without cancellation.
-    ours = float(th.log_binom_cdf_below(3, 500, 0.999999))
+    ours = float(binomial.log_binom_cdf_below(3, 500, 0.999999))
     with mpmath.workdps(60):
         q = mpmath.mpf(1) - mpmath.mpf(0.999999)
         exact = mpmath.log(mpmath.fsum(mpmath.binomial(500, j) * (1 - q) ** j * q ** (500 - j) for j in range(3)))
@@ -74,7 +76,7 @@ def test_log1mexp_both_regimes():
     x = np.array([-1e-20, -1e-5, -0.5, -0.7, -5.0, -50.0])
     with mpmath.workdps(50):
         ref = [float(mpmath.log(1 - mpmath.exp(mpmath.mpf(v)))) for v in x]
-    np.testing.assert_allclose(th.log1mexp(x), ref, rtol=1e-13)
+    np.testing.assert_allclose(binomial.log1mexp(x), ref, rtol=1e-13)
 
 
 # -- Result 1 -------------------------------------------------------------------------------------------------------
@@ -205,7 +207,7 @@ def _meets(V, n, pck, tp, fdr, s=4.0, w=368.0, P=21):
 @pytest.mark.parametrize("pck,n,tp,fdr", [(0.6, 3, 0.9, 0.01), (0.6, 3, None, 0.01), (0.3, 3, 0.9, 0.01),
                                           (0.5, 2, 0.95, 0.05), (0.4, 4, 0.99, 1e-4), (0.8, 5, 0.5, None)])
 def test_min_views_is_minimal(pck, n, tp, fdr):
-    V = th.min_views(pck, n, 4, 368, 21, tp=tp, fdr=fdr)
+    V = theory_inverse.min_views(pck, n, 4, 368, 21, tp=tp, fdr=fdr)
     assert V is not None and V >= n
     assert _meets(V, n, pck, tp, fdr)
     # Minimal: V − 1 fails, and so does every smaller rig (FDR is not monotone in V, so all are checked).
@@ -214,14 +216,14 @@ def test_min_views_is_minimal(pck, n, tp, fdr):
 
 
 def test_min_views_none_when_unreachable():
-    assert th.min_views(0.05, 3, 4, 368, 21, tp=0.9, fdr=1e-6, max_views=40) is None
+    assert theory_inverse.min_views(0.05, 3, 4, 368, 21, tp=0.9, fdr=1e-6, max_views=40) is None
     with pytest.raises(ValueError, match="target"):
-        th.min_views(0.5, 3)
+        theory_inverse.min_views(0.5, 3)
 
 
 @pytest.mark.parametrize("V,n,tp,fdr", [(31, 3, 0.9, 0.01), (5, 2, 0.5, 0.1), (31, 4, None, 1e-6), (12, 3, 0.99, None)])
 def test_min_pck_is_minimal(V, n, tp, fdr):
-    p = th.min_pck(V, n, 4, 368, 21, tp=tp, fdr=fdr)
+    p = theory_inverse.min_pck(V, n, 4, 368, 21, tp=tp, fdr=fdr)
     assert 0 < p < 1
     assert _meets(V, n, p, tp, fdr)
     assert not _meets(V, n, p - 1e-6, tp, fdr)
@@ -251,13 +253,13 @@ def test_cli_table(capsys):
 def test_cli_recommend(capsys):
     assert main(["theory", "--recommend", "--pck", "0.6", "--fdr", "0.01", "--tp", "0.9", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["views"] == th.min_views(0.6, 3, 4, 368, 21, tp=0.9, fdr=0.01)
+    assert out["views"] == theory_inverse.min_views(0.6, 3, 4, 368, 21, tp=0.9, fdr=0.01)
     assert out["tp_frame"] >= 0.9 and out["fdr"] <= 0.01
     assert main(["theory", "--recommend", "--pck", "0.6", "--fdr", "0.01"]) == 0
     assert "views needed" in capsys.readouterr().out
     assert main(["theory", "--recommend", "--views", "31", "--fdr", "0.01", "--tp", "0.9", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["pck"] == pytest.approx(th.min_pck(31, 3, 4, 368, 21, tp=0.9, fdr=0.01))
+    assert out["pck"] == pytest.approx(theory_inverse.min_pck(31, 3, 4, 368, 21, tp=0.9, fdr=0.01))
 
 
 def test_cli_plot_writes_png(tmp_path, capsys):
@@ -286,15 +288,15 @@ def test_cli_bad_arguments_exit_1(argv, match, capsys):
 
 # -- Monte Carlo on a real rig --------------------------------------------------------------------------------------
 def test_dome_rig_looks_at_the_centre_with_square_images():
-    rig = th.dome_rig(12, 368)
+    rig = tmc.dome_rig(12, 368)
     assert len(rig) == 12 and np.all(rig.sizes == 368)
     centre = rig.project(np.zeros((1, 3)))[:, 0]  # (V, 2)
     np.testing.assert_allclose(centre, 183.5, atol=1e-9)
 
 
 def test_random_detections_are_uniform_over_the_image():
-    rig = th.dome_rig(4, 100)
-    x = th.random_detections(rig, 20000, np.random.default_rng(0))
+    rig = tmc.dome_rig(4, 100)
+    x = tmc.random_detections(rig, 20000, np.random.default_rng(0))
     assert x.shape == (20000, 4, 2)
     assert x.min() >= -0.5 and x.max() < 99.5
     assert np.all(rig.in_image(x[:, :, None, :]))  # (T, V, 1, 2)
@@ -321,8 +323,8 @@ MC_CASES = [
 @pytest.mark.parametrize("V,n,sigma,w,trials,band", MC_CASES)
 def test_monte_carlo_against_result1(V, n, sigma, w, trials, band):
     pytest.importorskip("core.triangulate")
-    rig = th.dome_rig(V, w)
-    mc = th.monte_carlo_false_triangulation(rig, n, sigma, trials, seed=0)
+    rig = tmc.dome_rig(V, w)
+    mc = tmc.monte_carlo_false_triangulation(rig, n, sigma, trials, seed=0)
     ft = float(th.false_triangulation(V, n, sigma, w))
     assert mc.theory == pytest.approx(ft)
     assert mc.count >= 50  # enough events for the ratio to mean something
@@ -334,10 +336,10 @@ def test_monte_carlo_error_grows_with_n():
     # The same rig and threshold: the theory goes from under- to over-estimating as n grows.
     pytest.importorskip("core.triangulate")
     V, sigma, w = 10, 10.0, 200
-    rig = th.dome_rig(V, w)
+    rig = tmc.dome_rig(V, w)
     ratios = []
     for n in (2, 3, 4):
-        mc = th.monte_carlo_false_triangulation(rig, n, sigma, 2000 if n < 4 else 6000, seed=1)
+        mc = tmc.monte_carlo_false_triangulation(rig, n, sigma, 2000 if n < 4 else 6000, seed=1)
         ratios.append(mc.rate / float(th.false_triangulation(V, n, sigma, w)))
     assert ratios[0] > ratios[1] > ratios[2]
 
@@ -345,9 +347,9 @@ def test_monte_carlo_error_grows_with_n():
 def test_triangulator_and_exhaustive_reference_agree_for_pairs():
     # n = 2 needs no RANSAC subtleties: "some pair triangulates within σ"; both counters see the same detections.
     pytest.importorskip("core.triangulate")
-    rig = th.dome_rig(5, 368)
-    a = th.monte_carlo_false_triangulation(rig, 2, 4.0, 1500, seed=3)
-    b = th.exhaustive_false_triangulation(rig, 2, 4.0, 1500, seed=3)
+    rig = tmc.dome_rig(5, 368)
+    a = tmc.monte_carlo_false_triangulation(rig, 2, 4.0, 1500, seed=3)
+    b = tmc.exhaustive_false_triangulation(rig, 2, 4.0, 1500, seed=3)
     assert abs(a.count - b.count) <= 0.02 * b.count
     lo, hi = b.interval()
     assert lo <= b.rate <= hi
@@ -358,4 +360,4 @@ def test_monte_carlo_rejects_non_square_images():
 
     rig = Rig([Camera(intrinsics(500, 640, 480), width=640, height=480) for _ in range(3)])
     with pytest.raises(ValueError, match="square"):
-        th.monte_carlo_false_triangulation(rig, 2, 4.0, 10, triangulator=lambda *a, **k: None)
+        tmc.monte_carlo_false_triangulation(rig, 2, 4.0, 10, triangulator=lambda *a, **k: None)

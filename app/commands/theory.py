@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from core import theory
+from core import theory, theory_inverse
 
 DEFAULT_VIEWS = 31
 DEFAULT_PCK = 0.5
@@ -106,7 +106,7 @@ def _recommend(args: argparse.Namespace) -> int:
     wanted = " and ".join(f"{k} {op} {v:g}" for k, op, v in (("TP", ">=", args.tp), ("FDR", "<=", args.fdr))
                           if v is not None)
     if args.pck is not None:
-        V = theory.min_views(args.pck, args.inliers, args.sigma, args.width, args.keypoints, tp=args.tp,
+        V = theory_inverse.min_views(args.pck, args.inliers, args.sigma, args.width, args.keypoints, tp=args.tp,
                              fdr=args.fdr, max_views=args.max_views)
         if V is None:
             raise ValueError(f"no rig of up to {args.max_views} views reaches {wanted} with PCK = {args.pck:g}, "
@@ -114,7 +114,7 @@ def _recommend(args: argparse.Namespace) -> int:
         pck = args.pck
     else:
         V = args.views
-        pck = theory.min_pck(V, args.inliers, args.sigma, args.width, args.keypoints, tp=args.tp, fdr=args.fdr)
+        pck = theory_inverse.min_pck(V, args.inliers, args.sigma, args.width, args.keypoints, tp=args.tp, fdr=args.fdr)
     pred = theory.predict(V, args.inliers, pck, args.sigma, args.width, args.keypoints).as_dict()
     result = {"views": int(V), "pck": float(pck), "inliers": args.inliers, "sigma": args.sigma, "width": args.width,
               "keypoints": args.keypoints, **targets, **pred}

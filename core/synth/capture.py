@@ -22,7 +22,8 @@ from core.synth import looks as lk
 from core.synth import scene as sc
 from core.synth.hand import HandShape, forward_kinematics, sample_pose, view_angles
 from core.synth.motion import COCO19, FPS, make_sequence
-from core.synth.render import Renderer, Scene
+from core.synth.primitives import Scene
+from core.synth.render import Renderer
 from core.synth.rigs import CENTER, DEFAULT_DISTANCE, UP, make_rig
 
 GENERATOR = "mvboot.synth"

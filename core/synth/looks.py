@@ -18,7 +18,7 @@ import numpy as np
 
 from core.synth import backgrounds as bgs
 from core.synth import scene as sc
-from core.synth.render import Lighting
+from core.synth.primitives import Lighting
 
 DEFAULT = "default"
 

@@ -11,66 +11,15 @@ remapped with cv2 through `Rig.undistort_pixels`, so the images follow core.came
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from core.camera import Camera, Rig
-
-_NEAR = 1.0  # cm: primitives nearer than this to a camera are not drawn
-
-
-@dataclass
-class Materials:
-    """Per material: albedo (M, 3) and palm albedo (M, 3) in linear RGB 0..1, palm axis index (M,) into
-    `Scene.palm_axes` (-1 none), specular strength (M,) and Blinn-Phong exponent (M,)."""
-
-    albedo: list = field(default_factory=list)
-    palm_albedo: list = field(default_factory=list)
-    palm_axis: list = field(default_factory=list)
-    spec: list = field(default_factory=list)
-    shininess: list = field(default_factory=list)
-
-    def add(self, albedo, palm_albedo=None, palm_axis=-1, spec=0.1, shininess=20.0) -> int:
-        self.albedo.append(np.asarray(albedo, np.float64))
-        self.palm_albedo.append(np.asarray(albedo if palm_albedo is None else palm_albedo, np.float64))
-        self.palm_axis.append(int(palm_axis))
-        self.spec.append(float(spec))
-        self.shininess.append(float(shininess))
-        return len(self.albedo) - 1
-
-
-@dataclass
-class Scene:
-    """Primitives in world coordinates (cm)."""
-
-    materials: Materials = field(default_factory=Materials)
-    cones: list = field(default_factory=list)        # (pa, pb, ra, rb, mat)
-    ellipsoids: list = field(default_factory=list)   # (centre, axes (3, 3) columns = semi-axis vectors, mat)
-    boxes: list = field(default_factory=list)        # (centre, R (3, 3) columns = local axes, half (3,), mat)
-    palm_axes: list = field(default_factory=list)    # world unit vectors (palm normals of the hands)
-
-    def cone(self, pa, pb, ra, rb, mat) -> None:
-        self.cones.append((np.asarray(pa, np.float64), np.asarray(pb, np.float64), float(ra), float(rb), mat))
-
-    def ellipsoid(self, centre, axes, mat) -> None:
-        self.ellipsoids.append((np.asarray(centre, np.float64), np.asarray(axes, np.float64), mat))
-
-    def box(self, centre, R, half, mat) -> None:
-        self.boxes.append((np.asarray(centre, np.float64), np.asarray(R, np.float64),
-                           np.asarray(half, np.float64), mat))
-
-
-@dataclass
-class Lighting:
-    key_dir: np.ndarray        # world unit vector from the scene towards the key light
-    fill_dir: np.ndarray
-    key: float = 0.85
-    fill: float = 0.3
-    ambient: float = 0.25
-    wrap: float = 0.35         # wrapped diffuse, a cheap stand-in for subsurface scattering
-    color: np.ndarray = field(default_factory=lambda: np.ones(3))
+from core.camera import Rig
+from core.synth.canvas import _NEAR, _bbox_of_spheres, _Canvas, _DepthLookup
+from core.synth.primitives import Lighting, Materials, Scene
+from core.synth.raycast import _box, _cones_normal, _cones_t, _ellipsoids_normal, _ellipsoids_t, _pairs
 
 
 @dataclass
@@ -81,64 +30,6 @@ class ViewRender:
     box: tuple[int, int, int, int] | None
     color: np.ndarray | None
     alpha: np.ndarray | None
-
-
-class _Canvas:
-    """Ideal pinhole canvas for one camera: intrinsics, size and the remap from image pixels."""
-
-    def __init__(self, cam: Camera):
-        self.cam = cam
-        w, h = cam.width, cam.height
-        if not np.any(cam.dist):
-            self.K = cam.K.copy()
-            self.w, self.h = w, h
-            self.map = None
-            self.off = np.zeros(2)
-            return
-        rig = Rig([cam])
-        ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-        pix = np.stack([xs, ys], -1).reshape(1, -1, 2)
-        ideal = rig.undistort_pixels(pix)[0]
-        # Beyond the lens model's monotonic range the inversion fails: such pixels see no ray (background).
-        back = rig.distort_pixels(ideal[None])[0]
-        bad = ~np.all(np.isfinite(ideal), -1) | (np.linalg.norm(back - pix[0], axis=-1) > 0.05)
-        ideal[bad] = np.nan
-        ideal = ideal.reshape(h, w, 2)
-        lo = np.floor(np.nanmin(ideal.reshape(-1, 2), axis=0)) - 2
-        hi = np.ceil(np.nanmax(ideal.reshape(-1, 2), axis=0)) + 2
-        # Keep the canvas at most 2x the image (strong distortion at the corners is cropped).
-        lo = np.maximum(lo, [-w / 2, -h / 2])
-        hi = np.minimum(hi, [1.5 * w, 1.5 * h])
-        self.off = lo
-        self.w, self.h = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
-        self.K = cam.K.copy()
-        self.K[0, 2] -= lo[0]
-        self.K[1, 2] -= lo[1]
-        self.map = np.nan_to_num(ideal - lo, nan=-1e6).astype(np.float32)  # (h, w, 2) canvas coords per pixel
-
-
-def _bbox_of_spheres(c: np.ndarray, r: np.ndarray, K: np.ndarray, w: int, h: int) -> np.ndarray:
-    """Conservative pixel boxes (N, 4) x0, y0, x1, y1 (exclusive) of spheres (N, 3), (N,) in camera coords.
-
-    Spheres that reach behind the near plane get the full canvas; spheres fully behind get an empty box."""
-    cz = c[:, 2]
-    front = cz - r > _NEAR
-    zs = np.stack([np.maximum(cz - r, _NEAR), cz + r], -1)                      # (N, 2)
-    xs = np.stack([c[:, 0] - r, c[:, 0] + r], -1)
-    ys = np.stack([c[:, 1] - r, c[:, 1] + r], -1)
-    qx = xs[:, :, None] / zs[:, None, :]
-    qy = ys[:, :, None] / zs[:, None, :]
-    u0 = K[0, 0] * qx.min(axis=(1, 2)) + K[0, 2]
-    u1 = K[0, 0] * qx.max(axis=(1, 2)) + K[0, 2]
-    v0 = K[1, 1] * qy.min(axis=(1, 2)) + K[1, 2]
-    v1 = K[1, 1] * qy.max(axis=(1, 2)) + K[1, 2]
-    box = np.stack([np.floor(u0), np.floor(v0), np.ceil(u1) + 1, np.ceil(v1) + 1], -1)
-    box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, w)
-    box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, h)
-    box[~front & (cz + r > _NEAR)] = (0, 0, w, h)
-    box[cz + r <= _NEAR] = (0, 0, 0, 0)
-    return box.astype(np.int64)
-
 
 class Renderer:
     """Renders `Scene`s through the cameras of a rig; keeps per-camera canvases (distortion maps)."""
@@ -376,34 +267,6 @@ class Renderer:
         return ViewRender((int(x0), int(y0), int(x1), int(y1)), out[..., :3], out[..., 3])
 
 
-class _DepthLookup:
-    """Nearest-surface depth at canvas pixels, for the visibility test."""
-
-    def __init__(self, data, cv: _Canvas):
-        self.data = data
-        self.cv = cv
-
-    def surface_depth(self, points_cam: np.ndarray) -> np.ndarray:
-        """Depth (P,) of the first surface along the ray to each camera-frame point (P, 3); inf where none."""
-        out = np.full(len(points_cam), np.inf)
-        if self.data is None:
-            return out
-        x0, y0, depth = self.data
-        z = points_cam[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = self.cv.K[0, 0] * points_cam[:, 0] / z + self.cv.K[0, 2]
-            v = self.cv.K[1, 1] * points_cam[:, 1] / z + self.cv.K[1, 2]
-        ok = (z > 0) & np.isfinite(u) & np.isfinite(v)
-        iu = np.zeros(len(z), np.int64)
-        iv = np.zeros(len(z), np.int64)
-        iu[ok] = np.round(u[ok]).astype(np.int64) - x0
-        iv[ok] = np.round(v[ok]).astype(np.int64) - y0
-        h, w = depth.shape
-        ok &= (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
-        out[ok] = depth[iv[ok], iu[ok]]
-        return out
-
-
 def _clip01(x: np.ndarray) -> np.ndarray:
     return np.minimum(np.maximum(x, 0.0, out=x), 1.0, out=x)
 
@@ -412,124 +275,3 @@ def _soft_edges(alpha: np.ndarray) -> np.ndarray:
     if alpha.size == 0:
         return alpha
     return cv2.GaussianBlur(alpha, (3, 3), 0.6)
-
-
-# -- ray / primitive intersections (camera frame, rays from the origin, unit directions) ----------------
-def _pairs(rel: np.ndarray, rw: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(primitive index, flat region pixel) for every pixel of every primitive's box (N, 4) x0 y0 x1 y1, and
-    the pixel count per primitive (the pairs come sorted by primitive, so gathers can be np.repeat)."""
-    w = np.maximum(rel[:, 2] - rel[:, 0], 0)
-    h = np.maximum(rel[:, 3] - rel[:, 1], 0)
-    n = w * h
-    total = int(n.sum())
-    prim = np.repeat(np.arange(len(rel)), n)
-    if total == 0:
-        return prim, prim, n
-    start = np.cumsum(n) - n
-    local = np.arange(total) - np.repeat(start, n)
-    wr = np.repeat(w, n)
-    ly, lx = np.divmod(local, wr)
-    pix = (rel[prim, 1] + ly) * rw + rel[prim, 0] + lx
-    return prim, pix, n
-
-
-def _cones_t(PA, PB, RA, RB, counts, dx, dy, dz):
-    """Ray hits with round cones (two spheres joined by their tangent cone), after I. Quilez, for pairs of
-    (cone index, ray). Returns t (inf = miss) and what the normal needs."""
-    ba = PB - PA
-    oa = -PA
-    rr = RA - RB
-    m0 = np.sum(ba * ba, 1)
-    m1 = np.sum(ba * oa, 1)
-    m5 = np.sum(oa * oa, 1)
-    m7 = np.sum(PB * PB, 1)
-    d2 = m0 - rr * rr
-    k0s = d2 * m5 - m1 * m1 + m1 * rr * RA * 2.0 - m0 * RA * RA
-    f32 = np.float32
-    # One gather of all per-cone constants: rows (P, 13) -> columns.
-    table = np.stack([ba[:, 0], ba[:, 1], ba[:, 2], PA[:, 0], PA[:, 1], PA[:, 2], d2, m1, rr, RA, RB, k0s,
-                      m5 - RA * RA, m7 - RB * RB], 0).astype(f32)
-    bax, bay, baz, pax, pay, paz, d2p, m1p, rrp, rap, rbp, k0p, c1, c2 = np.repeat(table, counts, axis=1)
-    m2 = bax * dx + bay * dy + baz * dz
-    m3 = -(pax * dx + pay * dy + paz * dz)
-    k2 = d2p - m2 * m2
-    k1 = d2p * m3 - m1p * m2 + m2 * rrp * rap
-    h = k1 * k1 - k0p * k2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        tb = (-np.sqrt(h) - k1) / k2
-        y = m1p - rap * rrp + tb * m2
-        body = (h >= 0) & (y > 0) & (y < d2p) & (tb > 0)
-        m6 = m3 - m2
-        h1 = m3 * m3 - c1
-        h2 = m6 * m6 - c2
-        t1 = -m3 - np.sqrt(h1)
-        t2 = -m6 - np.sqrt(h2)
-    inf = f32(np.inf)
-    t1 = np.where((h1 > 0) & (t1 > 0), t1, inf)
-    t2 = np.where((h2 > 0) & (t2 > 0), t2, inf)
-    use2 = t2 < t1
-    t = np.where(body, tb, np.where(use2, t2, t1))
-    return t, {"body": body, "use2": use2, "y": y}
-
-
-def _cones_normal(PA, PB, RA, RB, prim, t, dx, dy, dz, aux):
-    pa, pb = PA[prim].astype(np.float32), PB[prim].astype(np.float32)
-    ba = pb - pa
-    d2 = (np.sum((PB - PA) ** 2, 1) - (RA - RB) ** 2).astype(np.float32)[prim]
-    px, py, pz = t * dx, t * dy, t * dz
-    body, use2, y = aux["body"], aux["use2"], aux["y"]
-    cx = np.where(use2, pb[:, 0], pa[:, 0])
-    cy = np.where(use2, pb[:, 1], pa[:, 1])
-    cz = np.where(use2, pb[:, 2], pa[:, 2])
-    yy = np.where(body, y, 0.0)
-    nx = np.where(body, d2 * (px - pa[:, 0]) - ba[:, 0] * yy, px - cx)
-    ny = np.where(body, d2 * (py - pa[:, 1]) - ba[:, 1] * yy, py - cy)
-    nz = np.where(body, d2 * (pz - pa[:, 2]) - ba[:, 2] * yy, pz - cz)
-    return nx, ny, nz
-
-
-def _ellipsoids_t(EC, Minv, counts, dx, dy, dz):
-    o = -np.einsum("nij,nj->ni", Minv, EC)
-    table = np.concatenate([Minv.reshape(-1, 9), o, (np.sum(o * o, 1) - 1.0)[:, None]], 1).T.astype(np.float32)
-    m00, m01, m02, m10, m11, m12, m20, m21, m22, o0, o1, o2, cc = np.repeat(table, counts, axis=1)
-    ddx = m00 * dx + m01 * dy + m02 * dz
-    ddy = m10 * dx + m11 * dy + m12 * dz
-    ddz = m20 * dx + m21 * dy + m22 * dz
-    a = ddx * ddx + ddy * ddy + ddz * ddz
-    b = o0 * ddx + o1 * ddy + o2 * ddz
-    h = b * b - a * cc
-    with np.errstate(invalid="ignore"):
-        t = (-b - np.sqrt(h)) / a
-    t = np.where((h >= 0) & (t > 0), t, np.float32(np.inf))
-    return t, Minv
-
-
-def _ellipsoids_normal(EC, Minv, prim, t, dx, dy, dz):
-    M = Minv[prim].astype(np.float32)
-    q = np.stack([t * dx, t * dy, t * dz], -1) - EC[prim].astype(np.float32)
-    loc = np.einsum("pij,pj->pi", M, q)
-    n = np.einsum("pji,pj->pi", M, loc)                       # Minv^T (Minv (p - c))
-    return n[:, 0], n[:, 1], n[:, 2]
-
-
-def _box(c, Rc, half, dx, dy, dz):
-    o = -(Rc.T @ c)
-    ds = [Rc[0, k] * dx + Rc[1, k] * dy + Rc[2, k] * dz for k in range(3)]
-    tn = np.full(dx.shape, -np.inf)
-    tf = np.full(dx.shape, np.inf)
-    axis = np.zeros(dx.shape, np.int64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for k in range(3):
-            inv = 1.0 / ds[k]
-            ta, tb = (-half[k] - o[k]) * inv, (half[k] - o[k]) * inv
-            lo, hi = np.minimum(ta, tb), np.maximum(ta, tb)
-            axis = np.where(lo > tn, k, axis)
-            tn = np.maximum(tn, lo)
-            tf = np.minimum(tf, hi)
-    t = np.where((tn < tf) & (tn > 0), tn, np.inf).astype(np.float32)
-    n = np.zeros(dx.shape + (3,))
-    for k in range(3):
-        s = -np.sign(ds[k]) * (axis == k)
-        n += s[..., None] * Rc[:, k]
-    n = n.astype(np.float32)
-    return t, (n[:, 0], n[:, 1], n[:, 2])

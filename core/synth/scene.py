@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from core.synth.hand import HandShape
-from core.synth.render import Lighting, Scene
+from core.synth.primitives import Lighting, Scene
 
 _MIRROR = np.diag([1.0, -1.0, 1.0])
 

@@ -25,7 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app.loop.detect import detect_capture  # noqa: E402
 from app.loop.detectors import resolve_model  # noqa: E402
 from core.bootstrap import triangulate_and_rank  # noqa: E402
-from core.finger_checks import FINGER_CHECKS, FingerCheckParams, check_fingers  # noqa: E402
+from core.finger_checks import FINGER_CHECKS, check_fingers  # noqa: E402
+from core.finger_rules import FingerCheckParams  # noqa: E402
 from core.params import BootstrapParams  # noqa: E402
 from core.relabel import finger_mask, reprojected_labels, supported_joints  # noqa: E402
 from core.skeleton import FINGER_NAMES, FINGERS  # noqa: E402

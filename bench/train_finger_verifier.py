@@ -27,7 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from finger_filters import PRESETS, WRONG_HAND, finger_truth, log, prepare  # noqa: E402
 
 from core.bootstrap import triangulate_and_rank  # noqa: E402
-from core.finger_checks import RULE_CHECKS, FingerCheckParams, check_fingers, finger_features  # noqa: E402
+from core.finger_checks import RULE_CHECKS, check_fingers  # noqa: E402
+from core.finger_features import finger_features  # noqa: E402
+from core.finger_rules import FingerCheckParams  # noqa: E402
 from core.finger_verifier import (  # noqa: E402
     FEATURE_NAMES,
     FEATURE_SIGNS,

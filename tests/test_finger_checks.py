@@ -10,15 +10,8 @@ from app.loop.finish import build_labels
 from app.loop.review import auto_review
 from app.loop.start import start_round
 from core.filters import filter_frames
-from core.finger_checks import (
-    FINGER_CHECKS,
-    RULE_CHECKS,
-    FingerCheckParams,
-    check_fingers,
-    collapsed_fingers,
-    long_phalanges,
-    through_palm_fingers,
-)
+from core.finger_checks import FINGER_CHECKS, RULE_CHECKS, check_fingers
+from core.finger_rules import FingerCheckParams, collapsed_fingers, long_phalanges, through_palm_fingers
 from core.params import BootstrapParams
 from core.skeleton import FINGER_NAMES, FINGERS
 from core.synth.capture import write_capture

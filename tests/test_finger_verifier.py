@@ -7,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from core.finger_checks import RULE_CHECKS, FingerCheckParams, check_fingers, finger_features
+from core.finger_checks import RULE_CHECKS, check_fingers
+from core.finger_features import finger_features
+from core.finger_rules import FingerCheckParams
 from core.finger_verifier import (
     DEFAULT_PATH,
     FEATURE_NAMES,

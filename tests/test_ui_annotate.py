@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from app.ui.annotate import pixel_to_world
+from app.ui.annotate_geometry import pixel_to_world
 from app.ui.server import UIServer
 from core.skeleton import KEYPOINT_NAMES, NUM_KEYPOINTS
 from tests.test_ui import _screen_xy, browser, capture_dir, free_port, open_page, review  # noqa: F401
@@ -300,7 +300,7 @@ def test_image_keeps_one_size_and_never_sits_under_the_panel(browser, server, ex
 
 # -- no browser ------------------------------------------------------------------------------------------------------
 def test_ordered_worker_runs_calls_in_submission_order():
-    from app.ui.annotate import OrderedWorker
+    from app.ui.ordered_worker import OrderedWorker
 
     done, batches = [], []
     worker = OrderedWorker(after_batch=lambda: batches.append(len(done)))
@@ -317,7 +317,7 @@ def test_ordered_worker_runs_calls_in_submission_order():
 
 
 def test_reference_hand_names_the_next_joint_and_the_hand():
-    from app.ui.annotate import ABSENT, PLACED, reference_hand_svg
+    from app.ui.reference_hand import ABSENT, PLACED, reference_hand_svg
 
     state = np.zeros(NUM_KEYPOINTS, np.int8)
     state[:3], state[3] = PLACED, ABSENT

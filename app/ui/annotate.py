@@ -14,193 +14,21 @@ from __future__ import annotations
 
 import threading
 import time
-import traceback
-from collections import deque
-from concurrent.futures import Future
-from html import escape
 
 import numpy as np
 import viser
-import viser.transforms as tf
 from viser._messages import RunJavascriptMessage
 
-from core.skeleton import BONES, KEYPOINT_NAMES, NUM_KEYPOINTS, bone_colors, keypoint_colors
-
-ROOT = "/annotate"
-IMAGE_HEIGHT = 100.0  # scene units of the displayed image's height (every image: one on-screen size per aspect)
-FILL = 0.92  # share of the free canvas (left of the docked panel) the image may fill
-MARKER_SIZE = 0.014 * IMAGE_HEIGHT  # joint marker side, scene units
-OUT_OF_VIEW = (0.0, 0.0, 1e5)  # where markers of unset joints wait: far behind the image, past the far plane
-UNSET, PLACED, ABSENT = 0, 1, 2  # per-joint state
-# viser's browser client sends at most one scene click per 20 ms and keeps only the latest (WebsocketUtils.ts); when
-# the page is busy, releases are handled before that throttle's timer has run and all but the last are lost. This
-# script (run once per page) replays every release on the canvas from a timer GAP ms after the one before, so the
-# throttle's timer (due earlier) always runs between two releases; other pointer events wait behind a held release.
-POINTER_SPACER_JS = """
-(() => {
-  if (window.mvbPointerSpacer) return;
-  window.mvbPointerSpacer = true;
-  const GAP = 40, queue = [];
-  let lastUp = -1e9, timer = null;
-  const copy = (e) => {
-    const ev = new PointerEvent(e.type, {bubbles: true, cancelable: true, composed: true, clientX: e.clientX,
-      clientY: e.clientY, screenX: e.screenX, screenY: e.screenY, button: e.button, buttons: e.buttons,
-      pointerId: e.pointerId, pointerType: e.pointerType, isPrimary: e.isPrimary, ctrlKey: e.ctrlKey,
-      shiftKey: e.shiftKey, altKey: e.altKey, metaKey: e.metaKey, width: e.width, height: e.height,
-      pressure: e.pressure});
-    ev.mvbReplay = true;
-    return ev;
-  };
-  const pump = () => {
-    timer = null;
-    while (queue.length) {
-      const [target, ev] = queue[0];
-      if (ev.type === "pointerup") {
-        const wait = lastUp + GAP - performance.now();
-        if (wait > 0 || !ev.mvbTimed) { ev.mvbTimed = true; timer = setTimeout(pump, Math.max(wait, 0)); return; }
-        lastUp = performance.now();
-      }
-      queue.shift();
-      target.dispatchEvent(ev);
-    }
-  };
-  const hold = (e) => {
-    if (e.mvbReplay || !(e.target instanceof HTMLCanvasElement)) return;
-    if (!queue.length && e.type !== "pointerup") return;
-    e.stopImmediatePropagation();
-    queue.push([e.target, copy(e)]);
-    if (timer === null) pump();
-  };
-  for (const t of ["pointerdown", "pointermove", "pointerup", "pointercancel"]) window.addEventListener(t, hold, true);
-})();
-"""
+from app.ui.annotate_edits import JointEdits
+from app.ui.annotate_geometry import IMAGE_HEIGHT, ROOT, fit_distance, ray_to_pixel
+from app.ui.annotate_markers import MarkerDrawing
+from app.ui.annotate_pointer_js import POINTER_SPACER_JS
+from app.ui.ordered_worker import OrderedWorker
+from app.ui.reference_hand import ABSENT, PLACED, UNSET, reference_hand_svg
+from core.skeleton import KEYPOINT_NAMES, NUM_KEYPOINTS
 
 
-def ray_to_pixel(ray_origin, ray_direction, wxyz, position, render_wh, image_wh) -> tuple[float, float] | None:
-    """Pixel (x, y) (pixel-centre convention) where a click ray meets a top-level scene image; None if parallel."""
-    R = tf.SO3(np.asarray(wxyz, dtype=np.float64)).as_matrix()
-    o = R.T @ (np.asarray(ray_origin, dtype=np.float64) - np.asarray(position, dtype=np.float64))
-    d = R.T @ np.asarray(ray_direction, dtype=np.float64)
-    if abs(d[2]) < 1e-12:
-        return None
-    s = -o[2] / d[2]
-    x, y = (o + s * d)[:2]
-    rw, rh = render_wh
-    W, H = image_wh
-    return float((x / rw + 0.5) * W - 0.5), float((y / rh + 0.5) * H - 0.5)
-
-
-def pixel_to_world(px, py, render_wh, image_wh, z: float = 0.0) -> np.ndarray:
-    """Inverse of ray_to_pixel for the identity-placed image at the origin: (..., 3) scene points of pixels (px, py)
-    (scalars or arrays), `z` in front of (< 0) or behind the image plane. Tests aim clicks with it."""
-    rw, rh = render_wh
-    W, H = image_wh
-    px, py = np.asarray(px, dtype=np.float64), np.asarray(py, dtype=np.float64)
-    return np.stack([((px + 0.5) / W - 0.5) * rw, ((py + 0.5) / H - 0.5) * rh, np.full(px.shape, float(z))], -1)
-
-
-def fit_distance(render_wh, fov: float, aspect: float, fill: float = FILL) -> float:
-    """Camera distance at which an image of `render_wh` scene units fills `fill` of the view (vertical `fov`, width /
-    height `aspect`) along its binding side."""
-    rw, rh = render_wh
-    return max(rh, rw / max(aspect, 1e-3)) / (2.0 * fill * np.tan(fov / 2.0))
-
-
-class OrderedWorker:
-    """Runs submitted calls one at a time in submission order, on a thread that exists only while work is pending.
-    `after_batch` runs once after each burst of calls (to send one update for several clicks)."""
-
-    def __init__(self, after_batch=None):
-        self._items: deque = deque()
-        self._lock = threading.Lock()
-        self._thread: threading.Thread | None = None
-        self.after_batch = after_batch
-
-    def submit(self, fn, *args) -> Future:
-        fut: Future = Future()
-        with self._lock:  # held for an append only: safe to call from viser's event loop
-            self._items.append((fn, args, fut))
-            if self._thread is None:
-                self._thread = threading.Thread(target=self._drain, name="annotate-actions", daemon=True)
-                self._thread.start()
-        return fut
-
-    def on_worker(self) -> bool:
-        return threading.current_thread() is self._thread
-
-    def _drain(self) -> None:
-        while True:
-            with self._lock:
-                if not self._items:
-                    self._thread = None
-                    return
-                batch = list(self._items)
-                self._items.clear()
-            for fn, args, fut in batch:
-                try:
-                    fut.set_result(fn(*args))
-                except Exception as exc:  # noqa: BLE001 - reported, and the next actions still run
-                    traceback.print_exc()
-                    fut.set_exception(exc)
-            if self.after_batch is not None:
-                try:
-                    self.after_batch()
-                except Exception:  # noqa: BLE001
-                    traceback.print_exc()
-
-
-# -- the reference hand ---------------------------------------------------------------------------------------------
-# A right hand seen from the palm, fingers up (thumb on the viewer's right), in a 120 × 140 box; a left hand mirrors it.
-_HAND_XY = np.array([
-    (60, 128),
-    (78, 113), (92, 98), (102, 84), (110, 70),  # thumb: CMC, MCP, IP, tip
-    (76, 72), (80, 53), (82, 39), (84, 27),  # index: MCP, PIP, DIP, tip
-    (62, 68), (62, 47), (62, 32), (62, 19),  # middle
-    (48, 71), (45, 52), (43, 38), (41, 27),  # ring
-    (36, 78), (31, 64), (28, 53), (25, 43),  # little
-], dtype=np.float64)
-
-
-def reference_hand_svg(hand: str, state: np.ndarray, next_joint: int | None, visible: np.ndarray | None = None) -> str:
-    """A small schematic hand (HTML): placed joints filled in their finger's colour, joints still to place hollow,
-    joints marked not visible crossed, the joint the next click sets ringed and named; 'right' / 'left' written and
-    the drawing mirrored for a left hand."""
-    xy = _HAND_XY.copy()
-    if hand == "left":
-        xy[:, 0] = 120 - xy[:, 0]
-    cols = keypoint_colors()
-    bcols = bone_colors()
-    vis = np.ones(NUM_KEYPOINTS, bool) if visible is None else np.asarray(visible, bool)
-    parts = []
-    for (a, b), c in zip(BONES, bcols, strict=True):
-        done = state[a] == PLACED and state[b] == PLACED
-        parts.append(f"<line x1='{xy[a, 0]:.0f}' y1='{xy[a, 1]:.0f}' x2='{xy[b, 0]:.0f}' y2='{xy[b, 1]:.0f}' "
-                     f"stroke='rgb{tuple(int(v) for v in c)}' stroke-width='{2.5 if done else 1.2}' "
-                     f"stroke-opacity='{1.0 if done else 0.45}'/>")
-    for k in range(NUM_KEYPOINTS):
-        x, y = xy[k]
-        c = f"rgb{tuple(int(v) for v in cols[k])}"
-        st = {UNSET: "unset", PLACED: "placed" if vis[k] else "occluded", ABSENT: "absent"}[int(state[k])]
-        if k == next_joint:
-            parts.append(f"<circle cx='{x:.0f}' cy='{y:.0f}' r='7' fill='none' stroke='#ffffff' stroke-width='2.5'/>")
-        fill = c if state[k] == PLACED else "#222"
-        parts.append(f"<circle data-joint='{escape(KEYPOINT_NAMES[k])}' data-state='{st}' cx='{x:.0f}' "
-                     f"cy='{y:.0f}' r='{4 if k == next_joint else 3}' fill='{fill}' stroke='{c}' stroke-width='1.2'/>")
-        if state[k] == ABSENT:
-            parts.append(f"<path d='M{x - 4:.0f} {y - 4:.0f}L{x + 4:.0f} {y + 4:.0f}M{x - 4:.0f} {y + 4:.0f}"
-                         f"L{x + 4:.0f} {y - 4:.0f}' stroke='#aaa' stroke-width='1.2'/>")
-    name = "all set: Save" if next_joint is None else KEYPOINT_NAMES[next_joint].replace("_", " ")
-    side = "left" if hand == "left" else "right"
-    nxt = "" if next_joint is None else escape(KEYPOINT_NAMES[next_joint])
-    return (f"<div id='mvb-hand-ref' data-hand='{side}' data-next='{nxt}' style='display:flex;align-items:center;"
-            f"gap:10px'><svg viewBox='0 0 120 140' width='96' height='112' role='img' "
-            f"aria-label='{side} hand, next joint {escape(name)}'>{''.join(parts)}</svg>"
-            f"<div style='line-height:1.4'><div style='font-size:1.25em;font-weight:700'>{side.upper()} hand</div>"
-            f"<div style='opacity:.7'>palm side</div><div>next: <b id='mvb-hand-next'>{escape(name)}</b></div>"
-            f"</div></div>")
-
-
-class AnnotateView:
+class AnnotateView(JointEdits, MarkerDrawing):
     def __init__(self, app, client: viser.ClientHandle, reviewer: str):
         self.app = app
         self.client = client
@@ -410,61 +238,6 @@ class AnnotateView:
     def undo(self) -> None:
         self._run(self._undo)
 
-    def _pick(self, k: int) -> None:
-        with self.lock:
-            self.pointer = int(k)
-            self.note = ""
-
-    def _place(self, image_id, x: float, y: float, joint: int | None) -> None:
-        with self.lock:
-            if self.image is None or image_id != self.image_id:
-                return  # a click on an image no longer shown
-            k = self.pointer if joint is None else int(joint)
-            H, W = self.image.shape[:2]
-            if k is None or not (-0.5 <= x <= W - 0.5 and -0.5 <= y <= H - 0.5):
-                return  # every joint decided (pick one to move it), or off the image
-            self._remember(k)
-            self.note = ""
-            self.points[k] = (x, y)
-            self.visible[k] = not self.occluded_next
-            self.state[k] = PLACED
-            self.occluded_next = False
-            self.pointer = self._first_unset()
-
-    def _occluded(self) -> None:
-        with self.lock:
-            self.occluded_next = not self.occluded_next if self.image is not None else False
-
-    def _absent(self) -> None:
-        """The pointer's joint is not visible and its position unknown: stored without a position, weight 0."""
-        with self.lock:
-            k = self.pointer
-            if self.image is None or k is None:
-                return
-            self._remember(k)
-            self.note = ""
-            self.points[k] = np.nan
-            self.visible[k] = False
-            self.state[k] = ABSENT
-            self.occluded_next = False
-            self.pointer = self._first_unset()
-
-    def _undo(self) -> None:
-        with self.lock:
-            if not self.history:
-                return
-            k, p, vis, st = self.history.pop()
-            self.note = ""
-            self.points[k], self.visible[k], self.state[k] = p, vis, st
-            self.pointer = k
-
-    def _remember(self, k: int) -> None:
-        self.history.append((k, self.points[k].copy(), bool(self.visible[k]), int(self.state[k])))
-
-    def _first_unset(self) -> int | None:
-        unset = np.flatnonzero(self.state == UNSET)
-        return int(unset[0]) if len(unset) else None
-
     # -- what the browser shows -------------------------------------------------------------------------------------
     def _show(self) -> None:
         """After a burst of actions: the markers, the joint list, the status and the reference hand."""
@@ -482,35 +255,6 @@ class AnnotateView:
             occ = " (occluded)" if self.occluded_next else ""
             self.status.content = (f"Image #{self.image_id}: {placed} placed, {absent} absent of {NUM_KEYPOINTS} · "
                                    f"{nxt}{occ}" + (f"  \n{self.note}" if self.note else ""))
-
-    def _add_markers(self) -> None:
-        """The marker nodes of a new image, each of fixed size: later clicks only update their points (adding
-        scene nodes on every click lost more clicks in the browser test)."""
-        far = np.full((NUM_KEYPOINTS, 3), OUT_OF_VIEW, np.float32)
-        scene = self.client.scene
-        self._markers = {
-            "occluded": scene.add_point_cloud(f"{ROOT}/occluded", far, np.full((NUM_KEYPOINTS, 3), 255, np.uint8),
-                                              point_size=2.0 * MARKER_SIZE, point_shape="circle", precision="float32"),
-            "joints": scene.add_point_cloud(f"{ROOT}/joints", far, keypoint_colors(), point_size=MARKER_SIZE,
-                                            point_shape="circle", precision="float32"),
-            "bones": scene.add_line_segments(f"{ROOT}/bones", np.repeat(far[:len(BONES), None], 2, axis=1),
-                                             np.repeat(bone_colors()[:, None], 2, axis=1), thickness=2.0,
-                                             thickness_units="screen"),
-        }
-
-    def _draw_markers(self) -> None:
-        """Placed joints as points just above the image (a white halo behind an occluded one), bones between placed
-        joints; everything else is parked out of view. The image itself is not sent again, and markers are not
-        clickable, so clicks on them reach the image."""
-        H, W = self.image.shape[:2]
-        placed = self.state == PLACED
-        xyz = pixel_to_world(self.points[:, 0], self.points[:, 1], self.render_wh, (W, H)).astype(np.float32)
-        far = np.float32(OUT_OF_VIEW)
-        self._markers["joints"].points = np.where(placed[:, None], xyz + (0, 0, -0.6), far)
-        self._markers["occluded"].points = np.where((placed & ~self.visible)[:, None], xyz + (0, 0, -0.3), far)
-        a, b = np.array(BONES).T
-        both = (placed[a] & placed[b])[:, None, None]
-        self._markers["bones"].points = np.where(both, np.stack([xyz[a], xyz[b]], 1) + (0, 0, -0.5), far)
 
     # -- saving -----------------------------------------------------------------------------------------------------
     def save(self) -> int | None:

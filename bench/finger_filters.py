@@ -152,7 +152,8 @@ def main() -> None:
     keep = supported_joints(res.tri.inliers, p.min_label_inliers)
     worst, judged = finger_truth(rig, X, keep, gt2d, hand_px)
     wrong = judged & (worst > WRONG_HAND)
-    flags = check_fingers(X, FingerCheckParams(verifier=args.verifier), tri=res.tri)
+    flags = check_fingers(X, FingerCheckParams(verifier=args.verifier), tri=res.tri,
+                         frame_numbers=np.asarray(det.frame_numbers))
     print(f"per-finger checks: {args.preset} capture ({len(det.frame_ids)} frames, {len(rig)} views), d0 "
           f"{model_row.name}")
     passed = np.flatnonzero(res.filters.passed)

@@ -73,8 +73,9 @@ def collect(work: Path, preset: str, overrides: dict, model: str) -> dict[str, n
     keep = supported_joints(tri.inliers, p.min_label_inliers)
     worst, judged = finger_truth(rig, tri.points3d, keep, gt["points"][:, :, 0].astype(np.float64),
                                  gt["hand_size_px"][:, :, 0].astype(np.float64))
-    rules = check_fingers(tri.points3d, FingerCheckParams(verifier=False))
-    X = finger_features(tri.points3d, tri.inliers, tri.residuals, {k: rules.by_check[k] for k in RULE_CHECKS})
+    fn = np.asarray(det.frame_numbers)
+    rules = check_fingers(tri.points3d, FingerCheckParams(verifier=False), frame_numbers=fn)
+    X = finger_features(tri.points3d, tri.inliers, tri.residuals, {k: rules.by_check[k] for k in RULE_CHECKS}, fn)
     return {"X": X, "rules": rules.flagged, "wrong": judged & (worst > WRONG_HAND), "judged": judged,
             "passed": res.filters.passed, "enough": tri.valid.sum(1) >= p.min_keypoints}
 

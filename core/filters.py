@@ -138,4 +138,5 @@ def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: Bootstr
     for name in ok:
         reason[name] = ["" if good else text for good, text in zip(ok[name], reason[name], strict=True)]
     passed = np.logical_and.reduce([ok[k] for k in ok])
-    return FrameFilters(passed=passed, ok=ok, value=value, reason=reason, fingers=check_fingers(tri.points3d))
+    fingers = check_fingers(tri.points3d, frame_numbers=frame_numbers)
+    return FrameFilters(passed=passed, ok=ok, value=value, reason=reason, fingers=fingers)

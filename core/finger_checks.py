@@ -21,6 +21,11 @@ limits. What such a chain looks like in 3D, and what these checks catch:
   tables, the size taken from the palm and from the hand's own phalanges (a tucked thumb whose tip is drawn out on
   the index finger).
 
+- unsteady: a finger that jumps away from its own shape in the neighbouring frames (core.finger_temporal): its
+  joints, in the palm's frame, lie far from their median over the frames around it — farther than the capture's
+  typical finger by `unsteady_ratio` × and by at least `unsteady_floor` palm lengths. A wrong finger comes and goes
+  with the pose and the views; a real one moves smoothly. It needs the frames' numbers (`frame_numbers`).
+
 - verifier (off by default): the learned per-finger verifier of core.finger_verifier, which weighs the hand's
   shape, the views' agreement on the finger and the checks above; it needs the triangulation (`tri`).
 
@@ -46,13 +51,14 @@ from core.finger_rules import (
     through_palm_fingers,
     thumb_through_fingers,
 )
+from core.finger_temporal import unsteady_fingers
 from core.finger_verifier import FingerVerifier, explain, load_verifier, shipped_verifier
 from core.skeleton import FINGER_NAMES
 
 if TYPE_CHECKING:
     from core.triangulate import Triangulation
 
-RULE_CHECKS = ("collapsed", "through_palm", "bent_backwards", "thumb_through_finger", "bone_too_long")
+RULE_CHECKS = ("collapsed", "through_palm", "bent_backwards", "thumb_through_finger", "bone_too_long", "unsteady")
 FINGER_CHECKS = RULE_CHECKS + ("verifier",)
 PHALANX_NAMES = (("CMC → MCP", "MCP → IP", "IP → tip"),) + (("MCP → PIP", "PIP → DIP", "DIP → tip"),) * 4
 
@@ -80,9 +86,10 @@ def _add_reason(reasons: list[dict[str, str]], f: int, name: str, text: str) -> 
 
 
 def check_fingers(points3d: np.ndarray, params: FingerCheckParams = FingerCheckParams(),  # noqa: B008 (frozen)
-                  tri: Triangulation | None = None) -> FingerFlags:
-    """Every per-finger check on triangulated hands (F, 21, 3), vectorised over frames, with readable reasons.
-    `tri`, the triangulation the points come from, gives the verifier the views' evidence (it runs only with it)."""
+                  tri: Triangulation | None = None, frame_numbers: np.ndarray | None = None) -> FingerFlags:
+    """Every per-finger check on triangulated hands (F, 21, 3) of one hand, vectorised over frames, with readable
+    reasons. `tri`, the triangulation the points come from, gives the verifier the views' evidence (it runs only
+    with it); `frame_numbers` (F,), the frames' numbers, give `unsteady` its neighbours (it runs only with them)."""
     P = np.asarray(points3d, np.float64)
     F = P.shape[0]
     col, onto, share = collapsed_fingers(P, params)
@@ -90,8 +97,13 @@ def check_fingers(points3d: np.ndarray, params: FingerCheckParams = FingerCheckP
     bent, joint = bent_backwards_fingers(P, params)
     thumb, through, t_dist = thumb_through_fingers(P, params)
     long, ratio, bone = long_phalanges(P, params)
+    if frame_numbers is None:
+        unsteady, jump, rel = np.zeros((F, 5), bool), None, None
+    else:
+        unsteady, jump, rel = unsteady_fingers(P, frame_numbers, params.unsteady_ratio, params.unsteady_floor,
+                                               params.unsteady_reach)
     by_check = {"collapsed": col, "through_palm": palm, "bent_backwards": bent, "thumb_through_finger": thumb,
-                "bone_too_long": long}
+                "bone_too_long": long, "unsteady": unsteady}
     reasons: list[dict[str, str]] = [{} for _ in range(F)]
     for f, i in zip(*np.nonzero(col), strict=True):
         reasons[f][FINGER_NAMES[i]] = (f"lies on the {FINGER_NAMES[onto[f, i]]} finger (within "
@@ -109,21 +121,25 @@ def check_fingers(points3d: np.ndarray, params: FingerCheckParams = FingerCheckP
     for f, i in zip(*np.nonzero(long), strict=True):
         _add_reason(reasons, f, FINGER_NAMES[i], f"its {PHALANX_NAMES[i][bone[f, i]]} bone is {ratio[f, i]:.1f} × "
                     "the longest such bone of a hand this size")
+    for f, i in zip(*np.nonzero(unsteady), strict=True):
+        _add_reason(reasons, f, FINGER_NAMES[i], f"jumps {jump[f, i]:.2f} palm lengths away from its shape in the "
+                    f"frames around it ({rel[f, i]:.1f} × this hand's typical change)")
     chance = None
     by_check["verifier"] = np.zeros((F, 5), bool)
     if params.verifier and tri is not None:
         v = shipped_verifier() if params.verifier_path is None else load_verifier(params.verifier_path)
-        chance = verify(v, P, tri, by_check, reasons)
+        chance = verify(v, P, tri, by_check, reasons, frame_numbers)
         by_check["verifier"] = chance > v.threshold
     flagged = np.logical_or.reduce([by_check[k] for k in FINGER_CHECKS])
     return FingerFlags(flagged=flagged, by_check=by_check, reasons=reasons, wrong_chance=chance)
 
 
 def verify(v: FingerVerifier, points3d: np.ndarray, tri: Triangulation, by_check: dict[str, np.ndarray],
-           reasons: list[dict[str, str]]) -> np.ndarray:
-    """The verifier's p(wrong) (F, 5) from the hands, their views and the rule checks' flags; adds the reason of
-    each finger it flags."""
-    X = finger_features(points3d, tri.inliers, tri.residuals, {k: by_check[k] for k in RULE_CHECKS})
+           reasons: list[dict[str, str]], frame_numbers: np.ndarray | None = None) -> np.ndarray:
+    """The verifier's p(wrong) (F, 5) from the hands, their views, their neighbouring frames and the rule checks'
+    flags; adds the reason of each finger it flags."""
+    X = finger_features(points3d, tri.inliers, tri.residuals, {k: by_check[k] for k in RULE_CHECKS},
+                        frame_numbers)
     chance = v.probability(X)
     for f, i in zip(*np.nonzero(chance > v.threshold), strict=True):
         _add_reason(reasons, f, FINGER_NAMES[i], explain(v, X[f, i], float(chance[f, i])))

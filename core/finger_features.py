@@ -1,5 +1,6 @@
 """The learned verifier's features (core.finger_verifier): per finger (F, 5), the hand's 3D shape, the views'
-agreement on the finger and the rule checks' flags, in FEATURE_NAMES order."""
+agreement on the finger, its change from the neighbouring frames and the rule checks' flags, in FEATURE_NAMES
+order."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from core.finger_geometry import (
     thumb_bends,
 )
 from core.finger_rules import FingerCheckParams, long_phalanges, through_palm_fingers, thumb_through_fingers
+from core.finger_temporal import temporal_deviation, typical_deviation
 from core.finger_verifier import FEATURE_NAMES
 from core.skeleton import FINGER_NAMES
 
@@ -129,12 +131,26 @@ def _nanmin(a: np.ndarray) -> np.ndarray:
         return np.nanmin(a, -1)
 
 
+def temporal_features(points3d: np.ndarray, frame_numbers: np.ndarray | None,
+                      params: FingerCheckParams = FingerCheckParams()) -> dict[str, np.ndarray]:  # noqa: B008
+    """The finger's change from the neighbouring frames (core.finger_temporal): in palm lengths and against the
+    hand's typical change (F, 5); NaN without frame numbers or neighbours."""
+    if frame_numbers is None:
+        nan = np.full((len(points3d), 5), np.nan)
+        return {"jump": nan, "jump_vs_typical": nan}
+    dev = temporal_deviation(points3d, frame_numbers, params.unsteady_reach)
+    scale = typical_deviation(dev)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = dev / scale if np.isfinite(scale) and scale > 0 else np.full(dev.shape, np.nan)
+    return {"jump": dev, "jump_vs_typical": rel}
+
+
 def finger_features(points3d: np.ndarray, inliers: np.ndarray, residuals: np.ndarray,
-                    rule_flags: dict[str, np.ndarray]) -> np.ndarray:
+                    rule_flags: dict[str, np.ndarray], frame_numbers: np.ndarray | None = None) -> np.ndarray:
     """(F, 5, K) features in FEATURE_NAMES order, NaN where unknown. `rule_flags`: the rule checks' flags (F, 5)
-    by check name (FingerFlags.by_check)."""
+    by check name (FingerFlags.by_check); `frame_numbers` (F,) give the temporal ones."""
     P = np.asarray(points3d, np.float64)
-    feats = {**shape_features(P), **view_features(P, inliers, residuals)}
+    feats = {**shape_features(P), **view_features(P, inliers, residuals), **temporal_features(P, frame_numbers)}
     for name, flags in rule_flags.items():
         feats[f"rule_{name}"] = np.asarray(flags, np.float64)
     for i, finger in enumerate(FINGER_NAMES):

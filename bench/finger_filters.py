@@ -98,8 +98,11 @@ def pct(a: int, b: int) -> str:
     return f"{a}/{b} = {100 * a / b:.0f} %" if b else "–"
 
 
+SEVERITY_BINS = (0.0, 0.1, 0.15, 0.2, 0.25, 0.3, np.inf)  # worst joint error, hand sizes
+
+
 def report(name: str, rows: np.ndarray, wrong: np.ndarray, judged: np.ndarray, flags, rig, X, keep, gt2d, hand_px,
-           checks: tuple[str, ...]) -> None:
+           checks: tuple[str, ...], worst: np.ndarray) -> None:
     """Print flagged shares of wrong and right fingers (overall and per check) and label errors before/after."""
     w, j = wrong[rows], judged[rows]
     right = j & ~w
@@ -112,6 +115,12 @@ def report(name: str, rows: np.ndarray, wrong: np.ndarray, judged: np.ndarray, f
         fc = flags.by_check[c][rows]
         print(f"    {c:13s} wrong {pct(int((fc & w).sum()), int(w.sum()))}, "
               f"right {pct(int((fc & right).sum()), int(right.sum()))}")
+    sev = worst[rows]
+    cells = []
+    for lo, hi in zip(SEVERITY_BINS[:-1], SEVERITY_BINS[1:], strict=True):
+        b = j & (sev >= lo) & (sev < hi)
+        cells.append(f"{lo:g}-{hi:g}: {int((f & b).sum())}/{int(b.sum())}")
+    print("  flagged by the finger's worst joint error (hand sizes): " + ", ".join(cells))
     for i, finger in enumerate(FINGER_NAMES):
         if w[:, i].any() or f[:, i].any():
             print(f"    {finger:7s} wrong {int(w[:, i].sum()):3d}, flagged {int(f[:, i].sum()):3d} "
@@ -158,13 +167,13 @@ def main() -> None:
           f"{model_row.name}")
     passed = np.flatnonzero(res.filters.passed)
     report("frames that pass the frame filters", passed, wrong, judged, flags, rig, X, keep, gt2d, hand_px,
-           FINGER_CHECKS)
+           FINGER_CHECKS, worst)
     report("the review queue (what `review --auto` accepts)", res.queue, wrong, judged, flags, rig, X, keep, gt2d,
-           hand_px, FINGER_CHECKS)
+           hand_px, FINGER_CHECKS, worst)
     # More wrong fingers to measure the checks on: every frame with enough keypoints, passed or not.
     enough = np.flatnonzero(res.tri.valid.sum(axis=1) >= p.min_keypoints)
     report(f"every frame with >= {p.min_keypoints} triangulated keypoints", enough, wrong, judged, flags, rig, X,
-           keep, gt2d, hand_px, FINGER_CHECKS)
+           keep, gt2d, hand_px, FINGER_CHECKS, worst)
     store.close()
 
 

@@ -20,7 +20,7 @@ from core.finger_geometry import (
     thumb_bends,
 )
 from core.finger_rules import FingerCheckParams, long_phalanges, through_palm_fingers, thumb_through_fingers
-from core.finger_temporal import temporal_deviation, typical_deviation
+from core.finger_temporal import temporal_change
 from core.finger_verifier import FEATURE_NAMES
 from core.skeleton import FINGER_NAMES
 
@@ -138,10 +138,7 @@ def temporal_features(points3d: np.ndarray, frame_numbers: np.ndarray | None,
     if frame_numbers is None:
         nan = np.full((len(points3d), 5), np.nan)
         return {"jump": nan, "jump_vs_typical": nan}
-    dev = temporal_deviation(points3d, frame_numbers, params.unsteady_reach)
-    scale = typical_deviation(dev)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rel = dev / scale if np.isfinite(scale) and scale > 0 else np.full(dev.shape, np.nan)
+    dev, rel, _ = temporal_change(points3d, frame_numbers, params.unsteady_reach)
     return {"jump": dev, "jump_vs_typical": rel}
 
 

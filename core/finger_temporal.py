@@ -89,15 +89,24 @@ def typical_deviation(deviation: np.ndarray) -> float:
     return float(np.median(d)) if len(d) >= MIN_FINGERS_FOR_SCALE else float("nan")
 
 
+def temporal_change(points3d: np.ndarray, frame_numbers: np.ndarray, reach: int = 2
+                    ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Each finger's deviation (F, 5, palm lengths; `temporal_deviation`), its ratio to the capture's typical one
+    (F, 5; NaN where that is unknown) and the typical one itself."""
+    dev = temporal_deviation(points3d, frame_numbers, reach)
+    scale = typical_deviation(dev)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = dev / scale if np.isfinite(scale) and scale > 0 else np.full(dev.shape, np.nan)
+    return dev, rel, scale
+
+
 def unsteady_fingers(points3d: np.ndarray, frame_numbers: np.ndarray, ratio: float, floor: float, reach: int = 2
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fingers (F, 5) that jump away from their shape in the neighbouring frames: a deviation over `ratio` × the
     capture's typical one and over `floor` palm lengths. Returns flagged (F, 5), the deviation (F, 5, palm
     lengths) and its ratio to the typical one (F, 5); nothing is flagged where the typical one is unknown or over
     MAX_TYPICAL."""
-    dev = temporal_deviation(points3d, frame_numbers, reach)
-    scale = typical_deviation(dev)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rel = dev / scale if np.isfinite(scale) and scale > 0 else np.full(dev.shape, np.nan)
+    dev, rel, scale = temporal_change(points3d, frame_numbers, reach)
+    with np.errstate(invalid="ignore"):
         flagged = (rel > ratio) & (dev > floor) & (scale <= MAX_TYPICAL)
     return flagged, dev, rel

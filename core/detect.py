@@ -20,12 +20,17 @@ def hand_centers_from_body(body: np.ndarray, hand: str = "right") -> np.ndarray:
 
     NaN where the wrist or elbow is missing (confidence <= 0 or non-finite).
     """
+    wrist, elbow = forearm_from_body(body, hand)
+    return hand_center_from_arm(wrist, elbow)  # NaN in, NaN out
+
+
+def forearm_from_body(body: np.ndarray, hand: str = "right") -> tuple[np.ndarray, np.ndarray]:
+    """(wrist, elbow) 3D points (..., 3) each of coco19 bodies (..., 19, 4); NaN where either is missing."""
     b = np.asarray(body, dtype=np.float64)
     side = "r" if hand == "right" else "l"
     wrist, elbow = b[..., COCO19[f"{side}_wrist"], :], b[..., COCO19[f"{side}_elbow"], :]
     ok = (wrist[..., 3] > 0) & (elbow[..., 3] > 0) & np.all(np.isfinite(wrist[..., :3] + elbow[..., :3]), axis=-1)
-    c = hand_center_from_arm(wrist[..., :3], elbow[..., :3])
-    return np.where(ok[..., None], c, np.nan)
+    return np.where(ok[..., None], wrist[..., :3], np.nan), np.where(ok[..., None], elbow[..., :3], np.nan)
 
 
 def hand_centers_from_points(points3d: np.ndarray) -> np.ndarray:
@@ -56,12 +61,13 @@ def usable_boxes(boxes: np.ndarray, sizes: np.ndarray) -> np.ndarray:
 
 def detect_views(detect: Callable[[list[np.ndarray], np.ndarray, str], tuple[np.ndarray, np.ndarray]],
                  read_image: Callable[[int, int], np.ndarray | None], boxes: np.ndarray, hand: str = "right", *,
-                 batch_size: int = 64, progress: Progress | None = None, stage: str = "detect"
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 angles: np.ndarray | None = None, batch_size: int = 64, progress: Progress | None = None,
+                 stage: str = "detect") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Run a detector on every usable (frame, view) box.
 
-    detect(images, boxes (n, 3), hand) -> (keypoints (n, 21, 2) image px, conf (n, 21)); read_image(f, v) returns
-    an RGB uint8 image or None when it is missing or unreadable. boxes (F, V, 3) with NaN where there is none.
+    detect(images, boxes (n, 3), hand[, angles=(n,)]) -> (keypoints (n, 21, 2) image px, conf (n, 21)); read_image(f,
+    v) returns an RGB uint8 image or None when it is missing or unreadable. boxes (F, V, 3) with NaN where there is
+    none; `angles` (F, V) crop priors (core.crop_priors), passed only when given.
     Returns keypoints (F, V, 21, 2) NaN and conf (F, V, 21) 0 where nothing was detected, and done (F, V) bool.
     """
     b = np.asarray(boxes, dtype=np.float64)
@@ -81,7 +87,8 @@ def detect_views(detect: Callable[[list[np.ndarray], np.ndarray, str], tuple[np.
                 keep.append((f, v))
         if keep:
             idx = np.array(keep)
-            k, c = detect(images, b[idx[:, 0], idx[:, 1]], hand)
+            extra = {} if angles is None else {"angles": np.asarray(angles)[idx[:, 0], idx[:, 1]]}
+            k, c = detect(images, b[idx[:, 0], idx[:, 1]], hand, **extra)
             kp[idx[:, 0], idx[:, 1]] = k
             cf[idx[:, 0], idx[:, 1]] = c
             done[idx[:, 0], idx[:, 1]] = True

@@ -48,14 +48,22 @@ def frame_boxes(rig: Rig, centers: np.ndarray, params: BootstrapParams, unit_m: 
     return boxes
 
 
+def track_hand(keypoints: np.ndarray, confidence: np.ndarray, rig: Rig, params: BootstrapParams
+               ) -> np.ndarray | None:
+    """The 3D hand (21, 3) of one frame's detections (1, V, P, 2) / (1, V, P), triangulated with the round's settings
+    (NaN joints where a finger does not triangulate); None where no joint does."""
+    tri = triangulate(keypoints, confidence, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
+                      min_inliers=params.min_inliers, groups=params.groups)
+    X = tri.points3d[0]
+    return X if np.isfinite(X).all(axis=-1).any() else None
+
+
 def track_center(keypoints: np.ndarray, confidence: np.ndarray, rig: Rig, params: BootstrapParams,
                  fallback: np.ndarray | None) -> np.ndarray | None:
     """The 3D hand centre (3,) of one frame's detections (1, V, P, 2) / (1, V, P), triangulated with the round's
     settings; `fallback` where nothing triangulates (the hand keeps its last known place)."""
-    tri = triangulate(keypoints, confidence, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
-                      min_inliers=params.min_inliers, groups=params.groups)
-    c = hand_centers_from_points(tri.points3d)[0]
-    return c if np.isfinite(c).all() else fallback
+    X = track_hand(keypoints, confidence, rig, params)
+    return fallback if X is None else hand_centers_from_points(X)
 
 
 def parse_box(text: str | None, width: int, height: int) -> np.ndarray:

@@ -34,16 +34,22 @@ class DetectionBackend:
         """Frames of body boxes to hand over at once: about two chunks per worker, so every worker is busy."""
         return max(1, math.ceil(2 * self.workers * self.chunk / max(1, views)))
 
-    def detect_frames(self, store: Store, grid, rows: np.ndarray, boxes: np.ndarray, hand: str
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    @property
+    def uses_angles(self) -> bool:
+        """Whether the workers' detector takes crop priors (the loop then computes them)."""
+        spec = getattr(self, "spec", None)
+        return bool(spec is not None and spec.uses_angles)
+
+    def detect_frames(self, store: Store, grid, rows: np.ndarray, boxes: np.ndarray, hand: str,
+                      angles: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """As the loop's in-process `detect_frames`: keypoints (b, V, P, 2), confidences (b, V, P) and done (b, V)
-        for grid rows `rows` with boxes `(b, V, 3)`; images no worker could read are marked corrupt in the store
-        (and in `grid`)."""
+        for grid rows `rows` with boxes `(b, V, 3)` and crop priors' `angles (b, V)`; images no worker could read
+        are marked corrupt in the store (and in `grid`)."""
         b, V = boxes.shape[:2]
         kp = np.full((b, V, NUM_KEYPOINTS, 2), np.nan)
         cf = np.zeros((b, V, NUM_KEYPOINTS))
         done = np.zeros((b, V), bool)
-        items, cells = grid_items(grid, rows, boxes, hand)
+        items, cells = grid_items(grid, rows, boxes, hand, angles)
         for idx, part in self.run(items):
             f, v = cells[idx, 0], cells[idx, 1]
             kp[f, v], cf[f, v], done[f, v] = part.keypoints, part.confidence, part.detected
@@ -67,7 +73,7 @@ class LocalBackend(DetectionBackend):
     workers = 1
 
     def __init__(self, spec: DetectorSpec, chunk: int = BATCH):
-        self.chunk = chunk
+        self.spec, self.chunk = spec, chunk
         self.worker = DetectWorker(spec)
         _, error = self.worker.ready()
         if error is not None:
@@ -86,14 +92,16 @@ def detect_all(backend: DetectionBackend, items: WorkItems) -> Detections:
     return out
 
 
-def grid_items(grid, rows: np.ndarray, boxes: np.ndarray, hand: str) -> tuple[WorkItems, np.ndarray]:
-    """The work items of grid rows `rows` with boxes `(b, V, 3)` (NaN: none), and their (frame, view) cells
-    `(N, 2)` into the boxes' axes; images the store holds as not ok are left out."""
+def grid_items(grid, rows: np.ndarray, boxes: np.ndarray, hand: str, angles: np.ndarray | None = None
+               ) -> tuple[WorkItems, np.ndarray]:
+    """The work items of grid rows `rows` with boxes `(b, V, 3)` (NaN: none) and crop priors' `angles (b, V)`, and
+    their (frame, view) cells `(N, 2)` into the boxes' axes; images the store holds as not ok are left out."""
     usable = np.isfinite(boxes).all(axis=-1) & grid.ok[rows]
     cells = np.argwhere(usable)
     f, v = cells[:, 0], cells[:, 1]
     paths = [grid.paths[int(rows[a])][int(b)] for a, b in cells]
-    items = WorkItems.of(grid.image_ids[rows[f], v], paths, boxes[f, v], HANDS.index(hand))
+    items = WorkItems.of(grid.image_ids[rows[f], v], paths, boxes[f, v], HANDS.index(hand),
+                         None if angles is None else np.asarray(angles)[f, v])
     return items, cells
 
 

@@ -21,30 +21,35 @@ BATCH = 64  # images per detector call, as core.detect.detect_views (results do 
 @dataclass(frozen=True)
 class WorkItems:
     """N images to detect: `image_ids (N,)`, `paths` (N absolute paths), `boxes (N, 3)` squares (cx, cy, side) in
-    image pixels and `hands (N,)` indices into core.skeleton.HANDS."""
+    image pixels, `hands (N,)` indices into core.skeleton.HANDS and `angles (N,)` crop priors in degrees (NaN: none;
+    core.crop_priors)."""
 
     image_ids: np.ndarray
     paths: tuple[str, ...]
     boxes: np.ndarray
     hands: np.ndarray
+    angles: np.ndarray
 
     def __post_init__(self) -> None:
         n = len(self.paths)
-        if self.image_ids.shape != (n,) or self.boxes.shape != (n, 3) or self.hands.shape != (n,):
+        if (self.image_ids.shape != (n,) or self.boxes.shape != (n, 3) or self.hands.shape != (n,)
+                or self.angles.shape != (n,)):
             raise ValueError(f"work items: {n} paths but ids {self.image_ids.shape}, boxes {self.boxes.shape}, "
-                             f"hands {self.hands.shape}")
+                             f"hands {self.hands.shape}, angles {self.angles.shape}")
 
     def __len__(self) -> int:
         return len(self.paths)
 
     def take(self, idx: np.ndarray) -> WorkItems:
-        return WorkItems(self.image_ids[idx], tuple(self.paths[i] for i in idx), self.boxes[idx], self.hands[idx])
+        return WorkItems(self.image_ids[idx], tuple(self.paths[i] for i in idx), self.boxes[idx], self.hands[idx],
+                         self.angles[idx])
 
     @classmethod
-    def of(cls, image_ids, paths, boxes, hands) -> WorkItems:
+    def of(cls, image_ids, paths, boxes, hands, angles=None) -> WorkItems:
         ids = np.asarray(image_ids, dtype=np.int64).ravel()
         hands_a = np.broadcast_to(np.asarray(hands, dtype=np.int64), ids.shape).copy()
-        return cls(ids, tuple(str(p) for p in paths), np.asarray(boxes, dtype=np.float64).reshape(-1, 3), hands_a)
+        a = np.full(ids.shape, np.nan) if angles is None else np.asarray(angles, np.float64).reshape(ids.shape)
+        return cls(ids, tuple(str(p) for p in paths), np.asarray(boxes, dtype=np.float64).reshape(-1, 3), hands_a, a)
 
 
 @dataclass(frozen=True)
@@ -90,13 +95,23 @@ class DetectorSpec:
         return cls(str(model_row.name), str(model_row.path), model_row.architecture, palm, threads)
 
     def open(self) -> Callable:
-        """`detect(images, boxes, hands)`, with the palm retry where the in-process loop would use it."""
+        """`detect(images, boxes, hands[, angles])`, with the palm retry where the in-process loop would use it; the
+        angles are passed only to a detector that takes crop priors."""
         from app.loop.detectors import load_detector, load_palm
         from core.detector.palm_boxes import with_palm_retry
 
         detector = self.loader(self) if self.loader is not None else load_detector(self, self.threads)
         use_palm = self.palm and getattr(detector, "confidence_is_presence", False)
-        return with_palm_retry(detector.detect, load_palm() if use_palm else None)
+        takes = bool(getattr(detector, "uses_angles", False))
+        detect = with_palm_retry(detector.detect, load_palm() if use_palm else None, angles=takes)
+        if takes:
+            return detect
+        return lambda images, boxes, hands, angles=None: detect(images, boxes, hands)
+
+    @property
+    def uses_angles(self) -> bool:
+        """Whether the detector takes crop priors, from its architecture (MediaPipe's landmark networks do)."""
+        return str(self.architecture or "").startswith("mediapipe")
 
 
 def detect_chunk(detect: Callable, items: WorkItems, batch: int = BATCH) -> Detections:
@@ -110,7 +125,7 @@ def detect_chunk(detect: Callable, items: WorkItems, batch: int = BATCH) -> Dete
         keep = idx[ok]
         if len(keep):
             kp, cf = detect([im for im in images if im is not None], items.boxes[keep],
-                            [HANDS[h] for h in items.hands[keep]])
+                            [HANDS[h] for h in items.hands[keep]], angles=items.angles[keep])
             out.keypoints[keep], out.confidence[keep], out.detected[keep] = kp, cf, True
     return out
 

@@ -256,12 +256,14 @@ def run_detect(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for path, img in images:
-        b = box
-        if b is None:  # the palm detector's box, else the whole image
-            found = palm_boxes(palm, [img])[0] if palm is not None else np.full(3, np.nan)
-            b = found if np.isfinite(found).all() else square_box_of_image(img.shape[1], img.shape[0])
+        b, extra = box, {}
+        if b is None:  # the palm detector's box (and its rotation as the crop prior), else the whole image
+            found, angle = palm_boxes(palm, [img]) if palm is not None else (np.full((1, 3), np.nan), None)
+            b = found[0] if np.isfinite(found[0]).all() else square_box_of_image(img.shape[1], img.shape[0])
+            if getattr(det, "uses_angles", False) and angle is not None and np.isfinite(found[0]).all():
+                extra = {"angles": angle}
         try:
-            kp, conf = det.detect(img, b[None], args.hand)
+            kp, conf = det.detect(img, b[None], args.hand, **extra)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
         stem = Path(path).stem

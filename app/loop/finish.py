@@ -16,7 +16,8 @@ from sqlalchemy.engine import make_url
 from app.locks import LockHeld, store_lock
 from app.loop import models_home
 from app.loop.common import PipelineError, bodies_on_grid, grid_rows, open_round
-from app.loop.shadow import evaluate_on_captures
+from app.loop.detect import detect_capture
+from app.loop.shadow import EVAL_VIEWS, eval_rows, stored_pck
 from core.body import occlusion_by_body
 from core.detector.blend import blend_checkpoints
 from core.detector.checkpoint import load_raw
@@ -112,7 +113,8 @@ def default_train_config(epochs: int = 4, arch: str | None = None, **kw) -> Trai
 def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 4, out_dir: str | Path | None = None,
                  models_dir: str | Path | None = None, config: TrainConfig | None = None,
                  progress: Progress | None = None, eval_capture_ids: Sequence[int] | None = None,
-                 max_samples: int | None = None, blend: float | None | str = "auto"):
+                 max_samples: int | None = None, blend: float | None | str = "auto",
+                 eval_views: int | None = EVAL_VIEWS):
     """Step e: build T_{i+1} and train d_{i+1} on T0 ∪ T_{i+1}, fine-tuning from d_i. The round is finished only
     when training succeeded; a failure leaves it in review with the error recorded and d_i still in use.
 
@@ -120,6 +122,10 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
     use: app.loop.models_home). `blend` α ∈ (0, 1]: d_{i+1} = (1 − α) · d0 + α · (d_i fine-tuned), anchored to the
     chain's first model d0 (core.detector.blend; the fine-tuned checkpoint is kept beside it as `…-tuned.pt`); None
     or 1: the fine-tuned network itself; "auto": the architecture's default (`BLEND_DEFAULTS`).
+
+    With `eval_capture_ids` (captures with ground truth), d_i and d_{i+1} are measured on `eval_views` of their views
+    (whole frames not labelled for training, drawn with the round's index as seed; None: every such view), from the
+    detections each model makes in a round: d_{i+1}'s are stored, so the next `round start` skips those views.
 
     One finish per round at a time (a lock row in the store; a second is refused). Training images that are missing
     or cannot be decoded are marked in the store, counted in the round's `counts` and left out."""
@@ -135,7 +141,7 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
         with store_lock(store, f"round_finish:{rnd.index}", f"`round finish` of round {rnd.index}"):
             return _finish_locked(store, rnd.index, epochs=epochs, out_dir=folder, config=config,
                                   progress=progress, eval_capture_ids=eval_capture_ids, max_samples=max_samples,
-                                  blend=None if blend == 1 else blend)
+                                  blend=None if blend == 1 else blend, eval_views=eval_views)
     except LockHeld as exc:
         raise PipelineError(str(exc)) from None
 
@@ -171,7 +177,7 @@ def _check_epochs(epochs) -> None:
 
 def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: Path, config: TrainConfig | None,
                    progress: Progress | None, eval_capture_ids: Sequence[int] | None, max_samples: int | None,
-                   blend: float | None):
+                   blend: float | None, eval_views: int | None):
     rnd = open_round(store, round_index)
     if rnd.status == RoundStatus.FINISHED:  # finished by another process while this one waited
         return rnd
@@ -205,7 +211,10 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: Path
     model_out = _register_output(store, rnd, model_in, out, tuned, anchor, blend, len(samples), summary)
     metrics: dict[str, Any] = {"train_seconds": round(time.time() - t0, 1)}
     if eval_capture_ids:
-        metrics.update(_before_after(store, model_in, model_out, labels.image_ids, eval_capture_ids))
+        t1 = time.time()
+        metrics.update(_before_after(store, rnd, model_in, model_out, labels.image_ids, eval_capture_ids, eval_views,
+                                     progress))
+        metrics["eval_seconds"] = round(time.time() - t1, 1)
     # Replaces the metrics (not merged): a train_error of an earlier failed try does not describe this round.
     earlier = {k: v for k, v in (store.get_round(rnd.index).metrics or {}).items() if k != "train_error"}
     return store.update_round(rnd.id, status=RoundStatus.FINISHED, model_out_id=model_out.id,
@@ -249,14 +258,34 @@ def _register_output(store: Store, rnd, model_in, out: Path, tuned: Path, anchor
                            metrics={"train": _small(summary)})
 
 
-def _before_after(store: Store, model_in, model_out, label_image_ids, capture_ids: Sequence[int]) -> dict[str, Any]:
-    """PCK of d_i and d_{i+1} on ground-truth views, on frames not used for training (T_{i+1}'s are left out)."""
+def _before_after(store: Store, rnd, model_in, model_out, label_image_ids, capture_ids: Sequence[int],
+                  eval_views: int | None, progress: Progress | None) -> dict[str, Any]:
+    """PCK of d_i and d_{i+1} on ground-truth views of frames not used for training (T_{i+1}'s are left out), a
+    sample of `eval_views` views in whole frames (None: all), from each model's detections as a round makes them:
+    d_i's are those `round start` stored; d_{i+1}'s are made here and stored, so the next round does not repeat
+    them."""
     used = _labelled_frames(store, label_image_ids, capture_ids)
+    rows = eval_rows(store, capture_ids, used, max_views=eval_views, seed=rnd.index)
+    params = BootstrapParams.from_dict({k: v for k, v in (rnd.params or {}).items() if k != "hands"})
+    n_views = sum(int(store.image_grid(c).ok[r].sum()) for c, r in rows.items())
+    done = [0]
+
+    def counted(model):
+        def step(stage: str, i: int, total: int) -> None:
+            if progress:
+                progress(f"evaluate {model}", min(done[0] + i, n_frames), n_frames)
+        return step
+
+    n_frames = 2 * sum(len(r) for r in rows.values())
+    for model in (model_in, model_out):  # d_i's are normally all stored by round start: nothing to detect
+        for cid, r in rows.items():
+            detect_capture(store, model, cid, params, rows=r, progress=counted(model.name))
+            done[0] += len(r)
     n_left = sum(len(v) for v in used.values())
-    return {"pck_before": evaluate_on_captures(store, model_in, capture_ids, exclude_frames=used),
-            "pck_after": evaluate_on_captures(store, model_out, capture_ids, exclude_frames=used),
-            "pck_measured_on": f"ground-truth views of capture(s) {', '.join(str(c) for c in capture_ids)} without "
-                               f"the {n_left} frame(s) labelled for training"}
+    return {"pck_before": stored_pck(store, model_in, rows), "pck_after": stored_pck(store, model_out, rows),
+            "pck_measured_on": f"{n_views} views in {n_frames // 2} frame(s) of capture(s) "
+                               f"{', '.join(str(c) for c in rows)} (ground truth; without the {n_left} frame(s) "
+                               "labelled for training), from the detections a round makes"}
 
 
 def _readable_samples(store: Store, samples: list[Sample], labels) -> tuple[list[Sample], int]:

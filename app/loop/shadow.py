@@ -67,6 +67,68 @@ def evaluate_on_captures(store: Store, model_row, capture_ids: Sequence[int], st
             for name in ("easy", "hard", "all") if name in g}
 
 
+EVAL_VIEWS = 300  # ground-truth views `round finish` measures d_i and d_{i+1} on, by default
+
+
+def eval_rows(store: Store, capture_ids: Sequence[int], exclude_frames: dict[int, set[int]] | None = None,
+              max_views: int | None = EVAL_VIEWS, seed: int = 0, hand: int = 0) -> dict[int, np.ndarray]:
+    """{capture id: grid rows} of whole frames with ground-truth views (`gt_samples`), none of `exclude_frames`
+    {capture id: frame numbers}: drawn at random with `seed` until they hold `max_views` views (None: every frame).
+    Whole frames, so each model's detections there are made as a round makes them (crop priors from the
+    neighbouring frame where it was detected too)."""
+    skip = exclude_frames or {}
+    cells = []  # (capture id, grid row, views)
+    for cid in capture_ids:
+        grid = store.image_grid(int(cid))
+        row_of = {int(n): i for i, n in enumerate(grid.frame_numbers)}
+        per: dict[int, int] = {}
+        for smp in gt_samples(store, int(cid), hand=hand):
+            if smp.meta["frame"] not in skip.get(int(cid), ()):
+                r = row_of[smp.meta["frame"]]
+                per[r] = per.get(r, 0) + 1
+        cells += [(int(cid), r, n) for r, n in sorted(per.items())]
+    order = np.random.default_rng(seed).permutation(len(cells))
+    out: dict[int, list[int]] = {}
+    total = 0
+    for k in order:
+        if max_views is not None and total >= max_views:
+            break
+        cid, r, n = cells[k]
+        out.setdefault(cid, []).append(r)
+        total += n
+    return {c: np.sort(np.array(r, np.int64)) for c, r in out.items()}
+
+
+def stored_pck(store: Store, model_row, rows: dict[int, np.ndarray], hand: int = 0) -> dict[str, Any]:
+    """PCK@0.1/@0.2 and pixel errors of a model's stored detections against the ground truth on the views of grid
+    rows `rows` {capture id: rows}, easy / hard / all (as `evaluate_on_captures` groups them); views the model has
+    not detected count as missed."""
+    from core.evaluate import summarize
+
+    preds, gts, norms, elev, azim = [], [], [], [], []
+    for cid, r in rows.items():
+        grid = store.image_grid(int(cid))
+        want = {int(grid.frame_numbers[i]) for i in r}
+        det = store.get_detections(int(cid), int(model_row.id), hand=hand, frame_ids=grid.frame_ids[r])
+        row_of = {int(n): i for i, n in enumerate(det.frame_numbers)}
+        for smp in gt_samples(store, int(cid), hand=hand):
+            f = smp.meta["frame"]
+            if f not in want:
+                continue
+            kp = det.keypoints[row_of[f], smp.meta["view"]].astype(np.float64)
+            preds.append(kp)
+            gts.append(np.where(smp.weights[:, None] > 0, smp.keypoints, np.nan))
+            norms.append(smp.norm)
+            elev.append(smp.meta["elevation_deg"])
+            azim.append(smp.meta["azimuth_deg"])
+    if not preds:
+        return {}
+    g = summarize(np.array(preds), np.array(gts), np.array(norms), elevation_deg=np.array(elev),
+                  azimuth_deg=np.array(azim))["groups"]
+    return {name: {k: g[name][k] for k in ("examples", "pck@0.1", "pck@0.2", "mean_px_error", "median_px_error")}
+            for name in ("easy", "hard", "all") if name in g}
+
+
 def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[str, Any]:
     """Shadow mode for a round on synthetic captures: accepted labels against ground truth, and the observed
     false-triangulation rate beside the Section 5 prediction for this rig and the input detector's PCK_σ."""

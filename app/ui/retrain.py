@@ -33,22 +33,29 @@ class JobState:
         return min(0.99, self.done / self.total) if self.total else 0.0  # 100 % only once the job returned
 
     @property
-    def eta_s(self) -> float | None:
-        f = self.fraction
-        if not self.running or f <= 0:
-            return None
+    def rate(self) -> float | None:
+        """Units of the current stage per second, measured since the stage began."""
         el = time.time() - self.stage_started
-        return el * (1 - f) / f
+        return self.done / el if self.running and self.done > 0 and el > 0 else None
+
+    @property
+    def eta_s(self) -> float | None:
+        """Seconds left in the current stage at its measured rate."""
+        r = self.rate
+        return max(0.0, (self.total - self.done) / r) if r and self.total else None
 
     def summary(self) -> str:
         if self.running:
-            eta = self.eta_s
-            eta_txt = f", about {eta:.0f} s left" if eta is not None else ""
-            step = f"{self.done}/{self.total} " if self.total else ""
-            if self.total and self.done >= self.total:
-                step += "done, now evaluating and registering "
-            return (f"**{self.kind}** running: {self.stage} {step}"
-                    f"({100 * self.fraction:.0f} %{eta_txt}; {time.time() - self.started:.0f} s elapsed)")
+            eta, rate = self.eta_s, self.rate
+            parts = []
+            if self.total:
+                parts.append(f"{self.done}/{self.total}")
+            if rate is not None:
+                parts.append(f"{rate:.1f}/s")
+            if eta is not None:
+                parts.append(f"about {eta:.0f} s left in this stage")
+            detail = f" ({', '.join(parts)})" if parts else ""
+            return f"**{self.kind}** running: {self.stage}{detail}; {time.time() - self.started:.0f} s elapsed"
         if self.error:
             return f"**{self.kind} failed** (the previous model stays active): `{self.error}`"
         if self.finished:

@@ -19,7 +19,9 @@ easy / hard: upright crop of the whole box 0.34 / 0.37; 4 rotations 0.60 / 0.54;
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +33,32 @@ from core.detector.graph_model import GraphModel, make_runner
 SIZE = 224
 SCALE = 0.5  # landmark ROI side / our 2.2 × hand-size box
 LANDMARKS, PRESENCE, HANDEDNESS = "Identity", "Identity_1", "Identity_2"
+# Under this hand presence a prior's crop is taken to have missed the hand, and the rotation search runs: the loop's
+# confidence threshold λ, under which a view takes no part in triangulation (0.5 searched twice as many views on the
+# demo capture at the same PCK: bench/round.py).
+PRIOR_MIN_PRESENCE = 0.2
+
+
+@dataclass
+class CropCounts:
+    """What a detector has run so far: `views` detected, of them `with_prior` given an angle and `searched` (no
+    prior, or its crop came back without a hand: rotation search and refine), and network `crops` in all."""
+
+    views: int = 0
+    with_prior: int = 0
+    searched: int = 0
+    crops: int = 0
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def add(self, **kw: int) -> None:
+        with self._lock:
+            for k, v in kw.items():
+                setattr(self, k, getattr(self, k) + int(v))
+
+    def as_dict(self) -> dict[str, float]:
+        d = {k: getattr(self, k) for k in ("views", "with_prior", "searched", "crops")}
+        d["crops_per_view"] = self.crops / self.views if self.views else 0.0
+        return d
 
 
 def upright_angles(kp: np.ndarray) -> np.ndarray:
@@ -50,10 +78,11 @@ class LandmarkDetector:
     num_keypoints = 21
     input_size = SIZE
     confidence_is_presence = True  # one hand-presence score: low means "no hand in this box" (palm retry uses it)
+    uses_angles = True  # `detect` takes crop priors' angles
 
     def __init__(self, model: GraphModel, *, runtime: str = "auto", threads: int | None = None,
                  rotations: Sequence[float] = (0.0, 90.0, 180.0, 270.0), scale: float = SCALE, refine: bool = True,
-                 source: str = ""):
+                 prior_min_presence: float = PRIOR_MIN_PRESENCE, source: str = ""):
         if model.task != "hand_landmark":
             raise ValueError(f"{model.path}: a {model.task} network, not a hand landmark network")
         g = model.graph
@@ -68,6 +97,8 @@ class LandmarkDetector:
         self.rotations = tuple(float(r) for r in rotations)
         self.scale = float(scale)
         self.refine = bool(refine)
+        self.prior_min_presence = float(prior_min_presence)
+        self.counts = CropCounts()
         self.source = source or model.path
         self.arch = model.arch
 
@@ -80,14 +111,17 @@ class LandmarkDetector:
         n = len(crops)
         if n == 0:
             return np.zeros((0, 21, 2)), np.zeros(0), np.zeros(0)
+        self.counts.add(crops=n)
         outs = self.runner(np.asarray(crops, np.float32) / 255.0)
         lm, pres, hand = (outs[i] for i in self._idx)
         return (lm.reshape(n, 21, 3)[..., :2].astype(np.float64), pres.reshape(n).astype(np.float64),
                 hand.reshape(n).astype(np.float64))
 
-    def detect(self, images, boxes, hands=None) -> tuple[np.ndarray, np.ndarray]:
+    def detect(self, images, boxes, hands=None, angles=None) -> tuple[np.ndarray, np.ndarray]:
         """Keypoints `(N, 21, 2)` in image pixels and confidences `(N, 21)` (the hand presence) for N boxes `(N, 3)`;
-        `images` one RGB uint8 image or N of them, `hands` as for `Detector.detect`."""
+        `images` one RGB uint8 image or N of them, `hands` as for `Detector.detect`. `angles` `(N,)` (degrees, NaN:
+        none) are crop priors (`core.crop_priors`): such a box is cropped once, turned by its angle; only where its
+        presence comes back under `prior_min_presence` does it run the rotation search and refine pass too."""
         b = np.atleast_2d(np.asarray(boxes, dtype=np.float64))
         n = len(b)
         imgs = [images] * n if isinstance(images, np.ndarray) and images.ndim == 3 else list(images)
@@ -100,8 +134,28 @@ class LandmarkDetector:
                 raise ValueError(f"image {i}: expected an RGB uint8 array (H, W, 3), got "
                                  f"{getattr(im, 'shape', type(im))} {getattr(im, 'dtype', '')}")
         check_boxes(b, [(im.shape[1], im.shape[0]) for im in imgs])
+        a = np.full(n, np.nan) if angles is None else np.asarray(angles, np.float64).reshape(-1)
+        if a.shape != (n,):
+            raise ValueError(f"detect: {a.size} angles for {n} boxes")
         left = _as_left(hands, n)
-        R = len(self.rotations)
+        kp, p = np.full((n, 21, 2), np.nan), np.full(n, -np.inf)
+        prior = np.flatnonzero(np.isfinite(a))
+        if len(prior):
+            side = b[prior, 2] * self.scale
+            M = crop_matrices(np.column_stack([b[prior, :2], side]), SIZE, mirror=left[prior], angle_deg=a[prior])
+            lm, pres, _ = self.run_crops(crop_images([imgs[i] for i in prior], M, SIZE))
+            kp[prior], p[prior] = crop_to_image(lm, M), pres
+        search = np.flatnonzero(p < self.prior_min_presence)  # no prior, or the prior's crop shows no hand
+        if len(search):
+            kp_s, p_s = self._search([imgs[i] for i in search], b[search], left[search])
+            better = p_s > p[search]
+            kp[search[better]], p[search[better]] = kp_s[better], p_s[better]
+        self.counts.add(views=n, with_prior=len(prior), searched=len(search))
+        return kp, np.repeat(p[:, None], 21, axis=1)
+
+    def _search(self, imgs, b, left) -> tuple[np.ndarray, np.ndarray]:
+        """Without a prior: crops at every rotation, the one of highest presence kept, then (`refine`) the pass."""
+        n, R = len(b), len(self.rotations)
         bb = np.repeat(b, R, axis=0)
         bb[:, 2] *= self.scale
         M = crop_matrices(bb, SIZE, mirror=np.repeat(left, R), angle_deg=np.tile(self.rotations, n))
@@ -113,8 +167,7 @@ class LandmarkDetector:
         p = pres[np.arange(n), best]
         if self.refine:
             kp, p = self._refine(imgs, kp, p, bb[:, 2].reshape(n, R)[:, 0], left)
-        return kp, np.repeat(p[:, None], 21, axis=1)
-
+        return kp, p
     def _refine(self, imgs, kp, p, side, left):
         """Re-crop on the first pass's landmarks, upright; keep where presence does not drop."""
         lo, hi = kp.min(axis=1), kp.max(axis=1)

@@ -55,7 +55,8 @@ def priors_from_hands(rig: Rig, hands3d: np.ndarray, hand_size: float, scale: fl
     seen = np.isfinite(uv).all(axis=-1, keepdims=True)  # (F, V, 21, 1)
     lo = np.where(seen, uv, np.inf).min(axis=2)
     hi = np.where(seen, uv, -np.inf).max(axis=2)
-    centre = np.where(seen.any(axis=2), (lo + hi) / 2, np.nan)  # (F, V, 2)
+    with np.errstate(invalid="ignore"):
+        centre = np.where(seen.any(axis=2), (lo + hi) / 2, np.nan)  # (F, V, 2)
     n = ok.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean3d = np.where(ok[..., None], X, 0.0).sum(axis=1) / n[:, None]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -297,6 +298,18 @@ class TrainingDiverged(ValueError):
 ProgressFn = Callable[[dict], None]
 
 
+def _epoch_batches(order: np.ndarray, steps: int, bs: int) -> list[np.ndarray]:
+    """The sample indices of each of an epoch's `steps` batches of `bs`, the last taking the rest (at least two
+    where the set has two: batch norm needs them)."""
+    out = []
+    for b in range(steps):
+        idx = order[b * bs:(b + 1) * bs] if b < steps - 1 else order[b * bs:]
+        if len(idx) < 2 and len(order) >= 2:
+            idx = order[-2:]
+        out.append(idx)
+    return out
+
+
 def train(samples: Sequence[Sample], out: str | Path, config: TrainConfig | None = None, *,
           val_samples: Sequence[Sample] | None = None, progress: ProgressFn | None = None, resume: bool = False,
           init: str | Path | None = None, overwrite: bool = False) -> dict:
@@ -371,75 +384,83 @@ def train(samples: Sequence[Sample], out: str | Path, config: TrainConfig | None
                                                                                                       / bs))
     total_steps = steps_per_epoch * cfg.epochs
     first = cfg.epochs + 1 if state["stopped"] == "early" else int(state["epoch"]) + 1
-    for epoch in range(first, cfg.epochs + 1):
-        t0 = time.perf_counter()
-        order = np.random.default_rng([cfg.seed, epoch]).permutation(train_idx)
-        loss_sum, n_seen, stage_sums = 0.0, 0, None
-        for b in range(steps_per_epoch):
-            idx = order[b * bs:(b + 1) * bs] if b < steps_per_epoch - 1 else order[b * bs:]
-            if len(idx) < 2 and len(order) >= 2:  # batch norm needs two samples
-                idx = order[-2:]
-            time_frac = 0.0
-            if cfg.time_limit_s:
-                time_frac = (state["elapsed_s"] + time.perf_counter() - t0) / cfg.time_limit_s
-            lr = _lr_at(state["step"], total_steps, cfg, time_frac)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            bt = train_set.batch(idx, epoch)
-            outs = model(task.inputs(bt.crops))
-            loss, per_stage = task.loss(outs, bt.keypoints, bt.weights, bt.positive, cfg.foreground_weight)
-            if not torch.isfinite(loss):
-                bad = float(loss.detach())
-                raise TrainingDiverged(f"{out}: training loss became {bad} at epoch {epoch}, step {b + 1}; "
-                                       f"stopped (the checkpoint keeps epoch {state['epoch']}; try a lower lr)")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            state["step"] += 1
-            loss_sum += float(loss.detach()) * len(idx)
-            n_seen += len(idx)
-            stage_sums = per_stage if stage_sums is None else [a + s for a, s in zip(stage_sums, per_stage,
-                                                                                     strict=True)]
+    loader = ThreadPoolExecutor(1, thread_name_prefix="mvboot-batches")
+    try:
+        for epoch in range(first, cfg.epochs + 1):
+            t0 = time.perf_counter()
+            order = np.random.default_rng([cfg.seed, epoch]).permutation(train_idx)
+            loss_sum, n_seen, stage_sums = 0.0, 0, None
+            batches = _epoch_batches(order, steps_per_epoch, bs)
+            # The next batch is read, cropped and augmented in a thread while this one trains (both cores busy); each
+            # item's randomness is seeded by (seed, epoch, sample), so the result does not depend on the overlap.
+            pending = loader.submit(train_set.batch, batches[0], epoch)
+            for b in range(steps_per_epoch):
+                idx = batches[b]
+                time_frac = 0.0
+                if cfg.time_limit_s:
+                    time_frac = (state["elapsed_s"] + time.perf_counter() - t0) / cfg.time_limit_s
+                lr = _lr_at(state["step"], total_steps, cfg, time_frac)
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                bt = pending.result()
+                if b + 1 < steps_per_epoch:
+                    pending = loader.submit(train_set.batch, batches[b + 1], epoch)
+                outs = model(task.inputs(bt.crops))
+                loss, per_stage = task.loss(outs, bt.keypoints, bt.weights, bt.positive, cfg.foreground_weight)
+                if not torch.isfinite(loss):
+                    bad = float(loss.detach())
+                    raise TrainingDiverged(f"{out}: training loss became {bad} at epoch {epoch}, step {b + 1}; "
+                                           f"stopped (the checkpoint keeps epoch {state['epoch']}; try a lower lr)")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                state["step"] += 1
+                loss_sum += float(loss.detach()) * len(idx)
+                n_seen += len(idx)
+                stage_sums = per_stage if stage_sums is None else [a + s for a, s in zip(stage_sums, per_stage,
+                                                                                         strict=True)]
+                if progress:
+                    progress({"kind": "step", "epoch": epoch, "epochs": cfg.epochs, "step": b + 1,
+                              "steps": steps_per_epoch, "loss": float(loss.detach()), "lr": lr,
+                              "samples_per_s": n_seen / max(1e-9, time.perf_counter() - t0)})
+            train_time = time.perf_counter() - t0
+            m = {"epoch": epoch, "train_loss": loss_sum / max(1, n_seen), "lr": lr,
+                 "train_stage_loss": [s / steps_per_epoch for s in stage_sums],
+                 "train_samples_per_s": n_seen / max(1e-9, train_time)}
+            m.update(validate(task, val_set, val_idx))
+            m["epoch_s"] = time.perf_counter() - t0
+            state["elapsed_s"] += m["epoch_s"]
+            metrics.append(m)
+            score = m.get("val_pck@0.2", -m["train_loss"])
+            score = -math.inf if score is None or not math.isfinite(score) else score
+            is_best = score > state["best_score"] + 1e-12 or state["best_epoch"] == 0
+            if is_best:
+                state.update(best_score=score, best_epoch=epoch, bad_epochs=0)
+                best_sd = None
+            else:
+                state["bad_epochs"] += 1
+                if best_sd is None:  # the previous epoch was the best: keep its weights
+                    best_sd = prev_sd
+            state["epoch"] = epoch
+            stop = None
+            if cfg.patience is not None and state["bad_epochs"] >= cfg.patience:
+                stop = "early"
+            elif cfg.time_limit_s is not None and state["elapsed_s"] + m["epoch_s"] > cfg.time_limit_s \
+                    and epoch < cfg.epochs:
+                stop = "time"
+            state["stopped"] = stop
+            cur_sd = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            _write_checkpoint(out, {**task.payload(), "state_dict": cur_sd, "best_state_dict": best_sd,
+                                    "epoch": epoch, "metrics": metrics, "optimizer": opt.state_dict(),
+                                    "train_state": state}, task.fmt)
+            prev_sd = cur_sd
             if progress:
-                progress({"kind": "step", "epoch": epoch, "epochs": cfg.epochs, "step": b + 1,
-                          "steps": steps_per_epoch, "loss": float(loss.detach()), "lr": lr,
-                          "samples_per_s": n_seen / max(1e-9, time.perf_counter() - t0)})
-        train_time = time.perf_counter() - t0
-        m = {"epoch": epoch, "train_loss": loss_sum / max(1, n_seen), "lr": lr,
-             "train_stage_loss": [s / steps_per_epoch for s in stage_sums],
-             "train_samples_per_s": n_seen / max(1e-9, train_time)}
-        m.update(validate(task, val_set, val_idx))
-        m["epoch_s"] = time.perf_counter() - t0
-        state["elapsed_s"] += m["epoch_s"]
-        metrics.append(m)
-        score = m.get("val_pck@0.2", -m["train_loss"])
-        score = -math.inf if score is None or not math.isfinite(score) else score
-        is_best = score > state["best_score"] + 1e-12 or state["best_epoch"] == 0
-        if is_best:
-            state.update(best_score=score, best_epoch=epoch, bad_epochs=0)
-            best_sd = None
-        else:
-            state["bad_epochs"] += 1
-            if best_sd is None:  # the previous epoch was the best: keep its weights
-                best_sd = prev_sd
-        state["epoch"] = epoch
-        stop = None
-        if cfg.patience is not None and state["bad_epochs"] >= cfg.patience:
-            stop = "early"
-        elif cfg.time_limit_s is not None and state["elapsed_s"] + m["epoch_s"] > cfg.time_limit_s \
-                and epoch < cfg.epochs:
-            stop = "time"
-        state["stopped"] = stop
-        cur_sd = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        _write_checkpoint(out, {**task.payload(), "state_dict": cur_sd, "best_state_dict": best_sd,
-                                "epoch": epoch, "metrics": metrics, "optimizer": opt.state_dict(),
-                                "train_state": state}, task.fmt)
-        prev_sd = cur_sd
-        if progress:
-            progress({"kind": "epoch", "epoch": epoch, "epochs": cfg.epochs, "metrics": m, "best": is_best,
-                      "stopped": stop})
-        if stop:
-            break
+                progress({"kind": "epoch", "epoch": epoch, "epochs": cfg.epochs, "metrics": m, "best": is_best,
+                          "stopped": stop})
+            if stop:
+                break
+    finally:
+        loader.shutdown(wait=True, cancel_futures=True)
     return {"out": str(out), "epochs_done": int(state["epoch"]), "best_epoch": int(state["best_epoch"]),
             "best_score": state["best_score"], "stopped": state["stopped"], "elapsed_s": state["elapsed_s"],
             "metrics": metrics, "config": task.payload().get("config", {"arch": task.arch})}

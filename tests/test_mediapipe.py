@@ -297,3 +297,32 @@ def test_detect_without_a_box_uses_the_palm_detector(mediapipe_models, hand_view
     centre = (kps[0].min(0) + kps[0].max(0)) / 2
     assert res["box"] != [(w - 1) / 2, (h - 1) / 2, min(w, h)]  # not the whole image: the palm's box
     assert np.linalg.norm(np.array(res["box"][:2]) - centre) < 0.5 * norm[0]
+
+
+def test_a_crop_prior_detects_each_view_in_one_crop_as_well_as_the_search(mediapipe_models, hand_views):
+    """With the angle that turns each hand upright (here from the truth, in a round from the neighbouring frame's 3D
+    hand), a view costs one crop, as accurate as the rotation search and refine pass."""
+    from core.crop_priors import upright_angle
+
+    images, boxes, kps, norm, _ = hand_views
+    det = LandmarkDetector.load(mediapipe_models["mediapipe"])
+    kp_s, _ = det.detect(images, boxes, "right")
+    assert det.counts.crops == 5 * len(images) and det.counts.with_prior == 0
+    angles = upright_angle(kps[:, 9] - kps[:, 0])
+    det.counts = type(det.counts)()
+    kp_p, conf = det.detect(images, boxes, "right", angles=angles)
+    c = det.counts
+    assert c.views == c.with_prior == len(images) and c.crops == len(images) + c.refined + 5 * c.searched
+    assert c.crops <= 1.1 * len(images)
+    pck = [float((np.linalg.norm(k - kps, axis=-1) / norm[:, None] < 0.2).mean()) for k in (kp_s, kp_p)]
+    assert pck[1] >= pck[0] - 0.01, pck
+    # A prior pointing the wrong way: the crop's landmarks say the hand is turned, and one more crop turned by
+    # them takes over (the refine pass); the network keeps its presence on a turned hand, so presence alone would not.
+    for off in (180.0, 135.0):
+        det.counts = type(det.counts)()
+        kp_w, _ = det.detect(images, boxes, "right", angles=angles + off)
+        assert det.counts.refined >= 0.8 * len(images), det.counts
+        pck_w = float((np.linalg.norm(kp_w - kps, axis=-1) / norm[:, None] < 0.2).mean())
+        assert pck_w >= pck[0] - 0.02, (off, pck_w, pck)
+    with pytest.raises(ValueError, match="angles"):
+        det.detect(images, boxes, "right", angles=angles[:3])

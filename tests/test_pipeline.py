@@ -285,12 +285,17 @@ def test_a_mediapipe_round_detects_fine_tunes_and_survives_a_diverged_fine_tune(
 
     root, cap, singles, _ = world
     with Store(tmp_path / "mp.db") as store:
-        import_panoptic(store, cap)
+        cid = import_panoptic(store, cap).capture_id
         import_singles(store, singles)
-        rnd = start_round(store, params={"window": 2, "n_best": 4, "sigma": 6.0})  # default d0
+        det0 = load_detector(resolve_model(store, None))  # the default d0, counted from here
+        det0.counts = type(det0.counts)()
+        rnd = start_round(store, params={"window": 2, "n_best": 4, "sigma": 6.0})
         d0 = store.get_model(int(rnd.model_in_id))
         assert d0.architecture == "mediapipe" and isinstance(load_detector(d0), LandmarkDetector)
         assert rnd.counts["triangulated"] > 0
+        # Crop priors: most views cost one crop (the body's forearm, then the previous frame's 3D hand)
+        counts = load_detector(d0).counts
+        assert counts.with_prior >= 0.8 * counts.views and counts.crops <= 1.6 * counts.views, counts
         auto_review(store)
         import torch
 
@@ -304,9 +309,33 @@ def test_a_mediapipe_round_detects_fine_tunes_and_survives_a_diverged_fine_tune(
         r = store.get_round(rnd.index)
         assert r.status == "review" and "loss became" in r.metrics["train_error"] and r.model_out_id is None
         assert resolve_model(store, None).id == d0.id  # d0 is still the model in use
-        r = finish_round(store, rnd.index, config=cfg, max_samples=12, out_dir=tmp_path)
+        written: list[tuple[int, int]] = []  # (model id, image id) of every detection stored from here on
+        real_add = Store.bulk_add_detections
+
+        def spy(self, model_id, image_ids, *a, **k):
+            written.extend((int(model_id), int(i)) for i in np.asarray(image_ids).ravel())
+            return real_add(self, model_id, image_ids, *a, **k)
+
+        monkeypatch.setattr(Store, "bulk_add_detections", spy)
+        r = finish_round(store, rnd.index, config=cfg, max_samples=12, out_dir=tmp_path, eval_capture_ids=[cid],
+                         eval_views=25)
         d1 = store.get_model(int(r.model_out_id))
         assert r.status == "finished" and d1.architecture == "mediapipe" and d1.parent_id == d0.id
+        # Before/after from the detections a round makes: d0's were stored by round start (none made again), d1's
+        # made on whole frames of at least 25 views and stored, which the next round start does not repeat.
+        grid = store.image_grid(cid)
+        assert {m for m, _ in written} == {d1.id}
+        evaluated = {i for _, i in written}
+        frames = np.isin(grid.image_ids, list(evaluated)).any(axis=1)
+        assert 25 <= len(evaluated) == grid.ok[frames].sum() and frames.sum() < len(frames)
+        for key in ("pck_before", "pck_after"):
+            assert 0 < r.metrics[key]["all"]["examples"] <= len(evaluated)
+        assert f"{len(evaluated)} views" in r.metrics["pck_measured_on"] and r.metrics["eval_seconds"] >= 0
+        written.clear()
+        start_round(store, params={"window": 2, "n_best": 4, "sigma": 6.0})
+        again = [i for m, i in written if m == d1.id]
+        assert len(again) == len(set(again)) and not set(again) & evaluated
+        assert len(again) + len(evaluated) == grid.ok.sum()
         det = load_detector(d1)
         assert isinstance(det, LandmarkDetector)
         assert any((a != b).any() for a, b in zip(det.model.net.parameters(),

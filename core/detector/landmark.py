@@ -37,15 +37,20 @@ LANDMARKS, PRESENCE, HANDEDNESS = "Identity", "Identity_1", "Identity_2"
 # confidence threshold λ, under which a view takes no part in triangulation (0.5 searched twice as many views on the
 # demo capture at the same PCK: bench/round.py).
 PRIOR_MIN_PRESENCE = 0.2
+# Landmarks turned further than this from upright in a prior's crop mean the prior pointed the wrong way (measured
+# on 60 views: crops turned 135-180° from upright keep a presence of about 0.9, and their landmarks say so).
+PRIOR_MAX_TURN_DEG = 45.0
 
 
 @dataclass
 class CropCounts:
-    """What a detector has run so far: `views` detected, of them `with_prior` given an angle and `searched` (no
-    prior, or its crop came back without a hand: rotation search and refine), and network `crops` in all."""
+    """What a detector has run so far: `views` detected, of them `with_prior` given an angle, `refined` (the prior's
+    landmarks turned away from upright: one more crop) and `searched` (no prior, or its crop came back without a
+    hand: rotation search and refine), and network `crops` in all."""
 
     views: int = 0
     with_prior: int = 0
+    refined: int = 0
     searched: int = 0
     crops: int = 0
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
@@ -56,7 +61,7 @@ class CropCounts:
                 setattr(self, k, getattr(self, k) + int(v))
 
     def as_dict(self) -> dict[str, float]:
-        d = {k: getattr(self, k) for k in ("views", "with_prior", "searched", "crops")}
+        d = {k: getattr(self, k) for k in ("views", "with_prior", "refined", "searched", "crops")}
         d["crops_per_view"] = self.crops / self.views if self.views else 0.0
         return d
 
@@ -140,17 +145,24 @@ class LandmarkDetector:
         left = _as_left(hands, n)
         kp, p = np.full((n, 21, 2), np.nan), np.full(n, -np.inf)
         prior = np.flatnonzero(np.isfinite(a))
+        turned = np.zeros(0, np.int64)
         if len(prior):
             side = b[prior, 2] * self.scale
             M = crop_matrices(np.column_stack([b[prior, :2], side]), SIZE, mirror=left[prior], angle_deg=a[prior])
             lm, pres, _ = self.run_crops(crop_images([imgs[i] for i in prior], M, SIZE))
             kp[prior], p[prior] = crop_to_image(lm, M), pres
+            # The network finds a hand turned well away from upright, and says so in its landmarks: where they
+            # disagree with the prior, one more crop turned by the landmarks themselves (the refine pass).
+            turned = prior[np.abs(upright_angles(lm)) > PRIOR_MAX_TURN_DEG]
+            if len(turned):
+                kp[turned], p[turned] = self._refine([imgs[i] for i in turned], kp[turned], p[turned], b[turned, 2]
+                                                     * self.scale, left[turned])
         search = np.flatnonzero(p < self.prior_min_presence)  # no prior, or the prior's crop shows no hand
         if len(search):
             kp_s, p_s = self._search([imgs[i] for i in search], b[search], left[search])
             better = p_s > p[search]
             kp[search[better]], p[search[better]] = kp_s[better], p_s[better]
-        self.counts.add(views=n, with_prior=len(prior), searched=len(search))
+        self.counts.add(views=n, with_prior=len(prior), refined=len(turned), searched=len(search))
         return kp, np.repeat(p[:, None], 21, axis=1)
 
     def _search(self, imgs, b, left) -> tuple[np.ndarray, np.ndarray]:

@@ -34,6 +34,13 @@ def BLEND(text: str) -> float | str:  # noqa: N802 - an argparse type, named lik
 BLEND_HELP = ("d_{i+1} = (1 - A) d0 + A (d_i fine-tuned), A in (0, 1]; 1: the fine-tuned network alone "
               "(default: 0.5 for MediaPipe's networks, 1 for the CPM)")
 
+ACCEPT_WORSE_HELP = ("take d_{i+1} even where validation on the held-out labels finds it worse than d_i (by default "
+                     "the next round then starts from d_i)")
+
+SHARE = number(float, 0.0, 0.9)
+HOLDOUT_HELP = ("share of the round's accepted frames held out of training to validate d_{i+1} against d_i "
+                "(whole frames; default 0.15, and 0.1 of T0)")
+
 _PARAM_FLAGS = tuple(PARAM_BOUNDS)  # every numeric BootstrapParams field is a flag, checked by its bound
 ROUNDS = number(int, 1, 1000)
 
@@ -70,6 +77,8 @@ def register(subparsers) -> None:
     q.add_argument("--blend", type=BLEND, default="auto", metavar="A", help=BLEND_HELP)
     q.add_argument("--eval-capture", type=ID, action="append", default=None,
                    help="synthetic capture id to measure PCK before/after on (repeat)")
+    q.add_argument("--accept-worse", action="store_true", help=ACCEPT_WORSE_HELP)
+    q.add_argument("--holdout-share", type=SHARE, default=None, metavar="S", help=HOLDOUT_HELP)
     add_models_dir_argument(q)
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=cmd_round_finish)
@@ -98,6 +107,8 @@ def register(subparsers) -> None:
     p.add_argument("--epochs", type=EPOCHS, default=4)
     p.add_argument("--blend", type=BLEND, default="auto", metavar="A", help=BLEND_HELP)
     p.add_argument("--eval-capture", type=ID, action="append", default=None)
+    p.add_argument("--accept-worse", action="store_true", help=ACCEPT_WORSE_HELP)
+    p.add_argument("--holdout-share", type=SHARE, default=None, metavar="S", help=HOLDOUT_HELP)
     add_models_dir_argument(p)
     _add_params(p)
     add_ray_arguments(p)
@@ -119,10 +130,15 @@ def _start(store, args, progress, model=None, cluster=None):
 
 
 def _finish(store, args, progress, round_index):
-    from app.loop.finish import finish_round
+    from app.loop.finish import finish_round, validation_line
 
-    return finish_round(store, round_index, epochs=args.epochs, progress=progress, eval_capture_ids=args.eval_capture,
-                        blend=args.blend, models_dir=args.models_dir)
+    rnd = finish_round(store, round_index, epochs=args.epochs, progress=progress, eval_capture_ids=args.eval_capture,
+                       blend=args.blend, models_dir=args.models_dir, accept_worse=args.accept_worse,
+                       **({} if args.holdout_share is None else {"holdout_share": args.holdout_share}))
+    report = (rnd.metrics or {}).get("validation")
+    if report:
+        print(("warning: " if report.get("rejected") else "") + validation_line(report), file=sys.stderr, flush=True)
+    return rnd
 
 
 def cmd_round_start(args) -> int:

@@ -18,6 +18,7 @@ from app.loop import models_home
 from app.loop.common import PipelineError, bodies_on_grid, grid_rows, open_round
 from app.loop.detect import detect_capture
 from app.loop.shadow import EVAL_VIEWS, eval_rows, stored_pck
+from app.loop.validate import FRAME_SHARE, held_out_labels, validate
 from core.body import occlusion_by_body
 from core.detector.blend import blend_checkpoints
 from core.detector.checkpoint import load_raw
@@ -114,7 +115,8 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
                  models_dir: str | Path | None = None, config: TrainConfig | None = None,
                  progress: Progress | None = None, eval_capture_ids: Sequence[int] | None = None,
                  max_samples: int | None = None, blend: float | None | str = "auto",
-                 eval_views: int | None = EVAL_VIEWS):
+                 eval_views: int | None = EVAL_VIEWS, accept_worse: bool = False,
+                 holdout_share: float = FRAME_SHARE):
     """Step e: build T_{i+1} and train d_{i+1} on T0 ∪ T_{i+1}, fine-tuning from d_i. The round is finished only
     when training succeeded; a failure leaves it in review with the error recorded and d_i still in use.
 
@@ -122,6 +124,11 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
     use: app.loop.models_home). `blend` α ∈ (0, 1]: d_{i+1} = (1 − α) · d0 + α · (d_i fine-tuned), anchored to the
     chain's first model d0 (core.detector.blend; the fine-tuned checkpoint is kept beside it as `…-tuned.pt`); None
     or 1: the fine-tuned network itself; "auto": the architecture's default (`BLEND_DEFAULTS`).
+
+    Validation (app.loop.validate): `holdout_share` of the accepted frames (whole frames) and a share of T0 are
+    held out of training, and d_i and d_{i+1} are measured on them by view class. Where d_{i+1} is worse beyond
+    the bootstrap interval on any class, it is registered with its figures but the round's output stays d_i (the
+    next round starts from it), and a warning says so; `accept_worse` takes d_{i+1} all the same.
 
     With `eval_capture_ids` (captures with ground truth), d_i and d_{i+1} are measured on `eval_views` of their views
     (whole frames not labelled for training, drawn with the round's index as seed; None: every such view), from the
@@ -136,12 +143,15 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
     if blend == "auto":
         blend = BLEND_DEFAULTS.get(store.get_model(int(rnd.model_in_id)).architecture or "")
     check_blend(blend)
+    if isinstance(holdout_share, bool) or not isinstance(holdout_share, int | float) or not 0 <= holdout_share < 1:
+        raise PipelineError(f"--holdout-share {holdout_share}: must be a number in [0, 1)")
     folder = Path(out_dir) if out_dir else models_home.models_dir(store, models_dir)
     try:
         with store_lock(store, f"round_finish:{rnd.index}", f"`round finish` of round {rnd.index}"):
             return _finish_locked(store, rnd.index, epochs=epochs, out_dir=folder, config=config,
                                   progress=progress, eval_capture_ids=eval_capture_ids, max_samples=max_samples,
-                                  blend=None if blend == 1 else blend, eval_views=eval_views)
+                                  blend=None if blend == 1 else blend, eval_views=eval_views,
+                                  accept_worse=accept_worse, holdout_share=holdout_share)
     except LockHeld as exc:
         raise PipelineError(str(exc)) from None
 
@@ -177,7 +187,7 @@ def _check_epochs(epochs) -> None:
 
 def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: Path, config: TrainConfig | None,
                    progress: Progress | None, eval_capture_ids: Sequence[int] | None, max_samples: int | None,
-                   blend: float | None, eval_views: int | None):
+                   blend: float | None, eval_views: int | None, accept_worse: bool, holdout_share: float):
     rnd = open_round(store, round_index)
     if rnd.status == RoundStatus.FINISHED:  # finished by another process while this one waited
         return rnd
@@ -185,7 +195,10 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: Path
     n_labels = build_labels(store, rnd.index)
     model_in = store.get_model(int(rnd.model_in_id))
     labels = store.training_labels(rounds=[rnd.index], manual=True)  # T_{i+1}: the labels round i produced
-    samples, n_unreadable = _readable_samples(store, samples_from_labels(labels), labels)
+    held = held_out_labels(labels, seed=rnd.index, frame_share=holdout_share)  # whole accepted frames, a share of T0
+    held_ids = {int(i) for i in labels.label_ids[held]}
+    samples = [smp for smp in samples_from_labels(labels) if smp.meta["label_id"] not in held_ids]
+    samples, n_unreadable = _readable_samples(store, samples, labels)
     samples = _subsample(samples, max_samples, seed=rnd.index)
     if not samples:
         raise PipelineError(f"round {rnd.index}: no training labels (accept some frames, or import T0)")
@@ -195,7 +208,7 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: Path
     cfg = config or default_train_config(epochs, arch=model_in.architecture)
     store.update_round(rnd.id, status=RoundStatus.TRAINING, counts={
         "labels": n_labels, "train_samples": len(samples), "open_candidates": len(open_c),
-        "unreadable_images": n_unreadable})
+        "unreadable_images": n_unreadable, "held_out_labels": len(held_ids)})
     resume = tuned.exists() and _resumable(tuned, cfg, len(samples))
     t0 = time.time()
     try:
@@ -210,6 +223,19 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: Path
         raise
     model_out = _register_output(store, rnd, model_in, out, tuned, anchor, blend, len(samples), summary)
     metrics: dict[str, Any] = {"train_seconds": round(time.time() - t0, 1)}
+    t1 = time.time()
+    params = BootstrapParams.from_dict(rnd.params)
+    report = validate(store, rnd, model_in, model_out, labels, held, params, progress)
+    metrics["validation_seconds"] = round(time.time() - t1, 1)
+    rejected = report["verdict"] == "worse" and not accept_worse
+    report.update(rejected=rejected, model=model_out.name, compared_with=model_in.name)
+    store.update_model(model_out.id, metrics={"validation": report})
+    metrics["validation"] = report
+    model_next = model_out
+    if rejected:  # d_i stays the model the next round starts from; d_{i+1} stays registered, with its figures
+        metrics["rejected_model_id"] = model_out.id
+        model_next = model_in
+        log.warning("round %d: %s", rnd.index, validation_line(report))
     if eval_capture_ids:
         t1 = time.time()
         metrics.update(_before_after(store, rnd, model_in, model_out, labels.image_ids, eval_capture_ids, eval_views,
@@ -217,8 +243,30 @@ def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: Path
         metrics["eval_seconds"] = round(time.time() - t1, 1)
     # Replaces the metrics (not merged): a train_error of an earlier failed try does not describe this round.
     earlier = {k: v for k, v in (store.get_round(rnd.index).metrics or {}).items() if k != "train_error"}
-    return store.update_round(rnd.id, status=RoundStatus.FINISHED, model_out_id=model_out.id,
+    return store.update_round(rnd.id, status=RoundStatus.FINISHED, model_out_id=model_next.id,
                               metrics={**earlier, **metrics}, merge=False)
+
+
+def validation_line(report: dict) -> str:
+    """One line for a round's validation: the verdict, each judged group's PCK before → after with its interval."""
+    parts = []
+    for g, v in report.get("groups", {}).items():
+        if g == "all":
+            continue
+        b, a = v["before"].get(report["metric"]), v["after"].get(report["metric"])
+        if b is None or a is None:
+            continue
+        lo, hi = v["interval_95"]
+        parts.append(f"{g} {b:.3f} -> {a:.3f} ({v['before']['examples']} views, difference 95 % in [{lo:+.3f}, {hi:+.3f}]: "
+                     f"{v['verdict']})")
+    held = report.get("held_out", {})
+    what = (f"{report.get('model')} against {report.get('compared_with')} on held-out labels "
+            f"({held.get('frames', 0)} frames, {held.get('t0_images', 0)} T0 images), {report['metric']}: "
+            + ("; ".join(parts) or "nothing to compare"))
+    if report.get("rejected"):
+        return (f"{report.get('model')} is WORSE than {report.get('compared_with')} and was not taken: the next "
+                f"round starts from {report.get('compared_with')} (`round finish --accept-worse` takes it). " + what)
+    return f"validation {report['verdict']}: " + what
 
 
 def checkpoint_path(store: Store, folder: Path, model_index: int) -> Path:

@@ -12,6 +12,20 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+# Where each stage of a job sits on its bar (by name prefix): training is most of a retrain, then validation of
+# d_{i+1} on held-out labels and, on captures with ground truth, its evaluation.
+STAGE_SPANS: dict[str, list[tuple[str, float, float]]] = {
+    "retrain": [("train", 0.0, 0.85), ("validate", 0.85, 0.93), ("evaluate", 0.93, 0.99)],
+    "next_round": [("detect", 0.0, 0.95), ("triangulate", 0.95, 0.99)],
+}
+
+
+def stage_span(kind: str, stage: str) -> tuple[float, float]:
+    for prefix, lo, hi in STAGE_SPANS.get(kind, []):
+        if stage.startswith(prefix):
+            return lo, hi
+    return 0.0, 0.99
+
 
 @dataclass
 class JobState:
@@ -26,11 +40,18 @@ class JobState:
     error: str | None = None
     result: dict[str, Any] = field(default_factory=dict)
 
+    floor: float = 0.0  # the bar never moves back
+
     @property
     def fraction(self) -> float:
+        """The job's share done: each named stage fills its own span of the bar (`STAGE_SPANS`), so the bar moves
+        forward through training, validation and evaluation; 100 % only once the job returned."""
         if not self.running:
             return 1.0 if self.finished and self.error is None else 0.0
-        return min(0.99, self.done / self.total) if self.total else 0.0  # 100 % only once the job returned
+        lo, hi = stage_span(self.kind, self.stage)
+        f = lo + (hi - lo) * min(1.0, self.done / self.total) if self.total else lo
+        self.floor = max(self.floor, min(0.99, f))
+        return self.floor
 
     @property
     def rate(self) -> float | None:

@@ -1,0 +1,157 @@
+"""Validation of d_{i+1} against d_i on labels a real capture has: accepted frames held out of training, each view's
+reference triangulated from the *other* views (so a model's own detection in a view never makes the label it is
+scored against), and a share of T0. PCK by view class with a bootstrap interval over the held-out frames, and the
+verdict `better` / `worse` / `same`.
+
+Shapes: F held-out frames, V views, P = 21 keypoints; one "example" is one view of a frame (or one T0 image).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.camera import Rig
+from core.params import BootstrapParams
+from core.skeleton import FINGERS, NUM_KEYPOINTS
+from core.triangulate import triangulate
+
+EASY_ELEVATION_DEG = 45.0  # as core.evaluate: palm or back within 45° of facing the camera
+METRIC = "pck@0.1"  # what the verdict compares
+MIN_EXAMPLES = 20  # a class with fewer examples is reported, not judged
+BOOTSTRAP = 1000
+
+
+def holdout(keys: np.ndarray, share: float, seed: int, min_keep: int = 1) -> np.ndarray:
+    """(N,) bool: a `share` of the distinct `keys` (N,) (frames, images) held out, drawn with `seed`; none when that
+    would leave fewer than `min_keep` keys to train on or hold out under one."""
+    keys = np.asarray(keys)
+    uniq = np.unique(keys)
+    n = int(round(share * len(uniq)))
+    if n < 1 or len(uniq) - n < min_keep:
+        return np.zeros(len(keys), bool)
+    held = np.random.default_rng(seed).choice(uniq, n, replace=False)
+    return np.isin(keys, held)
+
+
+def leave_one_view_out(kp: np.ndarray, conf: np.ndarray, rig: Rig, params: BootstrapParams) -> np.ndarray:
+    """References `(F, V, P, 2)`: each view's joints triangulated (the round's RANSAC) from every *other* view's
+    detections `(F, V, P, 2)` / `(F, V, P)`, projected into that view; NaN where they do not triangulate."""
+    kp = np.asarray(kp, np.float64)
+    F, V = kp.shape[:2]
+    big_kp = np.repeat(kp, V, axis=0)  # (F*V, V, P, 2): row (f, v) is frame f with view v left out
+    big_cf = np.repeat(np.asarray(conf, np.float64), V, axis=0)
+    v_out = np.tile(np.arange(V), F)
+    big_cf[np.arange(F * V), v_out] = 0.0
+    tri = triangulate(big_kp, big_cf, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
+                      min_inliers=params.min_inliers, groups=params.groups)
+    uv = rig.project(tri.points3d)  # (F*V, V, P, 2)
+    return uv[np.arange(F * V), v_out].reshape(F, V, NUM_KEYPOINTS, 2)
+
+
+def view_geometry(rig: Rig, hands3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For 3D hands `(F, P, 3)`: easy views `(F, V)` bool (the palm's normal within 45° of the line to the camera,
+    front or back) and the hand length (wrist → middle tip along the bones) in pixels at the hand's depth `(F, V)`,
+    the PCK normaliser. NaN-safe: a hand missing the palm's joints is not easy; one missing the chain has NaN."""
+    X = np.asarray(hands3d, np.float64)
+    n = np.cross(X[:, 5] - X[:, 0], X[:, 17] - X[:, 0])  # (F, 3)
+    centre = np.nanmean(np.where(np.isfinite(X), X, np.nan), axis=1)
+    to_cam = rig.centers[None] - centre[:, None]  # (F, V, 3)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cosang = np.abs(np.einsum("fk,fvk->fv", n, to_cam)) / (np.linalg.norm(n, axis=-1)[:, None]
+                                                               * np.linalg.norm(to_cam, axis=-1))
+    easy = np.nan_to_num(cosang, nan=0.0) >= np.sin(np.radians(EASY_ELEVATION_DEG))
+    chain = [0, *FINGERS[2]]
+    length = np.sum(np.linalg.norm(np.diff(X[:, chain], axis=1), axis=-1), axis=1)
+    depth = rig.depth(centre[:, None, :])[..., 0]
+    f = (rig.K[:, 0, 0] + rig.K[:, 1, 1]) / 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        norm = np.where(depth > 0, f[None] * length[:, None] / depth, np.nan)
+    return easy, norm
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """Held-out examples (N): predictions of d_i `before` and d_{i+1} `after` `(N, P, 2)`, the reference `(N, P, 2)`
+    (NaN: not scored), the PCK normaliser `norm (N,)` px, `group (N,)` ('easy' / 'side' / 't0') and `cluster (N,)`
+    (the frame or image an example belongs to: what the bootstrap resamples)."""
+
+    before: np.ndarray
+    after: np.ndarray
+    reference: np.ndarray
+    norm: np.ndarray
+    group: np.ndarray
+    cluster: np.ndarray
+
+    @staticmethod
+    def concat(parts: list[HeldOut]) -> HeldOut:
+        parts = [p for p in parts if len(p.norm)]
+        if not parts:
+            z = np.zeros((0, NUM_KEYPOINTS, 2))
+            return HeldOut(z, z, z, np.zeros(0), np.zeros(0, "<U4"), np.zeros(0, np.int64))
+        return HeldOut(*(np.concatenate([getattr(p, k) for p in parts]) for k in
+                         ("before", "after", "reference", "norm", "group", "cluster")))
+
+
+def _scores(pred: np.ndarray, ref: np.ndarray, norm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per example: joints scored (N,), joints within 0.1 and 0.2 of the normaliser (N,) each; a missed prediction
+    counts as wrong."""
+    scored = np.isfinite(ref).all(-1) & np.isfinite(norm)[:, None]
+    with np.errstate(invalid="ignore"):
+        e = np.linalg.norm(pred - ref, axis=-1) / norm[:, None]
+    e = np.where(np.isfinite(e), e, np.inf)
+    return scored.sum(1), ((e < 0.1) & scored).sum(1), ((e < 0.2) & scored).sum(1)
+
+
+def _summary(pred: np.ndarray, ref: np.ndarray, norm: np.ndarray) -> dict:
+    n, h1, h2 = _scores(pred, ref, norm)
+    scored = np.isfinite(ref).all(-1)
+    px = np.linalg.norm(pred - ref, axis=-1)[scored]
+    tot = int(n.sum())
+    return {"examples": int((n > 0).sum()), "keypoints": tot, "pck@0.1": h1.sum() / tot if tot else None,
+            "pck@0.2": h2.sum() / tot if tot else None,
+            "median_px_error": float(np.nanmedian(px)) if np.isfinite(px).any() else None}
+
+
+def compare(data: HeldOut, seed: int = 0, n_boot: int = BOOTSTRAP, metric: str = METRIC,
+            min_examples: int = MIN_EXAMPLES) -> dict:
+    """d_i against d_{i+1} on held-out examples, by group and in all: PCK@0.1 / @0.2, median px and counts for
+    each model; the difference in `metric` with its 95 % bootstrap interval over the clusters; each group's verdict
+    (`better` / `worse` where the interval lies wholly above / below 0, else `same`; `too few` under
+    `min_examples`), and the round's: `worse` where any judged group is worse, else `better` where any is better,
+    else `same` (`too few` where none could be judged)."""
+    k = 1 if metric == "pck@0.1" else 2
+    groups: dict[str, dict] = {}
+    rng = np.random.default_rng(seed)
+    for g in [*sorted(set(data.group.tolist())), "all"]:
+        m = np.ones(len(data.norm), bool) if g == "all" else data.group == g
+        out = {"before": _summary(data.before[m], data.reference[m], data.norm[m]),
+               "after": _summary(data.after[m], data.reference[m], data.norm[m])}
+        sb, sa = _scores(data.before[m], data.reference[m], data.norm[m]), _scores(data.after[m],
+                                                                                    data.reference[m], data.norm[m])
+        cl = np.unique(data.cluster[m], return_inverse=True)[1]
+        C = cl.max() + 1 if len(cl) else 0
+        tot = np.bincount(cl, sb[0], C)
+        hb, ha = np.bincount(cl, sb[k], C), np.bincount(cl, sa[k], C)
+        if C and tot.sum():
+            pick = rng.integers(0, C, (n_boot, C))
+            counts = np.stack([np.bincount(row, minlength=C) for row in pick])  # (B, C) resampled multiplicities
+            denom = counts @ tot
+            with np.errstate(invalid="ignore", divide="ignore"):
+                diffs = (counts @ ha - counts @ hb) / denom
+            diffs = diffs[np.isfinite(diffs)]
+            lo, hi = np.percentile(diffs, [2.5, 97.5]) if len(diffs) else (np.nan, np.nan)
+            diff = (ha.sum() - hb.sum()) / tot.sum()
+        else:
+            lo = hi = diff = np.nan
+        n_ex = out["before"]["examples"]
+        verdict = ("too few" if n_ex < min_examples or not np.isfinite(lo)
+                   else "worse" if hi < 0 else "better" if lo > 0 else "same")
+        out.update({"difference": float(diff), "interval_95": [float(lo), float(hi)], "verdict": verdict,
+                    "frames_or_images": int(C)})
+        groups[g] = out
+    judged = [v["verdict"] for g, v in groups.items() if g != "all" and v["verdict"] != "too few"]
+    verdict = ("too few" if not judged else "worse" if "worse" in judged else "better" if "better" in judged
+               else "same")
+    return {"metric": metric, "bootstrap": n_boot, "groups": groups, "verdict": verdict}

@@ -124,7 +124,7 @@ def test_training_marks_and_skips_missing_and_corrupt_images(tmp_path, tiny, cap
     caplog.set_level(logging.WARNING, logger="mvboot.loop")
     rnd = finish_round(store, config=CFG, out_dir=tmp_path / "models")
     assert rnd.status == "finished" and rnd.counts["unreadable_images"] == 2
-    assert rnd.counts["train_samples"] == 16 - 2
+    assert rnd.counts["train_samples"] == 16 - 2 - rnd.counts["held_out_labels"]  # T0's validation share apart
     rows = {Path(r.path).name: r for r in store.images()}
     assert rows[images[1].name].status == "missing" and "when training" in rows[images[1].name].message
     assert rows[images[2].name].status == "corrupt"
@@ -149,7 +149,7 @@ def test_an_image_that_breaks_during_training_is_marked_and_the_rerun_succeeds(t
     monkeypatch.undo()
     rnd = finish_round(store, config=CFG, out_dir=tmp_path / "models")
     assert rnd.status == "finished" and "train_error" not in rnd.metrics
-    assert rnd.counts["train_samples"] == 15
+    assert rnd.counts["train_samples"] == 15 - rnd.counts["held_out_labels"]  # T0's validation share apart
 
 
 def test_a_second_round_finish_is_refused_while_one_runs(tmp_path, tiny):

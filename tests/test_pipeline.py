@@ -321,16 +321,19 @@ def test_a_mediapipe_round_detects_fine_tunes_and_survives_a_diverged_fine_tune(
                          eval_views=25)
         d1 = store.get_model(int(r.model_out_id))
         assert r.status == "finished" and d1.architecture == "mediapipe" and d1.parent_id == d0.id
-        # Before/after from the detections a round makes: d0's were stored by round start (none made again), d1's
-        # made on whole frames of at least 25 views and stored, which the next round start does not repeat.
+        # Validation and before/after from the detections a round makes: d0's were stored by round start (none
+        # made again), d1's made on whole frames (the held-out frames, and at least 25 views of ground truth) and
+        # stored, which the next round start does not repeat.
         grid = store.image_grid(cid)
         assert {m for m, _ in written} == {d1.id}
         evaluated = {i for _, i in written}
         frames = np.isin(grid.image_ids, list(evaluated)).any(axis=1)
-        assert 25 <= len(evaluated) == grid.ok[frames].sum() and frames.sum() < len(frames)
+        assert len(evaluated) == grid.ok[frames].sum() and frames.sum() < len(frames)
+        n_eval = int(re.match(r"(\d+) views", r.metrics["pck_measured_on"]).group(1))
+        assert 25 <= n_eval <= len(evaluated) and r.metrics["eval_seconds"] >= 0
         for key in ("pck_before", "pck_after"):
-            assert 0 < r.metrics[key]["all"]["examples"] <= len(evaluated)
-        assert f"{len(evaluated)} views" in r.metrics["pck_measured_on"] and r.metrics["eval_seconds"] >= 0
+            assert 0 < r.metrics[key]["all"]["examples"] <= n_eval
+        assert r.metrics["validation"]["verdict"] in ("better", "worse", "same", "too few")
         written.clear()
         start_round(store, params={"window": 2, "n_best": 4, "sigma": 6.0})
         again = [i for m, i in written if m == d1.id]

@@ -139,6 +139,12 @@ def cmd_status(args: argparse.Namespace) -> int:
                    r["labels"], json.dumps(r["metrics"])[:60]] for r in st["rounds"]],
                  ["round", "status", "model in", "model out", "triangulated", "passed", "candidates", "decisions",
                   "leased", "labels", "metrics"]) if st["rounds"] else "  (none)")
+    from app.loop.validate import validation_summary
+
+    for r in st["rounds"]:
+        val = validation_summary(r["metrics"])
+        if val:
+            print(f"  round {r['index']} validation on held-out labels, PCK@0.1: {val}")
     print("\nlabels")
     print(_table([[lb["source"], "" if lb["round_index"] is None else lb["round_index"],
                    "superseded" if lb["superseded"] else "standing", lb["count"]] for lb in st["labels"]],

@@ -101,7 +101,7 @@ def detect_frames(detect: Detect, images: FrameImages, rows: np.ndarray, boxes: 
 
 def detect_capture(store: Store, model_row, capture_id: int, params: BootstrapParams, *, hand: str = "right",
                    progress: Progress | None = None, batch_frames: int = 4, palm_boxes: bool = True,
-                   backend=None, rows: np.ndarray | None = None) -> int:
+                   backend=None, rows: np.ndarray | None = None, stats: dict | None = None) -> int:
     """Detect `hand` in every view of every frame of a capture with the model (or of grid rows `rows` only);
     returns the images detected now. A view already detected by this model is never detected again.
 
@@ -111,7 +111,9 @@ def detect_capture(store: Store, model_row, capture_id: int, params: BootstrapPa
     body's forearm (core.crop_priors); its frames go one at a time in this process, so each has its neighbour's
     hand. Where a view's detection has low hand presence (detectors whose confidence is one, as MediaPipe's), the
     palm detector proposes a box inside that one (`palm_boxes`). A `backend` (app.cluster: Ray actors) runs the
-    detector in place of this process, `backend.frames_per_call(V)` frames of body boxes at a time."""
+    detector in place of this process, `backend.frames_per_call(V)` frames of body boxes at a time. `stats` (a
+    dict) gathers what an in-process detector that counts its crops ran: views, with a prior, refined, searched,
+    crops."""
     rig = store.rig(capture_id)
     unit_m = store.get_capture(capture_id).metres_per_unit
     grid = store.image_grid(capture_id)
@@ -126,9 +128,11 @@ def detect_capture(store: Store, model_row, capture_id: int, params: BootstrapPa
     body = bodies_on_grid(store, capture_id, grid.frame_ids)
     centers = hand_centers_from_body(body, hand) if body is not None else np.full((len(grid.frame_ids), 3), np.nan)
     arm = forearm_from_body(body, hand) if body is not None else None
-    images = None
+    images, counted, start = None, None, {}
     if backend is None:
         detector = load_detector(model_row)
+        counted = getattr(detector, "counts", None)
+        start = counted.as_dict() if counted is not None else {}
         priors = bool(getattr(detector, "uses_angles", False))
         images = FrameImages(store, grid, todo)
         detect = _in_process(detector, palm_boxes)
@@ -169,6 +173,11 @@ def detect_capture(store: Store, model_row, capture_id: int, params: BootstrapPa
     finally:
         if images is not None:
             images.close()
+        if stats is not None and counted is not None:
+            now = counted.as_dict()
+            for k in ("views", "with_prior", "refined", "searched", "crops"):
+                stats[k] = stats.get(k, 0) + now[k] - start[k]
+            stats["crops_per_view"] = round(stats["crops"] / stats["views"], 3) if stats["views"] else 0.0
     return n_done
 
 

@@ -257,8 +257,8 @@ def validation_line(report: dict) -> str:
         if b is None or a is None:
             continue
         lo, hi = v["interval_95"]
-        parts.append(f"{g} {b:.3f} -> {a:.3f} ({v['before']['examples']} views, difference 95 % in [{lo:+.3f}, {hi:+.3f}]: "
-                     f"{v['verdict']})")
+        parts.append(f"{g} {b:.3f} -> {a:.3f} ({v['before']['examples']} views, difference 95 % in "
+                     f"[{lo:+.3f}, {hi:+.3f}]: {v['verdict']})")
     held = report.get("held_out", {})
     what = (f"{report.get('model')} against {report.get('compared_with')} on held-out labels "
             f"({held.get('frames', 0)} frames, {held.get('t0_images', 0)} T0 images), {report['metric']}: "

@@ -4,6 +4,7 @@ exists; a round with verdicts keeps the parameters and model its queue was made 
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from typing import Any
 
@@ -18,6 +19,8 @@ from core.progress import Progress
 from core.skeleton import HANDS
 from db.models import RoundStatus
 from db.store import Store
+
+log = logging.getLogger("mvboot.loop")
 
 
 def start_round(store: Store, *, round_index: int | None = None, model: int | str | None = None,
@@ -112,7 +115,8 @@ def _detect_and_queue(store: Store, rnd, model_row, caps: Sequence[int], p: Boot
     counts: dict[str, Any] = {"frames": 0, "triangulated": 0, "passed": 0, "rejected_by": {}}
     for cid in caps:
         for hand in hands:
-            detect_capture(store, model_row, cid, p, hand=hand, progress=progress, backend=backend)
+            detect_capture(store, model_row, cid, p, hand=hand, progress=progress, backend=backend,
+                           stats=counts.setdefault("crops", {}))
             if reviewed:
                 continue  # the queue is under review: keep its triangulations as they are
             res, det = triangulate_capture(store, model_row, cid, p, hand)
@@ -121,6 +125,10 @@ def _detect_and_queue(store: Store, rnd, model_row, caps: Sequence[int], p: Boot
             tri_ids = store.add_triangulations(rnd.id, det.frame_ids, res.tri, res.scores, res.filters.passed,
                                                res.filters.as_records(), hands=HANDS.index(hand))
             _count(counts, res, det)
+            note = short_capture_note(p, len(det.frame_ids), f"capture {cid}")
+            if note and note not in counts.setdefault("notes", []):
+                counts["notes"].append(note)
+                log.warning("%s", note)
             queue += [(float(res.scores[i]), int(det.frame_ids[i]), HANDS.index(hand), tri_ids[i])
                       for i in res.queue]
     if not reviewed:
@@ -128,8 +136,26 @@ def _detect_and_queue(store: Store, rnd, model_row, caps: Sequence[int], p: Boot
         store.set_candidates(rnd.id, [q[1] for q in queue], np.arange(len(queue)), hands=[q[2] for q in queue],
                              triangulation_ids=[q[3] for q in queue])
         counts["candidates"] = len(queue)
+        if not counts.get("crops"):  # a detector that does not count its crops, or nothing detected now
+            counts.pop("crops", None)
         store.update_round(rnd.id, counts=counts)
     return store.update_round(rnd.id, status=RoundStatus.REVIEW)
+
+
+SHORT_QUEUE = 5  # fewer frames than this a round from the paper's N is not worth a retrain
+
+
+def short_capture_note(p: BootstrapParams, n_frames: int, what: str) -> str | None:
+    """One line when the paper's rule (N = 100 frames per 3 minutes, best per window of W) queues fewer than
+    `SHORT_QUEUE` frames of an `n_frames`-frame capture, naming the flags to pass; None otherwise."""
+    if p.n_best is not None or not n_frames:
+        return None
+    n = min(p.n_best_for(n_frames), -(-n_frames // p.window))
+    if n >= SHORT_QUEUE:
+        return None
+    return (f"{what}: the paper's rule (N = 100 per 3 minutes at {p.fps:g} fps, best of each W = {p.window} frames) "
+            f"queues at most {n} of its {n_frames} frames; for a capture of a few seconds pass --n-best and "
+            f"--window, e.g. --window 2 --n-best {max(SHORT_QUEUE, n_frames // 2)}")
 
 
 def _count(counts: dict[str, Any], res, det) -> None:

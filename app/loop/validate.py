@@ -105,3 +105,18 @@ def _t0_part(labels, t0: np.ndarray, model_in, model_out) -> HeldOut:
     ref = np.stack([samples[k].keypoints for k in ok])
     return HeldOut(preds[0], preds[1], ref, np.array([samples[k].norm for k in ok]), np.full(len(ok), "t0"),
                    -1 - np.array([int(labels.image_ids[idx[k]]) for k in ok], np.int64))
+
+
+def validation_summary(metrics: dict) -> str | None:
+    """'worse: side 0.71 → 0.52, …' from a round's metrics['validation'] (None without one)."""
+    v = (metrics or {}).get("validation")
+    if not isinstance(v, dict):
+        return None
+    key = v.get("metric", "pck@0.1")
+    parts = []
+    for g, r in (v.get("groups") or {}).items():
+        b, a = (r.get("before") or {}).get(key), (r.get("after") or {}).get(key)
+        if g != "all" and b is not None and a is not None:
+            parts.append(f"{g} {b:.3f} → {a:.3f}")
+    kept = " (not taken: the next round starts from the previous model)" if v.get("rejected") else ""
+    return f"{v.get('verdict', '?')}{kept}: " + (", ".join(parts) or "nothing held out")

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from app.loop.validate import validation_summary
 from app.ui.retrain import pck_of
 from core.reprojection import median_per_view
 
@@ -64,7 +65,8 @@ def dashboard_html(app) -> str:
     st = store.status()
     parts = ["<div style='font-size:12px'>"]
     parts.append("<b>Rounds</b><table style='width:100%;font-size:11px'><tr><th>round</th><th>status</th>"
-                 "<th>queue</th><th>decisions</th><th>PCK before</th><th>PCK after</th></tr>")
+                 "<th>queue</th><th>decisions</th><th>PCK before</th><th>PCK after</th>"
+                 "<th>validation (held-out labels, PCK@0.1)</th></tr>")
     rows = []
     for r in st["rounds"]:
         b, a = pck_of(r["metrics"], "pck_before"), pck_of(r["metrics"], "pck_after")
@@ -74,7 +76,8 @@ def dashboard_html(app) -> str:
         parts.append(f"<tr><td>{r['index']}</td><td>{html.escape(str(r['status']))}{' ⚠' if err else ''}</td>"
                      f"<td>{r['candidates']}</td>"
                      f"<td>{dec}</td><td>{'–' if b is None else f'{b:.3f}'}</td>"
-                     f"<td>{'–' if a is None else f'{a:.3f}'}</td></tr>")
+                     f"<td>{'–' if a is None else f'{a:.3f}'}</td>"
+                     f"<td>{html.escape(validation_summary(r['metrics']) or '–')}</td></tr>")
     parts.append("</table>")
     measured = [(r["index"], (r["metrics"] or {}).get("pck_measured_on")) for r in st["rounds"]]
     measured = [(i, m) for i, m in measured if m]

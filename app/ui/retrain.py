@@ -180,6 +180,15 @@ class JobRunner:
             self._thread.join(timeout)
 
 
+def markdown_text(text: str) -> str:
+    """Plain text for a markdown element: HTML escaped, and markdown's punctuation backslash-escaped, so names
+    from the store are shown as they are and never become markup."""
+    import html
+    import re
+
+    return re.sub(r"([\\`*_{}\[\]()#+!|<>~-])", r"\\\1", html.escape(str(text), quote=False))
+
+
 def pck_of(metrics: dict, key: str) -> float | None:
     """PCK@0.2 (all views) from a round's metrics['pck_before'|'pck_after'], if present."""
     m = (metrics or {}).get(key) or {}

@@ -12,10 +12,11 @@ import traceback
 
 import viser
 
+from app.loop.validate import validation_summary
 from app.ui.access import NAME_RE, Access, access_for, is_loopback, reviewer_of, start_viser, url_with_token
 from app.ui.annotate import AnnotateView
 from app.ui.dashboard import dashboard_html
-from app.ui.retrain import JobState, pck_of
+from app.ui.retrain import JobState, markdown_text, pck_of
 from app.ui.state import App
 from app.ui.verify import VerifyView
 from db.models import RoundStatus
@@ -181,6 +182,9 @@ class ClientUI:
             b, a = pck_of(m, "pck_before"), pck_of(m, "pck_after")
             text += (f"  \nround {st.result['round_index']} finished · PCK@0.2 before "
                      f"{'–' if b is None else f'{b:.3f}'} → after {'–' if a is None else f'{a:.3f}'}")
+            val = validation_summary(m)
+            if val:
+                text += f"  \nvalidation on held-out labels, PCK@0.1: {markdown_text(val)}"
         self.job_md.content = text
         self.b_retrain.disabled = st.running
         rnd = self.app.current_round()

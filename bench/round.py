@@ -15,8 +15,9 @@ Each path runs on a fresh store with MediaPipe's landmark network as d0 and the 
 - **body prior only** (round start alone): the forearm's angle and the body's box, no hand prior.
 - the same for `mediapipe-lite` (round start alone).
 
-Printed: views/s of detection during `round start` (detection, store writes and the per-frame triangulation of the
-prior path), network crops per view, the reference runtime's own crops/s measured in the same process (one crop a
+Printed: views/s of detection during `round start` (step a alone: decoding, cropping, the network, palm retries,
+store writes and the prior path's per-frame triangulation; views detected by that call over its seconds), network
+crops per view, the reference runtime's own crops/s measured in the same process (one crop a
 call, the detector's threads) and each path's cost per view in those crops, seconds of `round start`, of `round
 finish` (training, evaluation) and of the next `round start`, and the accuracy of round 0's stored detections on
 every ground-truth view (held out: d0 never trained on this renderer), easy and hard views (|elevation| ≥ 45°).
@@ -36,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 import app.loop.detect as loop_detect  # noqa: E402
+import app.loop.start as loop_start  # noqa: E402
 from app.loop.detectors import load_detector, resolve_model  # noqa: E402
 from app.loop.finish import _labelled_frames, finish_round  # noqa: E402
 from app.loop.review import auto_review  # noqa: E402
@@ -103,16 +105,32 @@ def set_path(model_row, path: str):
     return det
 
 
+DETECTING = {"seconds": 0.0, "images": 0}
+
+
+def _timed_detect_capture(*a, **k):
+    t0 = time.perf_counter()
+    n = loop_detect.detect_capture(*a, **k)
+    DETECTING["seconds"] += time.perf_counter() - t0
+    DETECTING["images"] += n
+    return n
+
+
+loop_start.detect_capture = _timed_detect_capture  # round start's step a, timed apart from steps b-d
+
+
 def timed_start(store: Store, model_row, path: str, **kw) -> dict:
     det = set_path(model_row, path)
     n_views = int(store.image_grid(store.captures()[0].id).ok.sum())
+    DETECTING.update(seconds=0.0, images=0)
     t0 = time.perf_counter()
     rnd = start_round(store, params=DEMO_PARAMS, **kw)
     dt = time.perf_counter() - t0
     c = det.counts.as_dict()
-    return {"round": rnd, "seconds": dt, "views": c["views"] or 0, "views_per_s": c["views"] / dt if dt else 0,
-            "crops_per_view": c["crops_per_view"], "searched_share": c["searched"] / max(1, c["views"]),
-            "views_in_capture": n_views}
+    det_s, n = DETECTING["seconds"], DETECTING["images"]
+    return {"round": rnd, "seconds": dt, "detect_seconds": det_s, "views": n, "views_per_s": n / det_s if det_s
+            else 0, "crops_per_view": c["crops_per_view"], "searched_share": c["searched"] / max(1, c["views"]),
+            "refined_share": c["refined"] / max(1, c["views"]), "views_in_capture": n_views}
 
 
 def run(work: Path, cap: Path, t0: Path, model: str, path: str, finish: bool, epochs: int) -> dict:
@@ -127,7 +145,7 @@ def run(work: Path, cap: Path, t0: Path, model: str, path: str, finish: bool, ep
         auto_review(store)
         t1 = time.perf_counter()
         if path == "search":
-            rnd = finish_round(store, epochs=epochs)
+            rnd = finish_round(store, epochs=epochs, holdout_share=0.0)  # no validation: it did not exist
             train_s = time.perf_counter() - t1
             d1 = store.get_model(int(rnd.model_out_id))
             labels = store.training_labels(rounds=[rnd.index], manual=True)
@@ -143,6 +161,9 @@ def run(work: Path, cap: Path, t0: Path, model: str, path: str, finish: bool, ep
             rnd = finish_round(store, epochs=epochs, eval_capture_ids=[cid])
             d1 = store.get_model(int(rnd.model_out_id))
             train_s, eval_s = rnd.metrics["train_seconds"], rnd.metrics["eval_seconds"]
+            out["validation_s"] = rnd.metrics["validation_seconds"]
+            out["validation"] = {"verdict": rnd.metrics["validation"]["verdict"],
+                                 "held_out": rnd.metrics["validation"]["held_out"]}
             out["pck_before_after"] = {"before": rnd.metrics["pck_before"], "after": rnd.metrics["pck_after"],
                                        "on": rnd.metrics["pck_measured_on"]}
         out["finish_s"] = time.perf_counter() - t1
@@ -201,13 +222,14 @@ def main() -> int:
               f"{fmt_acc(r['accuracy'])} |")
     fin = [r for r in results if "finish_s" in r]
     if fin:
-        print("\n| path | round finish s | training s | evaluation s | evaluation / training | next round start s | "
-              "views detected by the next start | d1 easy | d1 hard |")
-        print("|--|--|--|--|--|--|--|--|--|")
+        print("\n| path | round finish s | training s | evaluation s | evaluation / training | validation s | "
+              "next round start s | views detected by the next start | d1 easy | d1 hard |")
+        print("|--|--|--|--|--|--|--|--|--|--|")
         for r in fin:
+            val = f"{r['validation_s']:.1f}" if "validation_s" in r else "–"
             print(f"| {r['path']} | {r['finish_s']:.1f} | {r['train_s']:.1f} | {r['eval_s']:.1f} | "
-                  f"{100 * r['eval_s'] / r['train_s']:.0f} % | {r['next_start_s']:.1f} | {r['next_views_detected']} | "
-                  f"{fmt_acc(r['next_accuracy'])} |")
+                  f"{100 * r['eval_s'] / r['train_s']:.0f} % | {val} | {r['next_start_s']:.1f} | "
+                  f"{r['next_views_detected']} | {fmt_acc(r['next_accuracy'])} |")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=str))
     return 0

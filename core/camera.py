@@ -229,8 +229,11 @@ class Rig(Sequence[Camera]):
         return Rig([self.cameras[i] for i in indices])
 
     def validate(self) -> None:
+        if getattr(self, "_valid", False):  # the stacked arrays are made once, at construction: so is the check
+            return
         for cam in self.cameras:
             cam.validate()
+        self._valid = True
 
     # -- geometry ---------------------------------------------------------------------------------------
     def to_camera(self, points: np.ndarray) -> np.ndarray:

@@ -14,9 +14,9 @@ setting runs one round on a fresh store — `round start` (demo parameters W 2, 
 
 The round's own verdict (validation: held-out frames and T0, by view class, bootstrap interval over frames) is set
 beside the truth's: d0 and d1 detect every view of the held-out capture as a round does, and the same comparison
-(core.validation.compare: PCK@0.1 by easy / side class, 95 % bootstrap interval over frames) runs against the
-renderer's joints. Printed: a row per round, the agreement rate, and every round the validation called better or
-same while the truth found it worse by more than 0.02 on a class.
+(core.validation.compare: by easy / side class, 95 % bootstrap interval over frames) runs against the renderer's
+joints, at the validation's metric and at PCK@0.1. Printed: a row per round, the agreement rates, and the rounds
+called better (or not worse) while the truth found a class worse by more than 0.02 PCK@0.1.
 """
 
 from __future__ import annotations
@@ -126,14 +126,17 @@ def one_round(work: Path, rig: str, seed: int, setting: str, epochs: int) -> dic
         loop_finish.samples_from_labels = real_samples
     val = r.metrics["validation"]
     d1 = store.get_model(int(r.model_out_id))
-    truth = compare(truth_examples(store, hid, d0, d1), seed=0)
+    ex = truth_examples(store, hid, d0, d1)
+    truth = compare(ex, seed=0)  # at the validation's own metric
+    truth01 = compare(ex, seed=0, metric="pck@0.1")
     store.close()
-    diffs = {g: v["difference"] for g, v in truth["groups"].items() if g != "all"}
+    diffs = {g: v["difference"] for g, v in truth01["groups"].items() if g != "all"}
     return {"rig": rig, "seed": seed, "setting": setting, "validation": val["verdict"], "truth": truth["verdict"],
-            "validation_groups": {g: {"before": v["before"]["pck@0.1"], "after": v["after"]["pck@0.1"],
+            "truth_pck@0.1": truth01["verdict"], "metric": val["metric"],
+            "validation_groups": {g: {"before": v["before"][val["metric"]], "after": v["after"][val["metric"]],
                                       "interval": v["interval_95"], "verdict": v["verdict"],
                                       "views": v["before"]["examples"]} for g, v in val["groups"].items()},
-            "truth_groups": {g: {"before": v["before"]["pck@0.1"], "after": v["after"]["pck@0.1"],
+            "truth_groups": {g: {"before": v["before"][val["metric"]], "after": v["after"][val["metric"]],
                                  "interval": v["interval_95"], "verdict": v["verdict"]}
                              for g, v in truth["groups"].items()},
             "truth_worst_difference": min(diffs.values()) if diffs else None,
@@ -159,21 +162,25 @@ def main() -> int:
                 rows.append(one_round(work, rig, seed, setting, args.epochs))
                 r = rows[-1]
                 log(f"  validation {r['validation']}, truth {r['truth']}")
-    print("| rig | seed | setting | held-out frames / T0 | validation: easy, side (PCK@0.1 before → after) | verdict "
-          "| truth: easy, side | verdict |")
-    print("|--|--|--|--|--|--|--|--|")
+    metric = rows[0]["metric"].upper() if rows else ""
+    print(f"| rig | seed | setting | held-out frames / T0 | validation: easy, side, T0 ({metric} before → after) | "
+          "verdict | truth: easy, side | verdict | truth at PCK@0.1 |")
+    print("|--|--|--|--|--|--|--|--|--|")
     for r in rows:
         def cell(groups):
             return ", ".join(f"{g} {v['before']:.3f} → {v['after']:.3f}" for g, v in groups.items()
-                             if g in ("easy", "side") and v["before"] is not None and v["after"] is not None)
+                             if g != "all" and v["before"] is not None and v["after"] is not None)
         print(f"| {r['rig']} | {r['seed']} | {r['setting']} | {r['held_out']['frames']} / {r['held_out']['t0_images']}"
-              f" | {cell(r['validation_groups'])} | {r['validation']} | {cell(r['truth_groups'])} | {r['truth']} |")
+              f" | {cell(r['validation_groups'])} | {r['validation']} | {cell(r['truth_groups'])} | {r['truth']} | "
+              f"{r['truth_pck@0.1']} |")
     agree = [r["validation"] == r["truth"] for r in rows]
+    agree01 = [r["validation"] == r["truth_pck@0.1"] for r in rows]
     missed = [r for r in rows if r["validation"] in ("better", "same", "too few") and r["truth_worst_difference"]
               is not None and r["truth_worst_difference"] < -0.02]
     called_better_truth_worse = [r for r in rows if r["validation"] == "better" and r["truth_worst_difference"]
                                  is not None and r["truth_worst_difference"] < -0.02]
-    print(f"\nagreement: {sum(agree)} of {len(rows)} rounds ({100 * np.mean(agree):.0f} %)")
+    print(f"\nagreement with the truth at {metric}: {sum(agree)} of {len(rows)} rounds ({100 * np.mean(agree):.0f} %); "
+          f"with the truth at PCK@0.1: {sum(agree01)} ({100 * np.mean(agree01):.0f} %)")
     print(f"called better while the truth finds a class worse by more than 0.02: {len(called_better_truth_worse)}")
     print(f"not called worse while the truth finds a class worse by more than 0.02: {len(missed)}")
     if args.json:

@@ -19,6 +19,7 @@ import numpy as np
 
 from core.camera import Rig
 from core.crop import metric_boxes
+from core.detect import usable_boxes
 
 # A direction shorter than this share of the hand size on screen points along the optical axis: its angle is noise.
 # Measured on the demo capture (bench/round.py): 0.15 left 11 % of views to the rotation search, 0.05 1 %, at the
@@ -93,14 +94,17 @@ def view_priors(rig: Rig, boxes: np.ndarray, hand_size: float, scale: float, *, 
     """The crop priors of a batch of b frames: `boxes (b, V, 3)` (the body's or the tracked box, NaN where a view
     gets none) with the forearm's angles where `arm` = (wrist, elbow) `(b, 3)` is given; where `use_hand (b,)` and
     the 3D hand `hand3d (21, 3)` of a neighbouring frame is given, that hand's box and angle replace them in every
-    view it projects into. Views without a box stay without one."""
+    view where its box overlaps the image. Views without a box stay without one."""
     b = np.array(boxes, np.float64)
     angles = np.full(b.shape[:2], np.nan)
     if arm is not None:
         angles = forearm_angles(rig, arm[0], arm[1], b, scale)
     if hand3d is not None and use_hand is not None and np.any(use_hand):
         hb, ha = priors_from_hands(rig, np.asarray(hand3d, np.float64)[None], hand_size, scale)
-        take = np.asarray(use_hand, bool)[:, None] & np.isfinite(ha) & np.isfinite(b).all(axis=-1)
+        # A wrong 3D hand (a detector gone astray) can project anywhere: its box counts only where it overlaps the
+        # view's image (as any box), else the view keeps its own.
+        take = (np.asarray(use_hand, bool)[:, None] & np.isfinite(ha) & np.isfinite(b).all(axis=-1)
+                & usable_boxes(hb, rig.sizes))
         b = np.where(take[..., None], hb, b)
         angles = np.where(take, ha, angles)
     return b, np.where(np.isfinite(b).all(axis=-1), angles, np.nan)

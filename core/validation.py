@@ -18,17 +18,24 @@ from core.skeleton import FINGERS, NUM_KEYPOINTS
 from core.triangulate import triangulate
 
 EASY_ELEVATION_DEG = 45.0  # as core.evaluate: palm or back within 45° of facing the camera
-METRIC = "pck@0.1"  # what the verdict compares
-MIN_EXAMPLES = 20  # a class with fewer examples is reported, not judged
+# What the verdict compares. The references are d_i's other views' consensus, which carries d_i's systematic error
+# (a few px: 2-3 px median on the easy views of bench/validation_agreement.py), so PCK@0.1 favours d_i over a
+# d_{i+1} that moved towards the truth; at 0.2 that error is well inside the tolerance.
+METRIC = "pck@0.2"
+MIN_EXAMPLES = 20  # a class with fewer examples (views, images) is reported, not judged
+MIN_CLUSTERS = 6  # nor one from fewer frames: the bootstrap over frames needs several to mean anything
 BOOTSTRAP = 1000
 
 
-def holdout(keys: np.ndarray, share: float, seed: int, min_keep: int = 1) -> np.ndarray:
-    """(N,) bool: a `share` of the distinct `keys` (N,) (frames, images) held out, drawn with `seed`; none when that
-    would leave fewer than `min_keep` keys to train on or hold out under one."""
+def holdout(keys: np.ndarray, share: float, seed: int, min_keep: int = 1, min_held: int = 0) -> np.ndarray:
+    """(N,) bool: a `share` of the distinct `keys` (N,) (frames, images), at least `min_held` where `min_keep` are
+    left, held out, drawn with `seed`; none when that would leave fewer than `min_keep` keys to train on or hold
+    out under one."""
     keys = np.asarray(keys)
     uniq = np.unique(keys)
-    n = int(round(share * len(uniq)))
+    n = int(round(share * len(uniq))) if share > 0 else 0
+    if n:
+        n = max(n, min(int(min_held), len(uniq) - min_keep))
     if n < 1 or len(uniq) - n < min_keep:
         return np.zeros(len(keys), bool)
     held = np.random.default_rng(seed).choice(uniq, n, replace=False)
@@ -115,12 +122,12 @@ def _summary(pred: np.ndarray, ref: np.ndarray, norm: np.ndarray) -> dict:
 
 
 def compare(data: HeldOut, seed: int = 0, n_boot: int = BOOTSTRAP, metric: str = METRIC,
-            min_examples: int = MIN_EXAMPLES) -> dict:
+            min_examples: int = MIN_EXAMPLES, min_clusters: int = MIN_CLUSTERS) -> dict:
     """d_i against d_{i+1} on held-out examples, by group and in all: PCK@0.1 / @0.2, median px and counts for
     each model; the difference in `metric` with its 95 % bootstrap interval over the clusters; each group's verdict
     (`better` / `worse` where the interval lies wholly above / below 0, else `same`; `too few` under
-    `min_examples`), and the round's: `worse` where any judged group is worse, else `better` where any is better,
-    else `same` (`too few` where none could be judged)."""
+    `min_examples` examples or `min_clusters` clusters), and the round's: `worse` where any judged group is
+    worse, else `better` where any is better, else `same` (`too few` where none could be judged)."""
     k = 1 if metric == "pck@0.1" else 2
     groups: dict[str, dict] = {}
     rng = np.random.default_rng(seed)
@@ -146,7 +153,7 @@ def compare(data: HeldOut, seed: int = 0, n_boot: int = BOOTSTRAP, metric: str =
         else:
             lo = hi = diff = np.nan
         n_ex = out["before"]["examples"]
-        verdict = ("too few" if n_ex < min_examples or not np.isfinite(lo)
+        verdict = ("too few" if n_ex < min_examples or C < min_clusters or not np.isfinite(lo)
                    else "worse" if hi < 0 else "better" if lo > 0 else "same")
         out.update({"difference": float(diff), "interval_95": [float(lo), float(hi)], "verdict": verdict,
                     "frames_or_images": int(C)})

@@ -120,3 +120,12 @@ def test_view_priors_take_the_hand_where_asked_and_the_forearm_elsewhere():
     assert np.isnan(boxes[1, 2]).all() and np.isnan(angles[1, 2])
     plain, none = view_priors(rig, body_boxes, HAND_SIZE, SCALE)
     assert np.isnan(none).all() and np.allclose(plain, body_boxes, equal_nan=True)
+
+
+def test_a_hand_prior_that_projects_outside_a_view_leaves_that_views_own_box():
+    rng = np.random.default_rng(5)
+    rig = ring_rig(6, distortion=(0, 0, 0, 0, 0))
+    X = a_hand(rng, centre=(0.0, 0.0, 40.0))  # a triangulation gone astray: far above the rig
+    body_boxes = metric_boxes(rig, np.zeros((1, 3)), HAND_SIZE, SCALE)
+    boxes, angles = view_priors(rig, body_boxes, HAND_SIZE, SCALE, hand3d=X, use_hand=np.array([True]))
+    assert np.allclose(boxes, body_boxes) and np.isnan(angles).all()

@@ -18,10 +18,10 @@ from tests.conftest import ring_rig
 from tests.test_pipeline import gt_detections, world  # noqa: F401 - the module's capture fixture
 
 
-def _examples(rng, n_frames=30, views=8, shift_after=0.0, noise_after=0.03):
+def _examples(rng, n_frames=30, views=8, shift_after=0.0, noise_after=0.08):
     N = n_frames * views
     ref = rng.uniform(0, 100, (N, 21, 2))
-    before = ref + rng.normal(0, 0.05 * 40, ref.shape)
+    before = ref + rng.normal(0, 0.08 * 40, ref.shape)
     after = ref + rng.normal(0, noise_after * 40, ref.shape) + shift_after * 40
     group = np.where(np.arange(N) % 2 == 0, "easy", "side")
     return HeldOut(before, after, ref, np.full(N, 40.0), group, np.repeat(np.arange(n_frames), views))
@@ -29,10 +29,11 @@ def _examples(rng, n_frames=30, views=8, shift_after=0.0, noise_after=0.03):
 
 def test_compare_calls_worse_better_and_same_with_a_bootstrap_interval():
     rng = np.random.default_rng(0)
-    worse = compare(_examples(rng, shift_after=0.15))
+    worse = compare(_examples(rng, shift_after=0.12))
     assert worse["verdict"] == "worse" and worse["groups"]["side"]["interval_95"][1] < 0
-    assert worse["groups"]["easy"]["before"]["pck@0.1"] > worse["groups"]["easy"]["after"]["pck@0.1"]
-    better = compare(_examples(rng, noise_after=0.02))
+    assert worse["metric"] == "pck@0.2"
+    assert worse["groups"]["easy"]["before"]["pck@0.2"] > worse["groups"]["easy"]["after"]["pck@0.2"]
+    better = compare(_examples(rng, noise_after=0.03))
     assert better["verdict"] == "better" and better["groups"]["all"]["interval_95"][0] > 0
     same = _examples(rng)
     same = HeldOut(same.before, same.before.copy(), same.reference, same.norm, same.group, same.cluster)
@@ -40,6 +41,8 @@ def test_compare_calls_worse_better_and_same_with_a_bootstrap_interval():
     assert s["verdict"] == "same" and s["groups"]["all"]["difference"] == 0.0
     few = compare(_examples(rng, n_frames=2, shift_after=0.3))
     assert few["verdict"] == "too few" and few["groups"]["easy"]["verdict"] == "too few"
+    five = compare(_examples(rng, n_frames=5, views=20, shift_after=0.3))  # 50 views a class, but 5 frames
+    assert five["groups"]["easy"]["before"]["examples"] >= 20 and five["verdict"] == "too few"
     assert compare(HeldOut.concat([]))["verdict"] == "too few"
 
 
@@ -47,6 +50,9 @@ def test_holdout_takes_whole_keys_and_leaves_enough_to_train():
     keys = np.repeat(np.arange(20), 5)
     h = holdout(keys, 0.15, seed=1, min_keep=3)
     assert len(np.unique(keys[h])) == 3 and not (set(keys[h]) & set(keys[~h]))
+    assert len(np.unique(keys[holdout(keys, 0.15, seed=1, min_keep=3, min_held=6)])) == 6
+    assert holdout(np.arange(8), 0.15, seed=1, min_keep=3, min_held=6).sum() == 5  # 3 stay to train on
+    assert not holdout(np.arange(8), 0.0, seed=1, min_held=6).any()  # a share of 0 holds nothing out
     assert (h == holdout(keys, 0.15, seed=1, min_keep=3)).all()
     assert not holdout(np.arange(3), 0.15, seed=1).any()  # nothing to hold out
     assert not holdout(np.arange(4), 0.5, seed=1, min_keep=3).any()  # would leave too few to train on

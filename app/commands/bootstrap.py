@@ -39,7 +39,7 @@ ACCEPT_WORSE_HELP = ("take d_{i+1} even where validation on the held-out labels 
 
 SHARE = number(float, 0.0, 0.9)
 HOLDOUT_HELP = ("share of the round's accepted frames held out of training to validate d_{i+1} against d_i "
-                "(whole frames; default 0.15, and 0.1 of T0)")
+                "(whole frames, at least 6; default 0.15, and 0.15 of T0)")
 
 _PARAM_FLAGS = tuple(PARAM_BOUNDS)  # every numeric BootstrapParams field is a flag, checked by its bound
 ROUNDS = number(int, 1, 1000)

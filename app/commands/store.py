@@ -144,7 +144,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     for r in st["rounds"]:
         val = validation_summary(r["metrics"])
         if val:
-            print(f"  round {r['index']} validation on held-out labels, PCK@0.1: {val}")
+            print(f"  round {r['index']} validation on held-out labels: {val}")
     print("\nlabels")
     print(_table([[lb["source"], "" if lb["round_index"] is None else lb["round_index"],
                    "superseded" if lb["superseded"] else "standing", lb["count"]] for lb in st["labels"]],

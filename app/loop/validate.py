@@ -16,7 +16,8 @@ from core.validation import HeldOut, compare, holdout, leave_one_view_out, view_
 from db.store import Store
 
 FRAME_SHARE = 0.15  # of the round's accepted frames, held out whole
-T0_SHARE = 0.1  # of T0's images
+MIN_HELD_FRAMES = 6  # at least (where MIN_TRAIN_FRAMES stay to train on): core.validation.MIN_CLUSTERS
+T0_SHARE = 0.15  # of T0's images: labels no detector made, so unbiased (150 images give 22, enough to judge)
 MIN_TRAIN_FRAMES = 3  # below this many accepted frames left to train on, nothing is held out
 
 
@@ -26,7 +27,7 @@ def held_out_labels(labels, seed: int, frame_share: float = FRAME_SHARE, t0_shar
     boot = np.array([s == "bootstrap" for s in labels.sources], bool)
     out = np.zeros(len(labels.label_ids), bool)
     if boot.any():
-        out[boot] = holdout(labels.triangulation_ids[boot], frame_share, seed, MIN_TRAIN_FRAMES)
+        out[boot] = holdout(labels.triangulation_ids[boot], frame_share, seed, MIN_TRAIN_FRAMES, MIN_HELD_FRAMES)
     if (~boot).any():
         out[~boot] = holdout(labels.image_ids[~boot], t0_share, seed + 1)
     return out
@@ -112,11 +113,11 @@ def validation_summary(metrics: dict) -> str | None:
     v = (metrics or {}).get("validation")
     if not isinstance(v, dict):
         return None
-    key = v.get("metric", "pck@0.1")
+    key = v.get("metric", "pck@0.2")
     parts = []
     for g, r in (v.get("groups") or {}).items():
         b, a = (r.get("before") or {}).get(key), (r.get("after") or {}).get(key)
         if g != "all" and b is not None and a is not None:
             parts.append(f"{g} {b:.3f} → {a:.3f}")
     kept = " (not taken: the next round starts from the previous model)" if v.get("rejected") else ""
-    return f"{v.get('verdict', '?')}{kept}: " + (", ".join(parts) or "nothing held out")
+    return f"{v.get('verdict', '?')}{kept}, {key.upper()}: " + (", ".join(parts) or "nothing held out")

@@ -66,7 +66,7 @@ def dashboard_html(app) -> str:
     parts = ["<div style='font-size:12px'>"]
     parts.append("<b>Rounds</b><table style='width:100%;font-size:11px'><tr><th>round</th><th>status</th>"
                  "<th>queue</th><th>decisions</th><th>PCK before</th><th>PCK after</th>"
-                 "<th>validation (held-out labels, PCK@0.1)</th></tr>")
+                 "<th>validation (held-out labels)</th></tr>")
     rows = []
     for r in st["rounds"]:
         b, a = pck_of(r["metrics"], "pck_before"), pck_of(r["metrics"], "pck_after")

@@ -184,7 +184,7 @@ class ClientUI:
                      f"{'–' if b is None else f'{b:.3f}'} → after {'–' if a is None else f'{a:.3f}'}")
             val = validation_summary(m)
             if val:
-                text += f"  \nvalidation on held-out labels, PCK@0.1: {markdown_text(val)}"
+                text += f"  \nvalidation on held-out labels: {markdown_text(val)}"
         self.job_md.content = text
         self.b_retrain.disabled = st.running
         rnd = self.app.current_round()

@@ -81,6 +81,9 @@ def test_round_queue_review_labels_and_training(world, tmp_path):
         report = shadow_report(store, 0)
         assert report["labels"] == len(labels.label_ids) and report["false_triangulation_rate"] < 0.01
         assert report["queued_frames"] == len(cands) and report["queue_false_triangulation_rate"] < 0.01
+        # the accepted 3D hands against the renderer's, in mm: detections 0.8 px off give a few mm
+        assert report["accepted_3d_joints"] > 0 and 0 < report["accepted_3d_median_mm"] < 5
+        assert report["accepted_3d_median_mm"] <= report["accepted_3d_p90_mm"] < 20
         steps = []
         rnd = finish_round(store, config=TrainConfig(epochs=1, batch_size=8, augment=None),
                                     out_dir=tmp_path, progress=lambda s, d, t: steps.append((s, d, t)),

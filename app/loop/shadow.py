@@ -129,6 +129,41 @@ def stored_pck(store: Store, model_row, rows: dict[int, np.ndarray], hand: int =
             for name in ("easy", "hard", "all") if name in g}
 
 
+def accepted_hand_errors_mm(store: Store, rnd) -> dict[str, Any]:
+    """The accepted 3D hands against the renderer's: each triangulated joint's distance in mm (the capture's unit
+    scaled by its metres per unit; fingers a reviewer rejected left out), median and 90th percentile, by joint count.
+    The figure automatic multiview annotation is judged by."""
+    from core.skeleton import FINGER_NAMES, FINGERS
+
+    accepted = store.effective_verdicts(rnd.id, decisions=["accept"])
+    ids = [v.triangulation_id for v in accepted if v.triangulation_id]
+    if not ids:
+        return {}
+    tris = store.get_triangulations(rnd.id, ids=ids)
+    by_id = {v.triangulation_id: v for v in accepted}
+    errs = []
+    for cid in np.unique(tris.capture_ids):
+        m = tris.capture_ids == cid
+        fids, truth, _ = store.get_hands3d(int(cid), source="synthetic")
+        if not np.isfinite(truth).any():
+            continue
+        row = {int(f): i for i, f in enumerate(fids)}
+        mm = 1000.0 * store.get_capture(int(cid)).metres_per_unit
+        for k in np.flatnonzero(m):
+            X = tris.tri.points3d[k].copy()
+            for name in (by_id[int(tris.ids[k])].rejected_fingers or {}):
+                if name in FINGER_NAMES:
+                    X[list(FINGERS[FINGER_NAMES.index(name)])] = np.nan
+            T = truth[row[int(tris.frame_ids[k])], int(tris.hands[k])]
+            d = np.linalg.norm(X - T, axis=-1) * mm
+            errs.append(d[np.isfinite(d)])
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    if not e.size:
+        return {}
+    return {"accepted_3d_joints": int(e.size), "accepted_3d_median_mm": float(np.median(e)),
+            "accepted_3d_p90_mm": float(np.percentile(e, 90))}
+
+
 def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[str, Any]:
     """Shadow mode for a round on synthetic captures: accepted labels against ground truth, and the observed
     false-triangulation rate beside the Section 5 prediction for this rig and the input detector's PCK_σ."""
@@ -175,6 +210,7 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
         pck_total += int(seen.sum())
         b = det.boxes
         widths += list((b[..., 2] - b[..., 0])[np.isfinite(b[..., 0])].ravel())
+    report.update(accepted_hand_errors_mm(store, rnd))
     e = np.concatenate(errs) if errs else np.zeros(0)
     report["labels"] = int(len(labels.label_ids))
     report["label_keypoints"] = int(e.size)

@@ -86,6 +86,16 @@ def register(subparsers) -> None:
     s.add_argument("--force", action="store_true")
     s.set_defaults(func=_singles)
 
+    m = sub.add_parser("mesh-capture", help="a held-out test capture from the second renderer (meshes, its own "
+                                            "hand, rig and look; training never sees it)")
+    m.add_argument("--out", required=True, help="output folder")
+    m.add_argument("--views", type=number(int, 2, 1000), default=12)
+    m.add_argument("--frames", type=number(int, 1, 1_000_000), default=30, help="frames at 30 fps (default 30)")
+    m.add_argument("--seed", type=SEED, default=0)
+    m.add_argument("--resolution", type=_resolution, default=(320, 240), help="WIDTHxHEIGHT (default 320x240)")
+    m.add_argument("--force", action="store_true", help="overwrite what --out holds")
+    m.set_defaults(func=_mesh_capture)
+
     v = sub.add_parser("preview", help="sheet of all views of one frame with the ground-truth skeleton")
     v.add_argument("capture", help="capture folder")
     v.add_argument("--frame", type=COUNT, default=0)
@@ -110,6 +120,17 @@ def _capture(args) -> int:
                         hands=args.hands, distance=args.distance, force=args.force, progress=_progress,
                         workers=args.workers, look=args.look)
     print(f"wrote {out} ({args.frames} frames) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _mesh_capture(args) -> int:
+    from core.meshrender.capture import write_mesh_capture
+
+    t0 = time.perf_counter()
+    w, h = args.resolution
+    out = write_mesh_capture(args.out, views=args.views, frames=args.frames, seed=args.seed, width=w, height=h,
+                             force=args.force, progress=_progress)
+    print(f"wrote {out} ({args.frames} frames × {args.views} views, mesh renderer) in {time.perf_counter() - t0:.1f} s")
     return 0
 
 

@@ -98,6 +98,9 @@ def main() -> None:
                     help="render the held-out capture in this look and train on every other look (core.synth.looks)")
     ap.add_argument("--heldout", default=None, metavar="DIR",
                     help="also evaluate on this capture (any renderer, Panoptic layout with 2D ground truth)")
+    ap.add_argument("--mesh-test", action="store_true",
+                    help="also evaluate on a capture of the second renderer (core/meshrender: 12 views × 20 frames, "
+                         "seed 9, rendered into the work folder): a foreign test that training never sees")
     ap.add_argument("--no-ceiling", action="store_true", help="skip the true-label ceiling chain")
     ap.add_argument("--d0-epochs", type=int, default=12)
     ap.add_argument("--rounds", type=int, default=2)
@@ -152,6 +155,12 @@ def main() -> None:
     store = Store(db)
     cid = import_panoptic(store, cap).capture_id
     hid = import_panoptic(store, held).capture_id
+    if args.mesh_test and not args.heldout:
+        from core.meshrender.capture import write_mesh_capture
+
+        args.heldout = str(work / "mesh_test")
+        if not (Path(args.heldout) / "gt" / "hands2d.npz").exists():
+            write_mesh_capture(args.heldout, views=12, frames=20, seed=9, width=w, height=h, force=True)
     extra = [import_panoptic(store, Path(args.heldout)).capture_id] if args.heldout else []
     if extra and not store.get_gt_hands2d(extra[0])["has"].any():
         raise SystemExit(f"--heldout {args.heldout}: no 2D ground truth to evaluate on (gt/hands2d.npz, "

@@ -398,6 +398,7 @@ def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
                 break
             time.sleep(0.1)
         page.get_by_text("PCK@0.2 before").wait_for(timeout=10_000)
+        page.get_by_text("validation on held-out labels").wait_for(timeout=10_000)
         assert float(bar.get_attribute("aria-valuenow")) == 100.0
         # the bar moves forward, through the training steps, and never back; a browser under load may miss a
         # value, so two distinct values strictly between 0 and 100 are required (a bar that jumps to the end has one)
@@ -413,6 +414,8 @@ def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
         page.locator("#mvb-pck-plot").wait_for(timeout=20_000)
         assert page.get_by_text("Section 5 prediction").count() == 1
         assert "labelled for training" in page.locator("#mvb-pck-measured-on").inner_text()
+        assert page.get_by_text("validation (held-out labels)").count() == 1  # the rounds table's column
+        assert page.get_by_text(r.metrics["validation"]["verdict"] + ", PCK@0.2").count() >= 1
         # the next round's queue is offered, and starting it runs in the background too
         page.get_by_role("button", name="Verify").click()
         next_btn = page.get_by_role("button", name="Start next round (new queue)")

@@ -185,6 +185,14 @@ def detect_capture(store: Store, model_row, capture_id: int, params: BootstrapPa
 PRIOR_MAX_ROWS = 2
 
 
+def with_lead_in(rows: np.ndarray) -> np.ndarray:
+    """Grid rows `rows` with the row before each: detecting a sample of frames, each then has its neighbour's 3D hand
+    as its crop prior, as it had when a round detected every frame (an isolated frame would get only the forearm's,
+    and measure a model by less than it does in a round). The lead-in's detections are stored like any other."""
+    r = np.asarray(rows, np.int64)
+    return np.unique(np.concatenate([r, r[r > 0] - 1]))
+
+
 class _TrackedHand:
     """The last frame's 3D hand (21, 3) and centre (3,), and its grid row: what the next frames are cropped by."""
 

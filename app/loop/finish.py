@@ -16,7 +16,7 @@ from sqlalchemy.engine import make_url
 from app.locks import LockHeld, store_lock
 from app.loop import models_home
 from app.loop.common import PipelineError, bodies_on_grid, grid_rows, open_round
-from app.loop.detect import detect_capture
+from app.loop.detect import detect_capture, with_lead_in
 from app.loop.shadow import EVAL_VIEWS, eval_rows, stored_pck
 from app.loop.validate import FRAME_SHARE, held_out_labels, validate
 from core.body import occlusion_by_body
@@ -310,28 +310,30 @@ def _before_after(store: Store, rnd, model_in, model_out, label_image_ids, captu
                   eval_views: int | None, progress: Progress | None) -> dict[str, Any]:
     """PCK of d_i and d_{i+1} on ground-truth views of frames not used for training (T_{i+1}'s are left out), a
     sample of `eval_views` views in whole frames (None: all), from each model's detections as a round makes them:
-    d_i's are those `round start` stored; d_{i+1}'s are made here and stored, so the next round does not repeat
-    them."""
+    d_i's are those `round start` stored; d_{i+1}'s are made here (with the frame before each, for its crop
+    prior: `with_lead_in`) and stored, so the next round does not repeat them."""
     used = _labelled_frames(store, label_image_ids, capture_ids)
     rows = eval_rows(store, capture_ids, used, max_views=eval_views, seed=rnd.index)
     params = BootstrapParams.from_dict({k: v for k, v in (rnd.params or {}).items() if k != "hands"})
     n_views = sum(int(store.image_grid(c).ok[r].sum()) for c, r in rows.items())
+    detect_rows = {c: with_lead_in(r) for c, r in rows.items()}
+    n_detect = 2 * sum(len(r) for r in detect_rows.values())
     done = [0]
 
     def counted(model):
         def step(stage: str, i: int, total: int) -> None:
             if progress:
-                progress(f"evaluate {model}", min(done[0] + i, n_frames), n_frames)
+                progress(f"evaluate {model}", min(done[0] + i, n_detect), n_detect)
         return step
 
-    n_frames = 2 * sum(len(r) for r in rows.values())
     for model in (model_in, model_out):  # d_i's are normally all stored by round start: nothing to detect
-        for cid, r in rows.items():
+        for cid, r in detect_rows.items():
             detect_capture(store, model, cid, params, rows=r, progress=counted(model.name))
             done[0] += len(r)
     n_left = sum(len(v) for v in used.values())
+    n_frames = sum(len(r) for r in rows.values())
     return {"pck_before": stored_pck(store, model_in, rows), "pck_after": stored_pck(store, model_out, rows),
-            "pck_measured_on": f"{n_views} views in {n_frames // 2} frame(s) of capture(s) "
+            "pck_measured_on": f"{n_views} views in {n_frames} frame(s) of capture(s) "
                                f"{', '.join(str(c) for c in rows)} (ground truth; without the {n_left} frame(s) "
                                "labelled for training), from the detections a round makes"}
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from app.loop.common import grid_rows
-from app.loop.detect import detect_capture
+from app.loop.detect import detect_capture, with_lead_in
 from app.loop.detectors import load_detector
 from core.params import BootstrapParams
 from core.progress import Progress
@@ -66,7 +66,7 @@ def _frames_part(store: Store, cid: int, hand: int, sub, labels, held, model_in,
     grid = store.image_grid(cid)
     rows = grid_rows(grid, sub.frame_ids)
     for model in (model_in, model_out):  # d_i's are normally stored already: nothing to detect for it
-        detect_capture(store, model, cid, params, hand=HANDS[hand], rows=rows,
+        detect_capture(store, model, cid, params, hand=HANDS[hand], rows=with_lead_in(rows),
                        progress=(lambda s, d, t, n=model.name: progress(f"validate {n}", d, t)) if progress else None)
     before = store.get_detections(cid, int(model_in.id), hand=hand, frame_ids=sub.frame_ids)
     after = store.get_detections(cid, int(model_out.id), hand=hand, frame_ids=sub.frame_ids)

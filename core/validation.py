@@ -24,6 +24,10 @@ EASY_ELEVATION_DEG = 45.0  # as core.evaluate: palm or back within 45° of facin
 METRIC = "pck@0.2"
 MIN_EXAMPLES = 20  # a class with fewer examples (views, images) is reported, not judged
 MIN_CLUSTERS = 6  # nor one from fewer frames: the bootstrap over frames needs several to mean anything
+# A difference is called only where its whole interval lies beyond ±1 point of PCK: smaller ones are no verdict.
+# Chosen on the 16 rounds of bench/validation_agreement.py seeds 1-2 (agreement with the truth 12 → 15 of 16) and
+# checked on seeds 3-4 (docs/bootstrap.md).
+MARGIN = 0.01
 BOOTSTRAP = 1000
 
 
@@ -122,10 +126,10 @@ def _summary(pred: np.ndarray, ref: np.ndarray, norm: np.ndarray) -> dict:
 
 
 def compare(data: HeldOut, seed: int = 0, n_boot: int = BOOTSTRAP, metric: str = METRIC,
-            min_examples: int = MIN_EXAMPLES, min_clusters: int = MIN_CLUSTERS) -> dict:
+            min_examples: int = MIN_EXAMPLES, min_clusters: int = MIN_CLUSTERS, margin: float = MARGIN) -> dict:
     """d_i against d_{i+1} on held-out examples, by group and in all: PCK@0.1 / @0.2, median px and counts for
     each model; the difference in `metric` with its 95 % bootstrap interval over the clusters; each group's verdict
-    (`better` / `worse` where the interval lies wholly above / below 0, else `same`; `too few` under
+    (`better` / `worse` where the interval lies wholly above `margin` / below `-margin`, else `same`; `too few` under
     `min_examples` examples or `min_clusters` clusters), and the round's: `worse` where any judged group is
     worse, else `better` where any is better, else `same` (`too few` where none could be judged)."""
     k = 1 if metric == "pck@0.1" else 2
@@ -154,11 +158,11 @@ def compare(data: HeldOut, seed: int = 0, n_boot: int = BOOTSTRAP, metric: str =
             lo = hi = diff = np.nan
         n_ex = out["before"]["examples"]
         verdict = ("too few" if n_ex < min_examples or C < min_clusters or not np.isfinite(lo)
-                   else "worse" if hi < 0 else "better" if lo > 0 else "same")
+                   else "worse" if hi < -margin else "better" if lo > margin else "same")
         out.update({"difference": float(diff), "interval_95": [float(lo), float(hi)], "verdict": verdict,
                     "frames_or_images": int(C)})
         groups[g] = out
     judged = [v["verdict"] for g, v in groups.items() if g != "all" and v["verdict"] != "too few"]
     verdict = ("too few" if not judged else "worse" if "worse" in judged else "better" if "better" in judged
                else "same")
-    return {"metric": metric, "bootstrap": n_boot, "groups": groups, "verdict": verdict}
+    return {"metric": metric, "bootstrap": n_boot, "margin": margin, "groups": groups, "verdict": verdict}

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from core.crop import training_boxes
-from core.formats.images import probe_image_bytes
+from core.formats.images import ImageFileError, decodable, probe_image_bytes, read_image_file
 from core.skeleton import HANDS, NUM_KEYPOINTS
 
 TRAIN_SCALE = 2.2
@@ -43,11 +43,18 @@ def load_image(src: str | Path | np.ndarray | bytes, name: str | None = None) ->
         path = Path(src)
         name = name or str(path)
         try:
-            data = np.fromfile(path, np.uint8)
-        except OSError as exc:
-            raise ImageReadError(f"{name}: cannot read image ({exc.strerror or exc})", str(path),
-                                 missing=isinstance(exc, FileNotFoundError)) from None
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+            data = np.frombuffer(read_image_file(path), np.uint8)
+        except ImageFileError as exc:
+            raise ImageReadError(f"{name}: cannot read image ({str(exc).removeprefix(f'{path}: ')})", str(path),
+                                 missing=exc.status == "missing") from None
+    why = decodable(bytes(data[:65536])) if data.size else None  # the header is within the first bytes
+    if why is not None:
+        raise ImageReadError(f"{name or 'image'}: {why}", None if isinstance(src, bytes | bytearray | memoryview)
+                             else str(src))
+    try:
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    except cv2.error:
+        img = None
     if img is None:
         raise ImageReadError(f"{name or 'image'}: not a readable image (corrupt or unknown format)",
                              None if isinstance(src, bytes | bytearray | memoryview) else str(src))
@@ -61,11 +68,12 @@ def image_problem(path: str | Path) -> tuple[str, str] | None:
     with mere warnings; about 1 ms an image, so checking a whole training set costs seconds); other formats are
     decoded at 1/8 scale. A file that passes and still fails to decode in training is marked then."""
     try:
-        raw = Path(path).read_bytes()
-    except FileNotFoundError:
-        return "missing", "file not found"
-    except OSError as exc:
-        return "corrupt", f"cannot read ({exc.strerror or exc})"
+        raw = read_image_file(path)
+    except ImageFileError as exc:
+        return exc.status, str(exc).removeprefix(f"{path}: ")
+    why = decodable(raw)
+    if why is not None:
+        return "corrupt", why
     if raw[:2] == b"\xff\xd8" or raw[:8] == b"\x89PNG\r\n\x1a\n":
         status, _, _, why = probe_image_bytes(raw)
         return None if status == "ok" else ("corrupt", str(why))

@@ -26,7 +26,7 @@ import numpy as np
 
 from core.calibration import CalibrationError, read_panoptic
 from core.camera import Rig
-from core.formats.images import probe_image_bytes
+from core.formats.images import ImageFileError, probe_image_bytes, read_image_file
 from db.models import P
 from db.store import Store
 
@@ -68,11 +68,9 @@ def probe_image(path: Path) -> tuple[str, int | None, int | None, str | None]:
     """(status, width, height, message) from the file's structure, without decoding pixels
     (`core.formats.images.probe_image_bytes`)."""
     try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        return "missing", None, None, "file not found"
-    except OSError as exc:
-        return "corrupt", None, None, f"unreadable: {exc}"
+        data = read_image_file(path)  # a regular file of bounded size only: a FIFO or /dev/zero is never read
+    except ImageFileError as exc:
+        return exc.status, None, None, str(exc).removeprefix(f"{path}: ")
     return probe_image_bytes(data)
 
 

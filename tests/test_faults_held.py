@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -280,7 +281,7 @@ def test_round_finish_killed_during_training_resumes_and_finishes_cleanly(world,
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     assert integrity(db) == "ok" and table_counts(db)["model"] == models_before
     assert round_status(db).status == "training" and lock_rows(db) == 1  # the dead process's lock is left
-    ckpt = tmp_path / "t" / "models" / "m-d1.pt"
+    ckpt = next((tmp_path / "t" / "models").glob("m-*-d1.pt"))  # named after the store and its id
     assert ckpt.is_file() and not [p for p in ckpt.parent.iterdir() if ".tmp" in p.name]
     import core.train as T
 
@@ -321,7 +322,8 @@ def test_two_round_finish_processes_at_once_train_once(world, tmp_path, capsys):
     assert rnd.status == "finished" and "train_error" not in (rnd.metrics or {})
     assert table_counts(db)["model"] == models_before + 1 and lock_rows(db) == 0 and integrity(db) == "ok"
     models = tmp_path / "two" / "models"
-    assert [p.name for p in models.iterdir()] == ["m-d1.pt"]
+    names = [p.name for p in models.iterdir()]
+    assert len(names) == 1 and re.fullmatch(r"m-[0-9a-f]{8}-d1\.pt", names[0]), names
     rc, _ = run_cli(["round", "finish", "--db", str(db), "--no-progress"], capsys)  # a later rerun: nothing to do
     assert rc == 0 and table_counts(db)["model"] == models_before + 1
 

@@ -17,6 +17,7 @@ from datetime import timedelta
 from pathlib import Path
 
 import pytest
+from sqlalchemy import delete
 
 from app import locks
 from app.loop import start as loop_start
@@ -27,7 +28,7 @@ from app.loop.models_home import stored_models_dir
 from app.loop.start import start_round
 from core.synth.capture import write_capture, write_singles
 from core.train import TrainConfig, load_singles, train
-from db.models import Meta, utcnow
+from db.models import Detection, Meta, utcnow
 from db.panoptic import import_panoptic
 from db.singles import import_singles
 from db.store import Store, StoreError
@@ -184,6 +185,24 @@ def test_verdicts_on_a_training_or_finished_round_are_refused(world, db_url, cap
     store.update_round(rnd.id, status="review")  # e.g. the training failed: the round is open again
     rc, err = run_cli(["review", "--auto", "--db", db_url], capsys)
     assert rc == 0, err
+    assert all(c.decision is not None for c in store.candidates(rnd.id))
+    store.close()
+
+
+def test_verdicts_while_round_finish_holds_its_lock_are_refused(world, db_url, capsys):
+    """`round finish` takes its lock, then builds the labels, then says 'training': a verdict in between would not
+    become a label either, so the lock row closes verdicts too."""
+    store = queued_round(world, db_url)
+    rnd = store.get_round(0)
+    put_lock(store, {"pid": 4242, "host": "trainer-2", "since": ago(1), "heartbeat": ago(1)})
+    before = rows_of(store)
+    rc, err = run_cli(["review", "--auto", "--db", db_url], capsys)
+    assert rc == 1 and len(err) == 1 and "round 0 is being finished" in err[0] and "not stored" in err[0], err
+    assert "mvboot round unlock --round 0" in err[0]
+    assert rows_of(store) == before and store.get_round(0).status == "review"
+    with store.session(write=True) as s:  # that finish failed and let go of its lock: the round is open again
+        s.delete(s.get(Meta, "lock:round_finish:0"))
+    assert run_cli(["review", "--auto", "--db", db_url], capsys)[0] == 0
     assert all(c.decision is not None for c in store.candidates(rnd.id))
     store.close()
 
@@ -353,10 +372,6 @@ def test_ctrl_c_during_round_start_puts_the_round_back_and_keeps_the_detections(
         grid = store.image_grid(capture_id)
         keep = grid.image_ids[: len(grid.image_ids) // 2].ravel()
         with store.session(write=True) as s:
-            from sqlalchemy import delete
-
-            from db.models import Detection
-
             s.execute(delete(Detection).where(Detection.image_id.not_in([int(i) for i in keep])))
         raise KeyboardInterrupt
 

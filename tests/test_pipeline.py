@@ -91,7 +91,7 @@ def test_round_queue_review_labels_and_training(world, tmp_path):
         assert rnd.status == "finished" and rnd.model_out_id is not None
         assert steps and steps[-1][1] == steps[-1][2]
         d1 = store.get_model(rnd.model_out_id)
-        assert d1.parent_id == model.id and (tmp_path / "m-d1.pt").is_file()
+        assert d1.parent_id == model.id and Path(d1.path).parent == tmp_path and Path(d1.path).is_file()
         assert resolve_model(store, None).id == d1.id  # the next round starts from d1
 
 

@@ -12,8 +12,9 @@ from app.commands.common import POSITIVE_INT
 
 def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ray", default=None, metavar="auto|ADDRESS",
-                        help="detect on Ray actors: auto (this machine's Ray instance, started if none) or a "
-                             "cluster's HOST:PORT / ray://HOST:PORT; images and models on storage every node sees "
+                        help="detect on Ray actors: auto (this machine's Ray instance; if none runs, one is started "
+                             "for this command, listening on 127.0.0.1 only) or a cluster's HOST:PORT / "
+                             "ray://HOST:PORT; images and models on storage every node sees "
                              "(needs pip install 'mvboot[cluster]')")
     parser.add_argument("--ray-workers", type=POSITIVE_INT, default=None, metavar="N",
                         help="detection actors, one CPU each (default: every CPU of the cluster)")

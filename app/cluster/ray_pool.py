@@ -7,6 +7,7 @@ Ray is optional (`pip install 'mvboot[cluster]'`): it is imported only here, and
 from __future__ import annotations
 
 import logging
+import os
 import socket
 from collections import deque
 from collections.abc import Iterator
@@ -23,6 +24,10 @@ CHUNK = 128  # images per actor call: small enough to rebalance and retry cheapl
 RETRIES = 3  # fresh actors one chunk may use up before the pass gives up
 START_S = 300.0  # for actors to start and load the detector (busy nodes import torch slowly)
 INSTALL = "pip install 'mvboot[cluster]'"
+# The Ray instance `--ray auto` starts for itself: its node on the loopback, so its GCS, raylet and workers listen
+# on 127.0.0.1 only, and no dashboard (a web server that runs jobs).
+LOCAL_INIT = {"address": "local", "include_dashboard": False, "_node_ip_address": "127.0.0.1"}
+SINGLE_MACHINE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 
 class ClusterError(ValueError):
@@ -74,7 +79,10 @@ def connect(address: str) -> bool:
     if ray.is_initialized():
         return False
     if auto:
-        ray.init(include_dashboard=False)
+        if _local_instance_running(ray):
+            ray.init(include_dashboard=False)  # this machine's instance (`ray start --head`): joined as it is
+        else:
+            start_local(ray)
         return True
     try:
         ray.init(address=address.strip())
@@ -82,6 +90,44 @@ def connect(address: str) -> bool:
         raise ClusterError(f"--ray {address}: could not join the cluster ({' '.join(str(exc).split())[:200]})") \
             from None
     return True
+
+
+def _local_instance_running(ray) -> bool:
+    """Whether a plain `ray.init()` would join an instance (RAY_ADDRESS, or `ray start --head` on this machine)
+    rather than start one."""
+    try:
+        return ray._private.services.canonicalize_bootstrap_address(None) is not None
+    except AttributeError:  # another Ray's internals: let Ray choose, as a plain ray.init() does
+        log.warning("--ray auto: cannot tell whether a Ray instance runs here; the one Ray starts may listen "
+                    "beyond the loopback")
+        return True
+
+
+def start_local(ray) -> None:
+    """Start a Ray instance for this command alone, reachable from this machine only. On Linux Ray replaces a
+    loopback node address by the machine's network one (and listens there) unless its single-machine mode is on
+    (what it does on macOS and Windows), so that mode is on while the instance starts; its processes keep it."""
+    # Ray's token authentication (on by default in Ray 2.61) refuses processes without the user's
+    # ~/.ray/auth_token; say so when it is turned off.
+    if os.environ.get("RAY_AUTH_MODE", "").lower() == "disabled":
+        log.warning("RAY_AUTH_MODE=disabled: any process on this machine can join the Ray instance --ray auto "
+                    "starts")
+    constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+    if not hasattr(constants, "ENABLE_RAY_CLUSTER"):  # another Ray's internals: the loopback address as given
+        log.warning("--ray auto: this Ray has no single-machine switch; its instance may listen beyond the loopback")
+        ray.init(**LOCAL_INIT)
+        return
+    saved_mode, saved_env = constants.ENABLE_RAY_CLUSTER, os.environ.get(SINGLE_MACHINE_ENV)
+    constants.ENABLE_RAY_CLUSTER = False  # this process's Ray read the variable when it was imported
+    os.environ[SINGLE_MACHINE_ENV] = "0"  # for the GCS, raylet and workers it starts
+    try:
+        ray.init(**LOCAL_INIT)
+    finally:
+        constants.ENABLE_RAY_CLUSTER = saved_mode
+        if saved_env is None:
+            os.environ.pop(SINGLE_MACHINE_ENV, None)
+        else:
+            os.environ[SINGLE_MACHINE_ENV] = saved_env
 
 
 def check_workers_fit(workers: int, cpus: float = 1) -> None:

@@ -43,6 +43,16 @@ HOLDOUT_HELP = ("share of the round's accepted frames held out of training to va
 
 _PARAM_FLAGS = tuple(PARAM_BOUNDS)  # every numeric BootstrapParams field is a flag, checked by its bound
 ROUNDS = number(int, 1, 1000)
+INTERRUPTED = 130  # a command ended by Ctrl-C, as the shell reports it (128 + SIGINT)
+
+
+def REVIEWER(text: str) -> str:  # noqa: N802 - an argparse type, named like the others
+    """A reviewer name of at most the store's MAX_REVIEWER characters (refused before the store is opened)."""
+    from db.store.review import MAX_REVIEWER
+
+    if len(text) > MAX_REVIEWER:
+        raise argparse.ArgumentTypeError(f"{text[:20]!r}... is {len(text)} characters: at most {MAX_REVIEWER}")
+    return text
 
 
 def _params(args) -> dict:
@@ -82,6 +92,12 @@ def register(subparsers) -> None:
     add_models_dir_argument(q)
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=cmd_round_finish)
+    q = sub.add_parser("unlock", help="clear the `round finish` lock of a finish that was killed (asks first); the "
+                                      "round goes back to review")
+    add_db_argument(q)
+    q.add_argument("--round", type=ROUND, default=None, help="round index (default: the latest)")
+    q.add_argument("--yes", action="store_true", help="do not ask (needed when stdin is not a terminal)")
+    q.set_defaults(func=cmd_round_unlock)
     q = sub.add_parser("report", help="shadow mode: labels and false triangulations against ground truth")
     add_db_argument(q)
     q.add_argument("--round", type=ROUND, default=None)
@@ -94,7 +110,8 @@ def register(subparsers) -> None:
                    help="shadow mode on synthetic captures: a stand-in for the person, judging against the truth "
                         "(fingers drawn more than PX off are rejected)")
     p.add_argument("--round", type=ROUND, default=None)
-    p.add_argument("--reviewer", default=None, help="name recorded with the verdicts (default: auto / simulated)")
+    p.add_argument("--reviewer", type=REVIEWER, default=None,
+                   help="name recorded with the verdicts (default: auto / simulated)")
     p.set_defaults(func=cmd_review)
 
     p = subparsers.add_parser("bootstrap", help="K rounds of start, review and finish")
@@ -143,8 +160,12 @@ def _finish(store, args, progress, round_index):
 
 def cmd_round_start(args) -> int:
     prog = TqdmProgress(not args.no_progress)
-    with ray_detection(args) as cluster, open_store(args) as store, loop_errors(prog):
-        rnd = _start(store, args, prog, model=args.model, cluster=cluster)
+    try:
+        with ray_detection(args) as cluster, open_store(args) as store, loop_errors(prog):
+            rnd = _start(store, args, prog, model=args.model, cluster=cluster)
+    except KeyboardInterrupt:  # start_round has put the round back; the detections stored so far stay
+        print("mvboot round start: interrupted; rerun `mvboot round start` to continue", file=sys.stderr)
+        return INTERRUPTED
     _print_round(rnd)
     return 0
 
@@ -154,6 +175,48 @@ def cmd_round_finish(args) -> int:
     with open_store(args) as store, loop_errors(prog):
         rnd = _finish(store, args, prog, args.round)
     _print_round(rnd)
+    return 0
+
+
+def cmd_round_unlock(args) -> int:
+    """Clear a round's finish lock by hand, after a confirmation, and put a round left 'training' back in review."""
+    from app.locks import clear_lock, describe, live_local_holder, lock_holder
+    from app.loop.common import open_round
+    from db.models import RoundStatus
+
+    with open_store(args) as store, loop_errors():
+        rnd = open_round(store, args.round)
+        name = f"round_finish:{rnd.index}"
+        held = lock_holder(store, name)
+        if held is None and rnd.status != RoundStatus.TRAINING:
+            print(f"round {rnd.index}: no `round finish` lock to clear (the round is {rnd.status})")
+            return 0
+        holder, now = held if held is not None else ({}, None)
+        if held is not None and live_local_holder(holder):
+            raise ValueError(f"round {rnd.index}: `round finish` runs in {describe(holder, now)}, which is alive on "
+                             "this host; wait for it or stop it, instead of unlocking")
+        what = (f"round {rnd.index}: `round finish` lock of {describe(holder, now)}" if held is not None
+                else f"round {rnd.index} is training with no `round finish` lock")
+        if not args.yes:
+            if not sys.stdin.isatty():
+                raise ValueError(f"{what}; stdin is not a terminal, so nothing was asked: pass --yes to clear it "
+                                 "(only once that process is gone)")
+            answer = input(f"{what}. Only if that process is gone: clear it and put the round back in review? [y/N] ")
+            if answer.strip().lower() not in ("y", "yes"):
+                print(f"round {rnd.index}: left as it is", file=sys.stderr)
+                return 1
+        with store.transaction():  # the lock and the round's status change together
+            if held is not None and not clear_lock(store, name, holder):
+                raise ValueError(f"round {rnd.index}: its lock changed meanwhile; nothing cleared (rerun "
+                                 "`mvboot round unlock` to see who holds it now)")
+            cur = store.get_round(rnd.index)
+            reopened = cur.status == RoundStatus.TRAINING
+            if reopened:
+                store.update_round(cur.id, status=RoundStatus.REVIEW, metrics={
+                    "train_error": f"training stopped ({describe(holder, now) if held else 'no lock'}); "
+                                   "its lock was cleared by hand"})
+    print(f"round {rnd.index}: lock cleared" + ("; the round is in review: rerun `mvboot round finish` to train it"
+                                                if reopened else f" (the round is {cur.status})"))
     return 0
 
 

@@ -19,6 +19,7 @@ from app.loop.detectors import load_detector, load_palm
 from core.crop_priors import view_priors
 from core.detect import detect_views, forearm_from_body, hand_centers_from_body, hand_centers_from_points
 from core.detector.palm_boxes import with_palm_retry
+from core.formats.images import ImageFileError, decodable, read_image_file
 from core.params import BootstrapParams
 from core.progress import Progress
 from core.skeleton import HANDS
@@ -31,10 +32,20 @@ Detect = Callable[[list[np.ndarray], np.ndarray, str], tuple[np.ndarray, np.ndar
 
 
 def read_rgb(path: str | None) -> np.ndarray | None:
-    """An image file as RGB uint8, or None if it is missing or cannot be decoded."""
+    """An image file as RGB uint8, or None if it is missing, not a regular file, too large (bytes or the pixels its
+    header claims: core.formats.images) or cannot be decoded: the caller marks it and goes on."""
     if not path:
         return None
-    im = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    try:
+        data = read_image_file(path)
+    except ImageFileError:
+        return None
+    if decodable(data) is not None:
+        return None
+    try:
+        im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        return None
     return None if im is None else cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
 

@@ -2,7 +2,8 @@
 
 A model is named by a store id, a registered name, a checkpoint path (registered on first use) or a pretrained name
 (`mediapipe`, `mediapipe-lite`: fetched on first use). Loaded detectors are cached by checkpoint path and
-modification time, so a retrained file is loaded afresh; the palm detector is loaded once.
+modification time, so a retrained file is loaded afresh; the palm detector is loaded once. A model's file must be
+the one registered: its sha256 (recorded by the store at registration) is checked before it is used.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from app.loop.common import PipelineError
 from app.loop.models_home import checkpoint_file
 from app.models import FetchError, open_palm, resolve_pretrained
 from db.store import Store
+from db.store.detections import SHA256_KEY, file_sha256
 
 log = logging.getLogger("mvboot.loop")
 
@@ -25,8 +27,17 @@ class DetectorCache:
 
     def __init__(self) -> None:
         self._detectors: dict[tuple[str, float], Any] = {}
+        self._digests: dict[tuple, str] = {}  # sha256 by the file's identity and state (hashed once per version)
         self._palm: list = []  # the palm detector (or None), once loaded
         self._lock = threading.Lock()
+
+    def sha256(self, path: Path) -> str:
+        st = path.stat()
+        key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+        with self._lock:
+            if key not in self._digests:
+                self._digests[key] = file_sha256(path)
+            return self._digests[key]
 
     def detector(self, path: Path, threads: int | None = None):
         """The detector in checkpoint `path`; PipelineError naming the file when it does not load (a config that
@@ -53,6 +64,7 @@ class DetectorCache:
     def clear(self) -> None:
         with self._lock:
             self._detectors.clear()
+            self._digests.clear()
             self._palm.clear()
 
 
@@ -66,6 +78,14 @@ def load_detector(model_row, threads: int | None = None):
     path = Path(model_row.path)
     if not path.is_file():
         raise PipelineError(f"{path}: checkpoint of model {model_row.name!r} is missing")
+    # Rows registered before digests were kept have none (nor has a Ray worker's DetectorSpec): loaded as they are.
+    expected = (getattr(model_row, "training_set", None) or {}).get(SHA256_KEY)
+    if expected:
+        got = DETECTORS.sha256(path)
+        if got != expected:
+            raise PipelineError(f"{path}: checkpoint of model {model_row.name!r} changed since it was registered "
+                                f"(sha256 {expected[:12]}..., now {got[:12]}...); restore that file, or copy the new "
+                                "one to another name and pass it as --model")
     return DETECTORS.detector(path, threads)
 
 

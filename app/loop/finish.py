@@ -4,6 +4,7 @@ use; a rerun resumes training from its own per-epoch checkpoint."""
 
 from __future__ import annotations
 
+import glob
 import logging
 import time
 from collections.abc import Sequence
@@ -146,6 +147,8 @@ def finish_round(store: Store, round_index: int | None = None, *, epochs: int = 
     if isinstance(holdout_share, bool) or not isinstance(holdout_share, int | float) or not 0 <= holdout_share < 1:
         raise PipelineError(f"--holdout-share {holdout_share}: must be a number in [0, 1)")
     folder = Path(out_dir) if out_dir else models_home.models_dir(store, models_dir)
+    # Before training, not after it: a folder that cannot take the checkpoint wastes the whole run.
+    models_home.check_writable(folder.resolve(), "checkpoint folder" if out_dir else "the store's models folder")
     try:
         with store_lock(store, f"round_finish:{rnd.index}", f"`round finish` of round {rnd.index}"):
             return _finish_locked(store, rnd.index, epochs=epochs, out_dir=folder, config=config,
@@ -185,12 +188,24 @@ def _check_epochs(epochs) -> None:
         raise PipelineError(f"--epochs {epochs}: must be a whole number of at least 1")
 
 
-def _finish_locked(store: Store, round_index: int, *, epochs: int, out_dir: Path, config: TrainConfig | None,
-                   progress: Progress | None, eval_capture_ids: Sequence[int] | None, max_samples: int | None,
-                   blend: float | None, eval_views: int | None, accept_worse: bool, holdout_share: float):
+def _finish_locked(store: Store, round_index: int, **kw):
     rnd = open_round(store, round_index)
     if rnd.status == RoundStatus.FINISHED:  # finished by another process while this one waited
         return rnd
+    # Training from here on: verdicts are refused (the store checks the status inside their transaction) before the
+    # labels are read, so no accept arrives that the labels would miss. Any failure puts the round back in review.
+    store.update_round(rnd.id, status=RoundStatus.TRAINING)
+    try:
+        return _finish_training(store, rnd, **kw)
+    except BaseException:
+        if store.get_round(rnd.index).status == RoundStatus.TRAINING:
+            store.update_round(rnd.id, status=RoundStatus.REVIEW)
+        raise
+
+
+def _finish_training(store: Store, rnd, *, epochs: int, out_dir: Path, config: TrainConfig | None,
+                     progress: Progress | None, eval_capture_ids: Sequence[int] | None, max_samples: int | None,
+                     blend: float | None, eval_views: int | None, accept_worse: bool, holdout_share: float):
     open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
     n_labels = build_labels(store, rnd.index)
     model_in = store.get_model(int(rnd.model_in_id))
@@ -270,11 +285,25 @@ def validation_line(report: dict) -> str:
 
 
 def checkpoint_path(store: Store, folder: Path, model_index: int) -> Path:
-    """`folder/<store>-d<i>.pt` (the folder made on the way). Named after the store too: a checkpoint left by another
-    store's round in a shared folder must never be resumed as ours."""
+    """`folder/<store>-<store id>-d<i>.pt` (the folder made on the way). Named after the store's file or database
+    and its identity (`models_home.store_id`): a checkpoint of another store in a shared folder, even one of the
+    same name, is never written over nor resumed as ours. A name that a model row of this store registers (its
+    file, or the fine-tuned file beside it) is never reused: `.2`, `.3`, ... are tried in turn. The temporary
+    files a kill left while this checkpoint was written go (only this store's finish of this round writes it)."""
     folder.mkdir(parents=True, exist_ok=True)
     tag = store.path.stem if store.path is not None else (make_url(store.url).database or "store")
-    return folder / f"{Path(tag).stem}-d{model_index}.pt"
+    base = f"{Path(tag).stem}-{models_home.store_id(store)}-d{model_index}"
+    registered = {Path(m.path).resolve() for m in store.models() if m.path}
+    for k in range(1, 10_000):
+        out = folder / (f"{base}.pt" if k == 1 else f"{base}.{k}.pt")
+        tuned = out.with_name(f"{out.stem}-tuned.pt")  # what _finish_locked trains into before a blend
+        if out.resolve() not in registered and tuned.resolve() not in registered:
+            break
+    for f in (out, tuned):  # core.formats.atomic's temporary names: .<name>.<random>.tmp.pt
+        for orphan in folder.glob(f".{glob.escape(f.name)}.*.tmp{f.suffix}"):
+            log.info("removing %s, left by a write of %s that did not finish", orphan, f.name)
+            orphan.unlink(missing_ok=True)
+    return out
 
 
 def _subsample(samples: list[Sample], max_samples: int | None, seed: int) -> list[Sample]:

@@ -5,21 +5,69 @@ The setting is a row of the store's `meta` table holding an absolute folder. It 
 `mvboot init --models-dir DIR`, or by the first command that trains with `--models-dir DIR`; a later `--models-dir`
 that names another folder is refused (change the setting with `init`). Without a setting, a SQLite store keeps its
 models in `models/` beside the store file; a server database (PostgreSQL) has no such place, so training there
-needs the setting.
+needs the setting. A folder is checked writable (a probe file written and removed) before it is recorded or trained
+into.
+
+Checkpoint names carry the store's identity, `meta.store_id` (random, made on first use), so two stores of one name
+sharing a folder never write or resume each other's checkpoints.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import secrets
+import tempfile
 from pathlib import Path
 
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import IntegrityError
 
 from app.loop.common import PipelineError
 from db.models import Meta
 from db.store import Store
 
 MODELS_DIR_KEY = "models_dir"
+STORE_ID_KEY = "store_id"
+
+
+def store_id(store: Store) -> str:
+    """The store's own identity: 8 random hex digits kept in `meta` from its first use (a copy of the file keeps
+    it; its name tells the copies apart in a folder)."""
+    with store.session() as s:
+        row = s.get(Meta, STORE_ID_KEY)
+        if row is not None:
+            return row.value
+    try:
+        with store.session(write=True) as s:
+            row = s.get(Meta, STORE_ID_KEY)  # another process may have made it meanwhile (SQLite serialises)
+            if row is None:
+                row = Meta(key=STORE_ID_KEY, value=secrets.token_hex(4))
+                s.add(row)
+            return row.value
+    except IntegrityError:  # PostgreSQL: another process inserted it first
+        return store_id(store)
+
+
+def check_writable(folder: Path, what: str) -> Path:
+    """`folder` once a probe file could be written there and removed (the folders made on the way to a missing
+    one are removed again: the check leaves no trace); PipelineError naming `what` and the folder otherwise,
+    before anything is trained into it or recorded."""
+    made = [p for p in (folder, *folder.parents) if not p.exists()]
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".mvboot-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        why = exc.strerror or type(exc).__name__
+        raise PipelineError(f"{what} {folder}: cannot write there ({why}); give a folder this machine can write "
+                            "checkpoints to") from None
+    finally:
+        for p in made:  # innermost first
+            with contextlib.suppress(OSError):  # never made, or filled meanwhile by someone else
+                p.rmdir()
+    return folder
 
 
 def stored_models_dir(store: Store) -> Path | None:
@@ -30,8 +78,9 @@ def stored_models_dir(store: Store) -> Path | None:
 
 
 def set_models_dir(store: Store, directory: str | os.PathLike) -> Path:
-    """Record `directory` (made absolute against the current folder) as the store's models folder."""
-    folder = _absolute_folder(directory)
+    """Record `directory` (made absolute against the current folder) as the store's models folder, once it is
+    known to be writable."""
+    folder = check_writable(_absolute_folder(directory), "--models-dir")
     with store.session(write=True) as s:
         row = s.get(Meta, MODELS_DIR_KEY)
         if row is None:

@@ -52,8 +52,9 @@ def start_round(store: Store, *, round_index: int | None = None, model: int | st
     try:
         backend = backends(model_row) if backends is not None else None
         return _detect_and_queue(store, rnd, model_row, caps, p, hands, reviewed, progress, backend)
-    except Exception as exc:
-        # Not left in 'detecting': the round goes back to where it was, with the error; a rerun resumes.
+    except (Exception, KeyboardInterrupt) as exc:
+        # Not left in 'detecting' (Ctrl-C included): the round goes back to where it was, with the error; a rerun
+        # resumes from the detections stored so far.
         store.update_round(rnd.id, status=before if before != RoundStatus.DETECTING else RoundStatus.STARTED,
                            metrics={"start_error": f"{type(exc).__name__}: {exc}"[:500]})
         raise

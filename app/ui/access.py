@@ -9,6 +9,11 @@ cookie, which the browser then sends with the page's WebSocket upgrade and every
 A token either names its reviewer (a tokens file, one `name token` per line: the name is stored with that person's
 verdicts) or is shared (`--token`, or one generated when serving beyond loopback): a shared token identifies nobody,
 so the UI asks each browser for the reviewer's name once (app.ui.server.LoginForm).
+
+Before the token, every request's Host and Origin are checked (`same_origin`), with or without tokens: a browser
+lets any site's page open a WebSocket to 127.0.0.1 (and sends the cookie along when that page is on another port of
+the same host), and a rebound DNS name reaches it with its own name in Host. Only the names this server answers to,
+on its own port, get through, and a page only talks to the address it was loaded from.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import hmac
 import ipaddress
 import re
 import secrets
+import socket
 import sys
 import threading
 from contextlib import contextmanager
@@ -32,6 +38,9 @@ TOKEN_RE = re.compile(r"[A-Za-z0-9._~+/=-]+")  # no ';', ',', quotes or spaces: 
 COOKIE_PREFIX = "mvboot_token_"
 REFUSED_TEXT = "mvboot: this UI needs an access token: open the URL with ?token=... that the server printed\n"
 WRONG_TEXT = "mvboot: wrong access token\n"
+LOOPBACK_NAMES = frozenset({"127.0.0.1", "localhost", "::1"})
+WILDCARD_HOSTS = frozenset({"0.0.0.0", "::", ""})
+HOST_RE = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+)(?::([0-9]{1,5}))?")  # a Host header: name[:port] only
 
 
 def is_loopback(host: str) -> bool:
@@ -157,6 +166,68 @@ def presented_token(request) -> tuple[str | None, bool]:
     return None, False
 
 
+# -- Host and Origin -------------------------------------------------------------------------------------------------
+def _bare(name: str) -> str:
+    return name[1:-1] if name.startswith("[") and name.endswith("]") else name
+
+
+def served_names(host: str) -> frozenset[str]:
+    """The host names (lower case, IPv6 without brackets) a browser may use for a server bound to `host`: the
+    loopback names and `host` itself; bound to every interface, also this machine's own names (`serve` prints one)."""
+    names = set(LOOPBACK_NAMES)
+    if host in WILDCARD_HOSTS:
+        names |= {socket.gethostname().lower(), socket.getfqdn().lower()}
+    else:
+        names.add(_bare(host.lower()))
+    return frozenset(names)
+
+
+def _is_ip(name: str) -> bool:
+    try:
+        ipaddress.ip_address(name)
+        return True
+    except ValueError:
+        return False
+
+
+def _address(host_header: str) -> tuple[str, int] | None:
+    """(name, port) of a Host header value (lower case, IPv6 without brackets; port 80 when absent), or None."""
+    m = HOST_RE.fullmatch(host_header)
+    return (_bare(m.group(1).lower()), int(m.group(2) or 80)) if m else None
+
+
+def foreign_reason(request, names: frozenset[str], port: int, any_ip: bool) -> str | None:
+    """Why a request is not for this server (one line), or None. Host must be one of `names` (or, with `any_ip`,
+    an IP address: DNS rebinding always puts a name there) with the server's own `port`; an Origin, when present,
+    must be that same address (http://HOST): the page talks only to the address it was loaded from."""
+    hosts = request.headers.get_all("Host")
+    address = _address(hosts[0]) if len(hosts) == 1 else None
+    if address is None or address[1] != port or not (address[0] in names or (any_ip and _is_ip(address[0]))):
+        shown = repr(hosts[0][:80]) if len(hosts) == 1 else f"({len(hosts)} Host headers)"
+        return f"mvboot: refused: Host {shown} is not this UI's address\n"
+    origins = request.headers.get_all("Origin")
+    if origins:
+        scheme, _, rest = origins[0].partition("://")
+        if len(origins) > 1 or scheme.lower() != "http" or _address(rest) != address:
+            return f"mvboot: refused: a page from {origins[0][:80]!r} may not use this UI\n"
+    return None
+
+
+def same_origin(host: str, inner):
+    """`process_request` that refuses (403, one line) a request whose Host or Origin is not this server's, else
+    hands it to `inner` (the token check, or viser's own hook)."""
+    names, any_ip = served_names(host), host in WILDCARD_HOSTS
+
+    def process_request(connection, request):
+        reason = foreign_reason(request, names, connection.local_address[1], any_ip)
+        if reason is not None:
+            return connection.respond(HTTPStatus.FORBIDDEN, reason)
+        return inner(connection, request) if inner is not None else None
+
+    return process_request
+
+
+# -- tokens ----------------------------------------------------------------------------------------------------------
 def gate(access: Access, inner):
     """`process_request` that refuses a request without a valid token, else hands it to viser's own hook (which
     serves the page and its assets, or lets a WebSocket upgrade through) and keeps a token given in the URL as a
@@ -182,10 +253,11 @@ _SERVE_PATCH = threading.Lock()
 
 
 @contextmanager
-def _gated_serve(access: Access):
+def _gated_serve(host: str, access: Access | None):
     """While viser binds its server (its constructor waits until it is listening), every
-    `websockets.asyncio.server.serve` gets the token check in front of its `process_request`. Yields a list that
-    records each server the check was put in front of, so a viser that binds some other way is caught."""
+    `websockets.asyncio.server.serve` gets the Host/Origin check and the token check (with `access`) in front of
+    its `process_request`. Yields a list that records each server the checks were put in front of, so a viser that
+    binds some other way is caught."""
     import websockets.asyncio.server as wss
 
     original = wss.serve
@@ -194,7 +266,8 @@ def _gated_serve(access: Access):
     class GatedServe(original):  # type: ignore[misc, valid-type]
         def __init__(self, handler, *args, process_request=None, **kwargs):
             gated.append(True)
-            super().__init__(handler, *args, process_request=gate(access, process_request), **kwargs)
+            checked = gate(access, process_request) if access is not None else process_request
+            super().__init__(handler, *args, process_request=same_origin(host, checked), **kwargs)
 
     with _SERVE_PATCH:
         wss.serve = GatedServe
@@ -205,18 +278,17 @@ def _gated_serve(access: Access):
 
 
 def start_viser(host: str, port: int, access: Access | None):
-    """A running `viser.ViserServer` on host:port; with `access`, nothing is served without a valid token (fails
-    closed: if the check could not be put in front of viser's server, it is stopped and this raises)."""
+    """A running `viser.ViserServer` on host:port that answers only requests for its own address (Host, Origin);
+    with `access`, nothing is served without a valid token (fails closed: if the checks could not be put in front
+    of viser's server, it is stopped and this raises)."""
     import viser
 
-    if access is None:
-        return viser.ViserServer(host=host, port=port, verbose=False)
-    with _gated_serve(access) as gated:
+    with _gated_serve(host, access) as gated:
         server = viser.ViserServer(host=host, port=port, verbose=False)
     if not gated:
         server.stop()
-        raise RuntimeError("viser did not start through websockets.asyncio.server.serve, so the access token "
-                           "cannot be enforced; refusing to serve (pin viser 1.1.x)")
+        raise RuntimeError("viser did not start through websockets.asyncio.server.serve, so the Host/Origin check "
+                           "and the access token cannot be enforced; refusing to serve (pin viser 1.1.x)")
     return server
 
 

@@ -78,7 +78,9 @@ class JobState:
             detail = f" ({', '.join(parts)})" if parts else ""
             return f"**{self.kind}** running: {self.stage}{detail}; {time.time() - self.started:.0f} s elapsed"
         if self.error:
-            return f"**{self.kind} failed** (the previous model stays active): `{self.error}`"
+            # Escaped, not in backticks: the error quotes paths and names from the store, and a backtick in
+            # them would end a code span and let the rest through as HTML into every browser.
+            return f"**{self.kind} failed** (the previous model stays active): {markdown_text(self.error)}"
         if self.finished:
             return f"**{self.kind} done** in {self.finished - self.started:.1f} s"
         return "idle"

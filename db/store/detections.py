@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,6 +17,25 @@ from db.store.captures import CapturesArea
 from db.store.records import DetectionArrays
 from db.store.values import check_shape, jsonable, per_row, set_fields
 
+SHA256_KEY = "sha256"  # in model.training_set: the checkpoint file's digest when it was registered
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _with_digest(training_set: dict[str, Any] | None, path: str | None) -> dict[str, Any]:
+    """`training_set` with the sha256 of the file at `path` (when there is one), so a file changed after its
+    registration is told apart at load."""
+    out = dict(training_set or {})
+    if path and Path(path).is_file():
+        out[SHA256_KEY] = file_sha256(path)
+    return out
+
 
 class DetectionsArea(CapturesArea):
     """Models and detections."""
@@ -22,7 +43,9 @@ class DetectionsArea(CapturesArea):
     def add_model(self, name: str, *, path: str | None = None, architecture: str | None = None,
                   parent_id: int | None = None, training_set: dict[str, Any] | None = None,
                   metrics: dict[str, Any] | None = None, exist_ok: bool = True) -> Model:
-        """Register a detector checkpoint. With exist_ok, an existing model of that name is returned unchanged."""
+        """Register a detector checkpoint (its file's sha256 goes into `training_set["sha256"]`). With exist_ok,
+        an existing model of that name is returned unchanged."""
+        digest = _with_digest(training_set, path)  # read before the write transaction
         with self.session(write=True) as s:
             m = s.scalar(select(Model).where(Model.name == name))
             if m is not None:
@@ -30,7 +53,7 @@ class DetectionsArea(CapturesArea):
                     raise StoreError(f"a model named {name!r} exists (id {m.id})")
                 return m
             m = Model(name=name, path=path, architecture=architecture, parent_id=parent_id,
-                      training_set=jsonable(training_set or {}), metrics=jsonable(metrics or {}))
+                      training_set=jsonable(digest), metrics=jsonable(metrics or {}))
             s.add(m)
             s.flush()
             return m
@@ -48,11 +71,16 @@ class DetectionsArea(CapturesArea):
     def update_model(self, model_id: int, *, path: str | None = None, architecture: str | None = None,
                      training_set: dict[str, Any] | None = None, metrics: dict[str, Any] | None = None,
                      merge: bool = True) -> Model:
-        """Set the given fields; dicts are merged into the stored ones unless merge=False."""
+        """Set the given fields; dicts are merged into the stored ones unless merge=False. A new `path` records its
+        file's sha256 anew."""
+        if path is not None:
+            training_set = _with_digest(training_set, path)
         with self.session(write=True) as s:
             m = s.get(Model, model_id)
             if m is None:
                 raise StoreError(f"no model with id {model_id}")
+            if path is not None and SHA256_KEY not in training_set:
+                training_set = {**training_set, SHA256_KEY: None}  # a path without a file: no stale digest
             set_fields(m, {"path": path, "architecture": architecture},
                         {"training_set": training_set, "metrics": metrics}, merge)
             s.flush()

@@ -10,7 +10,7 @@ from sqlalchemy import func, select, update
 
 from core.skeleton import FINGER_NAMES
 from db.engine import LeaseError, StaleVerdictError, StoreError
-from db.models import DECISIONS, UNDO, Candidate, Verdict, utcnow
+from db.models import DECISIONS, UNDO, Candidate, Meta, Round, RoundStatus, Verdict, utcnow
 from db.store.base import StoreCore
 from db.store.records import CandidateInfo, EffectiveVerdict
 from db.store.rounds import candidate_info, verdict_head
@@ -18,6 +18,54 @@ from db.store.values import chunks, jsonable
 
 # A claim lasts this long without a heartbeat (`renew_lease`); a closed or frozen tab frees its frame soon after.
 LEASE_SECONDS = 60.0
+
+# Free text a reviewer types: a few sentences and a name, never megabytes (every row is kept for good).
+MAX_REASON = 2000
+MAX_REVIEWER = 100
+
+
+def check_reviewer(reviewer: str) -> None:
+    """StoreError when a reviewer name is longer than MAX_REVIEWER characters."""
+    if reviewer is not None and len(reviewer) > MAX_REVIEWER:
+        raise StoreError(f"reviewer name {reviewer[:20]!r}... is {len(reviewer)} characters: at most {MAX_REVIEWER} "
+                         "(not stored)")
+
+
+def _check_reason(what: str, reason: str | None) -> None:
+    if reason is not None and len(str(reason)) > MAX_REASON:
+        raise StoreError(f"{what} is {len(str(reason))} characters: at most {MAX_REASON} (not stored)")
+
+
+def _check_texts(reviewer: str, reason: str | None, fingers: dict[str, Any] | None) -> None:
+    check_reviewer(reviewer)
+    _check_reason("verdict reason", reason)
+    for name, why in (fingers.items() if isinstance(fingers, dict) else ()):
+        _check_reason(f"reason for finger {name}", why)
+
+
+# Verdicts after `round finish` has built a round's labels would be stored and never become labels.
+CLOSED = (RoundStatus.TRAINING.value, RoundStatus.FINISHED.value)
+FINISH_LOCK = "lock:round_finish:{index}"  # app.locks' row while `round finish` runs (taken before it builds labels)
+
+
+def _refuse_closed_rounds(s, round_ids, n: int) -> None:
+    """StoreError when one of the rounds is training or finished, or `round finish` holds its lock (it builds the
+    labels before the round says training). Read under a share lock (PostgreSQL): a finish that sets the round
+    training waits for verdicts being written, and verdicts after it see its status."""
+    for rid in sorted({int(r) for r in round_ids}):
+        rd = s.get(Round, rid, with_for_update={"read": True}, populate_existing=True)
+        if rd is None:
+            continue
+        unlock = f"if that finish was killed: `mvboot round unlock --round {rd.index}`"
+        if rd.status == RoundStatus.FINISHED.value:
+            why = "is finished: its verdicts are closed (review the next round: `mvboot round start`)"
+        elif rd.status in CLOSED:
+            why = f"is training: verdicts are closed while `round finish` trains on its labels ({unlock})"
+        elif s.get(Meta, FINISH_LOCK.format(index=rd.index), populate_existing=True) is not None:
+            why = f"is being finished: `round finish` is building its labels, so verdicts are closed ({unlock})"
+        else:
+            continue
+        raise StoreError(f"round {rd.index} {why}; {n} verdict(s) not stored")
 
 
 class ReviewArea(StoreCore):
@@ -33,6 +81,7 @@ class ReviewArea(StoreCore):
         alive with `renew_lease`). None when the queue is done."""
         if not reviewer:
             raise StoreError("next_candidate needs a reviewer id")
+        check_reviewer(reviewer)
         reviewable = Candidate.decision.is_(None) | (Candidate.decision == "skip")
         order = (Candidate.decision.is_not(None), Candidate.rank, Candidate.id)  # unreviewed first, then skipped
         for _ in range(20):
@@ -101,12 +150,14 @@ class ReviewArea(StoreCore):
             bad = [f for f in fingers if f not in FINGER_NAMES]
             if bad:
                 raise StoreError(f"unknown finger(s) {bad} (one of {FINGER_NAMES})")
+        _check_texts(reviewer, reason, fingers)
         with self.session(write=True) as s:
             # the row lock (PostgreSQL; SQLite's BEGIN IMMEDIATE already serialises writers) makes the head check
             # and the new head one step: a second verdict on the same state waits, then finds itself stale
             cand = s.get(Candidate, candidate_id, with_for_update=True)
             if cand is None:
                 raise StoreError(f"no candidate with id {candidate_id}")
+            _refuse_closed_rounds(s, [cand.round_id], 1)
             now = utcnow()
             if (not ignore_lease and cand.lease_reviewer not in (None, reviewer) and cand.lease_expires_at
                     and cand.lease_expires_at > now):
@@ -144,16 +195,20 @@ class ReviewArea(StoreCore):
             raise StoreError(f"unknown decision(s) {sorted(bad)} (one of {DECISIONS})")
         reasons = list(reasons) if reasons is not None else [None] * n
         fingers = list(rejected_fingers) if rejected_fingers is not None else [None] * n
+        for i in range(n):
+            _check_texts(reviewer, reasons[i], fingers[i])
         now = utcnow()
         out = []
         with self.session(write=True) as s:
-            heads = {}
+            heads, rounds = {}, set()
             for chunk in chunks(sorted({int(c) for c in candidate_ids})):  # id order: two runs cannot deadlock
-                s.execute(select(Candidate.id).where(Candidate.id.in_(chunk)).order_by(Candidate.id)
-                          .with_for_update())  # PostgreSQL: decided rows are seen as decided (see add_verdict)
+                rounds.update(s.scalars(select(Candidate.round_id).where(Candidate.id.in_(chunk))
+                                        .order_by(Candidate.id)
+                                        .with_for_update()))  # PostgreSQL: decided rows are seen as decided
                 heads.update(dict(s.execute(select(Verdict.candidate_id, func.max(Verdict.id))
                                             .where(Verdict.candidate_id.in_(chunk))
                                             .group_by(Verdict.candidate_id)).all()))
+            _refuse_closed_rounds(s, rounds, n)
             for i, cid in enumerate(candidate_ids):
                 cand = s.get(Candidate, int(cid))
                 if cand is None:

@@ -205,7 +205,7 @@ class Playback:
 def serve_playback(directory: str | Path, *, host: str = "127.0.0.1", port: int = 8080, max_views: int = 8,
                    access=None) -> None:
     """access: app.ui.access.Access; None means the rule for `host` (a generated token beyond loopback)."""
-    from app.ui.access import access_for, start_viser, url_with_token
+    from app.ui.access import access_for, browser_host, start_viser, url_with_token
 
     if access is None:
         access = access_for(host)
@@ -216,7 +216,7 @@ def serve_playback(directory: str | Path, *, host: str = "127.0.0.1", port: int 
     except BaseException:
         server.stop()
         raise
-    url = url_with_token(f"http://{host}:{server.get_port()}/", access)
+    url = url_with_token(f"http://{browser_host(host)}:{server.get_port()}/", access)
     print(f"playback of {directory} on {url}  (Ctrl+C to stop)")
     try:
         while True:

@@ -88,9 +88,10 @@ def _unique_names(path: Path, cameras: list[Camera]) -> list[Camera]:
     reach outside them)."""
     seen: set[str] = set()
     for cam in cameras:
-        if cam.name in ("", ".", "..") or any(c in cam.name for c in "/\\\0"):
+        if cam.name in ("", ".", "..") or any(c in cam.name for c in "/\\\0") or not cam.name.isprintable():
             raise CalibrationError(f"{path}: camera name {cam.name!r} is not a plain folder name (camera names name "
-                                   "image folders: no '/', '\\', '..' or empty names)")
+                                   "image folders: no '/', '\\', '..', control characters such as a newline, or "
+                                   "empty names)")
         if cam.name in seen:
             raise CalibrationError(f"{path}: two cameras are named {cam.name!r}; camera names must be unique")
         seen.add(cam.name)

@@ -63,11 +63,22 @@ def database_url(db: str | os.PathLike | None = None) -> tuple[URL, Path | None]
                              "or a URL such as sqlite:///path/to/mvboot.db") from None
         file = url.database if url.get_backend_name() == "sqlite" and url.database not in (None, "", ":memory:") \
             else None
-        return url, None if file is None else Path(file).expanduser().resolve()
+        if url.get_backend_name() == "sqlite" and str(url.query.get("mode", "")).lower() == "ro":
+            raise StoreError(f"--db {target!r}: read-only SQLite URLs (mode=ro) are not supported: the store writes "
+                             "its schema check, leases and verdicts; give the file itself, on a writable folder")
+        return url, None if file is None else _resolved(file, target)
     if target == ":memory:":
         return URL.create("sqlite"), None
-    path = Path(target).expanduser().resolve()
+    path = _resolved(target, target)
     return URL.create("sqlite", database=str(path)), path
+
+
+def _resolved(file: str, target: str) -> Path:
+    """The absolute store file; StoreError in one line where the path cannot be resolved (a symlink loop)."""
+    try:
+        return Path(file).expanduser().resolve()
+    except (RuntimeError, OSError) as exc:  # RuntimeError: a symlink loop, before Python 3.13
+        raise StoreError(f"--db {target!r}: the path cannot be resolved ({exc})") from None
 
 
 def resolve_url(db: str | os.PathLike | None = None) -> str:

@@ -484,7 +484,7 @@ def test_a_bad_checkpoint_as_model_is_one_line_and_registers_nothing(tmp_path, c
 
 
 # -- image paths outside the capture --------------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ["../../evil", "..", "a/b", "", "back\\slash"])
+@pytest.mark.parametrize("name", ["../../evil", "..", "a/b", "", "back\\slash", "00\n01", "tab\tname"])
 def test_a_camera_name_that_is_not_a_plain_folder_name_is_refused(tmp_path, capsys, name):
     """Camera names become image folders (hdImgs/NAME) and export folders (openpose out/NAME): `../../evil` would
     read and write outside them."""

@@ -122,10 +122,49 @@ def read_tokens_file(path: str | Path) -> dict[str, str]:
     return names
 
 
+HOSTNAME_RE = re.compile(r"(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}"
+                         r"[A-Za-z0-9])?)*")
+
+
+def check_host(host: str) -> str:
+    """`host` if a server can bind it: an IP address, or a host name this machine resolves (within 3 s); else
+    ValueError in one line naming --host (a bad address must not leave the server hanging on its bind)."""
+    if host in WILDCARD_HOSTS or _is_ip(_bare(host)):
+        return host
+    if not HOSTNAME_RE.fullmatch(host) or all(part.isdigit() for part in host.split(".")):
+        raise ValueError(f"--host {host!r}: not an IP address or a host name")
+    found: list = []
+    t = threading.Thread(target=lambda: found.append(_resolves(host)), daemon=True)
+    t.start()
+    t.join(3.0)
+    if not found or not found[0]:
+        raise ValueError(f"--host {host!r}: this machine cannot resolve that name to an address to bind")
+    return host
+
+
+def _resolves(host: str) -> bool:
+    try:
+        return bool(socket.getaddrinfo(host, None))
+    except OSError:
+        return False
+
+
+def browser_host(host: str) -> str:
+    """The host part of a URL a browser on this machine opens for a server bound to `host`: the loopback for the
+    wildcards (an IPv6 one gets the IPv6 loopback), brackets around IPv6 addresses."""
+    if host == "0.0.0.0" or host == "":
+        return "127.0.0.1"
+    if host == "::":
+        return "[::1]"
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
+
+
 def access_for(host: str, *, token: str | None = None, tokens_file: str | Path | None = None,
                require: bool = False) -> Access | None:
     """The access rule for a server on `host`: a tokens file, a given token, or a generated one beyond loopback
-    (or with `require`); None (no token) on loopback unless one is given."""
+    (or with `require`); None (no token) on loopback unless one is given. ValueError for a --host no server can
+    bind (`check_host`)."""
+    check_host(host)
     if token and tokens_file:
         raise ValueError("--token and --tokens: give one of them (a tokens file names each reviewer)")
     if tokens_file:

@@ -13,7 +13,16 @@ import traceback
 import viser
 
 from app.loop.validate import validation_summary
-from app.ui.access import NAME_RE, Access, access_for, is_loopback, reviewer_of, start_viser, url_with_token
+from app.ui.access import (
+    NAME_RE,
+    Access,
+    access_for,
+    browser_host,
+    is_loopback,
+    reviewer_of,
+    start_viser,
+    url_with_token,
+)
 from app.ui.annotate import AnnotateView
 from app.ui.dashboard import dashboard_html
 from app.ui.retrain import JobState, markdown_text, pck_of
@@ -269,7 +278,7 @@ class UIServer:
 
     @property
     def url(self) -> str:
-        host = "127.0.0.1" if self.host in ("0.0.0.0", "::") else self.host
+        host = browser_host(self.host)
         port = self.server.get_port() if self.server is not None else self.port
         return f"http://{host}:{port}/"
 

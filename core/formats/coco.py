@@ -91,9 +91,28 @@ def write_coco(path: str | Path, items: list[CocoItem], info: dict | None = None
     return path
 
 
+MAX_COCO_BYTES = 256 * 2**20
+MAX_SIDE = 100_000  # px: no image is wider, so no coordinate or size is larger
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and np.isfinite(x)
+
+
+def _is_id(x) -> bool:
+    return (isinstance(x, int) and not isinstance(x, bool)) or isinstance(x, str)
+
+
 def read_coco(path: str | Path) -> list[CocoItem]:
     """Items (one per annotation with 21 keypoints) of a COCO keypoints file; ValueError naming the bad field."""
     path = Path(path)
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise ValueError(f"{path}: not readable ({exc.strerror or exc})") from None
+    if size > MAX_COCO_BYTES:
+        raise ValueError(f"{path}: {size / 2**20:.0f} MB, over the {MAX_COCO_BYTES // 2**20} MB a COCO file may have "
+                         "here; split it (one file per few hundred thousand annotations) and import each")
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -108,6 +127,13 @@ def read_coco(path: str | Path) -> list[CocoItem]:
     for i, im in enumerate(data["images"]):
         if not isinstance(im, dict) or not {"id", "file_name"} <= set(im):
             raise ValueError(f"{path}: images[{i}] needs 'id' and 'file_name'")
+        if not _is_id(im["id"]):
+            raise ValueError(f"{path}: images[{i}].id is {im['id']!r:.60}, expected a number or a string")
+        for key in ("width", "height"):
+            if im.get(key) is not None and not (_is_number(im[key]) and 0 <= im[key] <= MAX_SIDE
+                                                and float(im[key]).is_integer()):
+                raise ValueError(f"{path}: images[{i}].{key} is {im[key]!r:.60}, expected a whole number of pixels "
+                                 f"up to {MAX_SIDE}")
         images[im["id"]] = im
     out = []
     for i, a in enumerate(data["annotations"]):
@@ -118,13 +144,19 @@ def read_coco(path: str | Path) -> list[CocoItem]:
         if cat is not None and len(cat.get("keypoints", KEYPOINT_NAMES)) != 21:
             raise ValueError(f"{where}: category {cat.get('name')!r} has {len(cat['keypoints'])} keypoints, "
                              f"expected the 21-keypoint hand")
-        try:
-            xyv = np.asarray(a["keypoints"], np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{where}.keypoints is not numeric") from None
-        if xyv.size != 63:
-            raise ValueError(f"{where}.keypoints has {xyv.size} values, expected 63 (21 × x y v)")
-        xyv = xyv.reshape(21, 3)
+        raw = a["keypoints"]
+        if not isinstance(raw, list) or not all(_is_number(x) for x in raw):
+            raise ValueError(f"{where}.keypoints is not a flat list of numbers (COCO: [x1, y1, v1, x2, ...])")
+        if len(raw) != 63:
+            raise ValueError(f"{where}.keypoints has {len(raw)} values, expected 63 (21 × x y v)")
+        xyv = np.asarray(raw, np.float64).reshape(21, 3)
+        if not np.isin(xyv[:, 2], (0, 1, 2)).all():
+            raise ValueError(f"{where}.keypoints: visibility flags must be 0, 1 or 2")
+        xy = xyv[xyv[:, 2] > 0, :2]
+        if not (np.isfinite(xy).all() and (xy >= -0.5).all() and (xy <= MAX_SIDE).all()):
+            raise ValueError(f"{where}.keypoints: a labelled point lies outside 0..{MAX_SIDE} px (or is not finite)")
+        if not _is_id(a["image_id"]):
+            raise ValueError(f"{where}.image_id is {a['image_id']!r:.60}, expected a number or a string")
         im = images.get(a["image_id"])
         if im is None:
             raise ValueError(f"{where}: image_id {a['image_id']} is not in 'images'")
@@ -133,7 +165,12 @@ def read_coco(path: str | Path) -> list[CocoItem]:
         hand = a.get("hand", "right")
         if hand not in HANDS:
             raise ValueError(f"{where}.hand is {hand!r}, expected 'right' or 'left'")
-        w = np.asarray(a["weights"], np.float64) if "weights" in a else None
-        out.append(CocoItem(str(im["file_name"]), int(im.get("width", 0)), int(im.get("height", 0)), kp, v >= 2,
+        w = None
+        if "weights" in a:
+            if not (isinstance(a["weights"], list) and len(a["weights"]) == 21 and all(_is_number(x) and 0 <= x <= 1e3
+                                                                                     for x in a["weights"])):
+                raise ValueError(f"{where}.weights: expected 21 numbers from 0 to 1000")
+            w = np.asarray(a["weights"], np.float64)
+        out.append(CocoItem(str(im["file_name"]), int(im.get("width") or 0), int(im.get("height") or 0), kp, v >= 2,
                             hand, w))
     return out

@@ -150,7 +150,11 @@ def open_model(spec: str, threads: int | None = None):
     if not path.is_file():
         raise FileNotFoundError(f"{spec}: neither a pretrained detector (mediapipe, mediapipe-lite) nor a checkpoint "
                                 "file")
-    return open_detector(path, threads=threads)
+    try:
+        return open_detector(path, threads=threads)
+    except Exception as exc:  # noqa: BLE001 - whatever the loader trips on (int weights, a wrong config), the file is
+        why = " ".join(str(exc).split())[:300]  # the problem: one line naming it, as `round start` gives
+        raise ValueError(f"{path}: checkpoint does not load ({type(exc).__name__}: {why})") from None
 
 
 def open_palm(threads: int | None = None, log=None):

@@ -101,3 +101,20 @@ def test_a_coco_field_of_the_wrong_kind_is_one_line_naming_it(tmp_path, capsys, 
         assert rc == 0, err
     else:
         assert rc == 1 and len(err) == 1 and str(path) in err[0] and expected in err[0], err
+
+
+def test_a_graph_checkpoint_with_int_weights_is_one_line_in_detect(tmp_path, capsys, mediapipe_models):
+    import cv2
+    import numpy as np
+    import torch
+
+    from core.detector.checkpoint import load_raw
+
+    ckpt = load_raw(mediapipe_models["mediapipe"])
+    ckpt["state_dict"] = {name: 3 for name in ckpt["state_dict"]}  # plain ints where tensors belong
+    bad = tmp_path / "ints.pt"
+    torch.save(ckpt, bad)
+    img = tmp_path / "hand.jpg"
+    cv2.imwrite(str(img), np.zeros((64, 64, 3), np.uint8))
+    rc, err = run_cli(["detect", "--model", str(bad), "--out", str(tmp_path / "out"), str(img)], capsys)
+    assert rc == 1 and len(err) == 1 and str(bad) in err[0] and "does not load" in err[0], err

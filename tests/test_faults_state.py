@@ -186,6 +186,14 @@ def test_verdicts_on_a_training_or_finished_round_are_refused(world, db_url, cap
     rc, err = run_cli(["review", "--auto", "--db", db_url], capsys)
     assert rc == 0, err
     assert all(c.decision is not None for c in store.candidates(rnd.id))
+    # an undo changes what the labels are built from: closed too once the round trains or is finished
+    store.update_round(rnd.id, status=status)
+    before = rows_of(store)
+    with pytest.raises(StoreError, match=f"round 0 is {status}"):
+        store.undo_last_verdict("auto", rnd.id)
+    assert rows_of(store) == before
+    store.update_round(rnd.id, status="review")
+    assert store.undo_last_verdict("auto", rnd.id) is not None
     store.close()
 
 

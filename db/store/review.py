@@ -247,6 +247,8 @@ class ReviewArea(StoreCore):
                     break
             else:
                 raise StoreError(f"could not undo {reviewer!r}'s last verdict (contention)")
+            # an undo changes what the round's labels are built from: closed like any verdict
+            _refuse_closed_rounds(s, [s.get(Candidate, last.candidate_id).round_id], 1)
             now = utcnow()
             undo = Verdict(candidate_id=last.candidate_id, reviewer=reviewer, decision=UNDO,
                            reason=f"undo of verdict {last.id}", supersedes_id=last.id, created_at=now)

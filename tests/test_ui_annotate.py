@@ -252,6 +252,18 @@ def image_box(page) -> dict:
             "height": (ys.max() + 1 - ys.min()) * sy}
 
 
+def settled_image_box(page, timeout_s: float = 10.0) -> dict:
+    """`image_box` once two readings 0.2 s apart agree within a pixel (a reading taken while the browser still
+    draws the new texture can catch its edge mid-frame)."""
+    deadline, last = time.time() + timeout_s, None
+    while True:
+        box = image_box(page)
+        if last is not None and all(abs(box[k] - last[k]) <= 1 for k in box) or time.time() > deadline:
+            return box
+        last = box
+        time.sleep(0.2)
+
+
 def panel_box(page) -> dict:
     """The control panel's box: the outermost panel (Mantine Paper) around the Save button."""
     return page.evaluate("""() => {
@@ -274,7 +286,7 @@ def test_image_keeps_one_size_and_never_sits_under_the_panel(browser, server, ex
             if image_id != ann.image_id:
                 load(page, ui, image_id)
             assert ann.image.shape[1::-1] == size
-            box, panel = image_box(page), panel_box(page)
+            box, panel = settled_image_box(page), panel_box(page)
             canvas = canvas_box(page)
             print(f"{size[0]}x{size[1]}: image on screen {box['width']:.0f}x{box['height']:.0f} at "
                   f"({box['x']:.0f}, {box['y']:.0f}); panel x {panel['x']:.0f}..{panel['x'] + panel['width']:.0f}")

@@ -155,7 +155,16 @@ def test_a_registered_model_whose_file_changed_is_refused_at_load_naming_it(worl
     after = table_rows(f"sqlite:///{db}")
     assert {k: after[k] for k in ("detection", "model", "verdict")} == \
         {k: before[k] for k in ("detection", "model", "verdict")}
+    from app.cluster.work import DetectorSpec, DetectWorker
+    from app.loop.detectors import DETECTORS
+
+    with Store(db, create=False) as store:  # a detection worker (Ray's or in process) checks the file it loads too
+        spec = DetectorSpec.of_model(store.get_model(model.id))
+    DETECTORS.clear()
+    _, error = DetectWorker(spec).ready()
+    assert isinstance(error, PipelineError) and "changed since it was registered" in str(error)
     ckpt.write_bytes(good)  # restored: it loads again, and the round reruns
+    assert DetectWorker(spec).ready()[1] is None
     with Store(db, create=False) as store:
         assert load_detector(store.get_model(model.id)).num_keypoints == 21
         gt_detections(store, cid, model.id)

@@ -79,7 +79,8 @@ class Detections:
 class DetectorSpec:
     """How a worker opens its detector: the model's checkpoint `path` (absolute, on storage every node sees) and
     `architecture`, MediaPipe's palm detector for low-presence boxes (`palm`, as the in-process loop), `threads`
-    per worker; `loader(spec)` replaces the checkpoint loader (a detector with `detect(images, boxes, hands)`)."""
+    per worker; `loader(spec)` replaces the checkpoint loader (a detector with `detect(images, boxes, hands)`);
+    `training_set` carries the registered sha256, which the worker checks as the driver does."""
 
     name: str
     path: str
@@ -87,12 +88,17 @@ class DetectorSpec:
     palm: bool = True
     threads: int | None = 1
     loader: Callable[[DetectorSpec], object] | None = None
+    training_set: dict | None = None  # the model's, for its registered sha256: a worker checks the file it loads
 
     @classmethod
     def of_model(cls, model_row, *, palm: bool = True, threads: int | None = 1) -> DetectorSpec:
         if not model_row.path:
             raise ValueError(f"model {model_row.name!r} has no checkpoint path")
-        return cls(str(model_row.name), str(model_row.path), model_row.architecture, palm, threads)
+        from db.store.detections import SHA256_KEY
+
+        digest = (model_row.training_set or {}).get(SHA256_KEY)
+        return cls(str(model_row.name), str(model_row.path), model_row.architecture, palm, threads,
+                   training_set={SHA256_KEY: digest} if digest else None)
 
     def open(self) -> Callable:
         """`detect(images, boxes, hands[, angles])`, with the palm retry where the in-process loop would use it; the

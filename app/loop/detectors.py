@@ -78,7 +78,7 @@ def load_detector(model_row, threads: int | None = None):
     path = Path(model_row.path)
     if not path.is_file():
         raise PipelineError(f"{path}: checkpoint of model {model_row.name!r} is missing")
-    # Rows registered before digests were kept have none (nor has a Ray worker's DetectorSpec): loaded as they are.
+    # Rows registered before digests were kept have none: loaded as they are (a Ray worker's spec carries it).
     expected = (getattr(model_row, "training_set", None) or {}).get(SHA256_KEY)
     if expected:
         got = DETECTORS.sha256(path)

@@ -38,6 +38,20 @@ def http_get(url: str, headers: dict | None = None) -> tuple[int, bytes, str | N
         return exc.code, exc.read(), exc.headers.get("Set-Cookie")
 
 
+def http_get_once(url: str) -> tuple[int, str | None, str | None]:
+    """(status, Location, Set-Cookie) of a GET whose redirect is not followed."""
+    import http.client
+
+    parts = urllib.parse.urlsplit(url)
+    conn = http.client.HTTPConnection(parts.hostname, parts.port, timeout=20)
+    try:
+        conn.request("GET", f"{parts.path or '/'}?{parts.query}" if parts.query else parts.path or "/")
+        r = conn.getresponse()
+        return r.status, r.getheader("Location"), r.getheader("Set-Cookie")
+    finally:
+        conn.close()
+
+
 # -- the rule and the tokens file -------------------------------------------------------------------------------------
 def test_tokens_file_maps_tokens_to_names(tmp_path):
     f = tmp_path / "reviewers.txt"
@@ -170,8 +184,8 @@ def test_browser_without_the_token_gets_nothing(browser, server):
 def test_page_and_assets_need_the_token_and_the_url_token_becomes_a_cookie(server):
     url = server.url
     assert http_get(url)[0] == 401 and http_get(url + "index.html")[0] == 401
-    status, body, cookie = http_get(f"{url}?token={BOB}")
-    assert status == 200 and b"<html" in body.lower()
+    status, location, cookie = http_get_once(f"{url}?token={BOB}&mode=verify")
+    assert status == 303 and location == "/?mode=verify"  # the token leaves the address, kept as a cookie
     name_value, *attrs = [p.strip() for p in cookie.split(";")]
     assert name_value == f"mvboot_token_{server.server.get_port()}={BOB}" and "HttpOnly" in attrs
     assert http_get(url + "index.html", {"Cookie": name_value})[0] == 200
@@ -207,6 +221,7 @@ def test_reviewer_names_come_from_the_tokens(browser, server, review):
         assert set(claims) == {"alice", "bob"}
         assert candidate(page_a) == str(claims["alice"]) and candidate(page_b) == str(claims["bob"])
         assert "reviewer alice" in page_a.inner_text("body")
+        assert "token" not in page_a.url and page_a.url.rstrip("/") == server.url.rstrip("/")  # out of the address bar
         for page in (page_a, page_b):
             before = candidate(page)
             page.wait_for_timeout(300)  # sooner keys are ignored as repeats
@@ -241,7 +256,9 @@ def test_serve_require_token_prints_the_url_to_open(tmp_path, capture_dir):
         assert "mvboot UI at" in line, line
         url = line.split("mvboot UI at ", 1)[1].split()[0]
         assert url.startswith(f"http://127.0.0.1:{port}/?token=") and len(url.split("=", 1)[1]) >= 32
-        assert http_get(url)[0] == 200
+        opener = urllib.request.build_opener(urllib.request.HTTPCookieProcessor())  # a browser keeps the cookie
+        with opener.open(url, timeout=20) as r:  # through the redirect that takes the token out of the address
+            assert r.status == 200 and "token" not in r.url
         assert http_get(url.split("?")[0])[0] == 401
     finally:
         proc.terminate()

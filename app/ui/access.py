@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from http import HTTPStatus
 from http.cookies import CookieError, SimpleCookie
 from pathlib import Path
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import parse_qs, parse_qsl, urlencode, urlsplit
 
 MIN_TOKEN_CHARS = 16
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._@-]{0,63}")
@@ -267,10 +267,17 @@ def same_origin(host: str, inner):
 
 
 # -- tokens ----------------------------------------------------------------------------------------------------------
+def without_token(path: str) -> str:
+    """A request path with its `token` query parameter removed (the others kept, in order)."""
+    parts = urlsplit(path)
+    query = [(k, v) for k, v in parse_qsl(parts.query, keep_blank_values=True) if k != "token"]
+    return (parts.path or "/") + (f"?{urlencode(query)}" if query else "")
+
+
 def gate(access: Access, inner):
     """`process_request` that refuses a request without a valid token, else hands it to viser's own hook (which
-    serves the page and its assets, or lets a WebSocket upgrade through) and keeps a token given in the URL as a
-    cookie."""
+    serves the page and its assets, or lets a WebSocket upgrade through). A token given in a page's URL becomes a
+    cookie, and the browser is sent to the same address without it (303)."""
 
     def process_request(connection, request):
         token, in_url = presented_token(request)
@@ -279,10 +286,17 @@ def gate(access: Access, inner):
             if token is None:
                 return connection.respond(HTTPStatus.UNAUTHORIZED, REFUSED_TEXT)
             return connection.respond(HTTPStatus.FORBIDDEN, WRONG_TEXT)
+        cookie = f"{cookie_name(request)}={token}; Path=/; HttpOnly; SameSite=Strict"
+        if in_url and request.headers.get("Upgrade", "").lower() != "websocket":
+            # The page itself: keep the token as a cookie and send the browser to the same address without it, so
+            # the token leaves the address bar (and the history, and what a screen share shows).
+            response = connection.respond(HTTPStatus.SEE_OTHER, "")
+            response.headers["Location"] = without_token(request.path)
+            response.headers["Set-Cookie"] = cookie
+            return response
         response = inner(connection, request) if inner is not None else None
         if response is not None and in_url:
-            response.headers["Set-Cookie"] = (f"{cookie_name(request)}={token}; Path=/; HttpOnly; "
-                                              "SameSite=Strict")
+            response.headers["Set-Cookie"] = cookie
         return response
 
     return process_request

@@ -320,6 +320,15 @@ def test_key_to_next_frame_over_the_whole_queue(browser, server, review):
               f"max {max(lat):.3f} s; per press: {', '.join(f'{x:.2f}' for x in lat)}")
         assert statistics.median(lat) <= 0.5
         assert max(lat) <= 1.0
+        # the queue is done: no verdict buttons or finger boxes to press, Undo still there to take one back
+        for name in ("Accept (Y)", "Reject (N)", "Skip (K)"):
+            page.get_by_role("button", name=name).wait_for(state="hidden", timeout=10_000)
+        assert page.get_by_text("Reject fingers (1–5)").count() == 0 or not page.get_by_text(
+            "Reject fingers (1–5)").is_visible()
+        assert page.get_by_role("button", name="Undo (U)").is_visible()
+        page.get_by_role("button", name="Undo (U)").click()  # a frame again: the verdict controls come back
+        page.get_by_role("button", name="Accept (Y)").wait_for(state="visible", timeout=10_000)
+        assert candidate(page) != "none"
     finally:
         ctx.close()
 

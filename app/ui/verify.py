@@ -46,12 +46,12 @@ class VerifyView:
         gui = client.gui
         self.header = gui.add_markdown("Loading…")
         self.progress_md = gui.add_markdown("")
-        with gui.add_folder("Verdict"):
+        with gui.add_folder("Verdict") as self.verdict_folder:
             self.b_accept = gui.add_button("Accept (Y)", color="green", icon=viser.Icon.CHECK)
             self.b_reject = gui.add_button("Reject (N)", color="red", icon=viser.Icon.X)
             self.b_skip = gui.add_button("Skip (K)", icon=viser.Icon.PLAYER_SKIP_FORWARD)
             self.b_undo = gui.add_button("Undo (U)", icon=viser.Icon.ARROW_BACK_UP)
-        with gui.add_folder("Reject fingers (1–5)", expand_by_default=True):
+        with gui.add_folder("Reject fingers (1–5)", expand_by_default=True) as self.finger_folder:
             # The drawn skeleton's colours, tied to each finger's key and checkbox.
             self.legend = gui.add_html(finger_legend_html())
             self.fingers = [gui.add_checkbox(finger_label(i), False) for i in range(len(FINGER_NAMES))]
@@ -295,8 +295,23 @@ class VerifyView:
         self._show(fr, reclaimed=True, t_load=(t1 - t0) * 1e3)
         self.app.prefetch_after(fr.candidate.round_id, fr.candidate.id)
 
+    def _controls(self, frame: bool, undo: bool = True) -> None:
+        """The verdict buttons and finger boxes only while a frame is shown (Undo also after the queue is done,
+        to take the last verdict back; not once the round trains or is finished, when the store refuses it)."""
+        for h in (self.b_accept, self.b_reject, self.b_skip, self.finger_folder):
+            h.visible = frame
+        self.b_undo.visible = frame or undo
+
     def _claim_next(self) -> FrameData | None:
         """The next frame claimed for this reviewer, or None after showing why there is none."""
+        fr = self._claim_or_why()
+        if fr is None:
+            rnd = self.round
+            self._controls(False, undo=rnd is not None and rnd.status not in (RoundStatus.FINISHED,
+                                                                              RoundStatus.TRAINING))
+        return fr
+
+    def _claim_or_why(self) -> FrameData | None:
         self.round = rnd = self.app.current_round()
         if rnd is None:
             self.header.content = "**No round yet.** Run `mvboot round start` (or `mvboot demo`)."
@@ -321,6 +336,7 @@ class VerifyView:
 
     def _show(self, fr: FrameData, reclaimed: bool, t_load: float = 0.0) -> None:
         t0 = time.perf_counter()
+        self._controls(True)
         if self.show_dets.value:
             fr.detections = self.app.detections(fr, self.round.model_in_id if self.round else None)
         out = self.app.renderer.render(fr, detections=self.show_dets.value)

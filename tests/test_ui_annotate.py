@@ -344,3 +344,23 @@ def test_reference_hand_names_the_next_joint_and_the_hand():
     tx_right, tx_left = (int(h.split(thumb)[1].split("'")[0]) for h in (right, left))
     assert tx_right > x_right and tx_left < 120 - x_right + 1  # the thumb on the other side for a left hand
     assert "all set: Save" in reference_hand_svg("right", np.full(NUM_KEYPOINTS, PLACED, np.int8), None)
+
+
+def test_next_unlabelled_image_says_so_when_none_is_left(browser, server, extra_images):  # noqa: F811
+    ctx, page, ui = open_annotate(browser, server)
+    try:
+        ann = ui.annotate
+        store = ui.app.store
+        ids = list(extra_images.values())
+        kp = np.random.default_rng(0).uniform(10, 50, (len(ids), 21, 2))
+        store.add_labels(ids, kp, np.ones((len(ids), 21)), np.ones((len(ids), 21), bool), source="manual",
+                         created_by="test")
+        singles = next(o for o in ann.capture_dd.options if o.endswith(": singles"))
+        ann.capture_dd.value = singles
+        wait_status(page, f"{len(ids)} image(s) match")
+        before = ann.image_id
+        page.get_by_role("button", name="Next unlabelled image").click()
+        page.get_by_text("none is left to label").wait_for(timeout=10_000)
+        assert ann.image_id == before and before not in ids  # stayed on the image it had, not a labelled one
+    finally:
+        ctx.close()

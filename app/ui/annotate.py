@@ -125,8 +125,19 @@ class AnnotateView(JointEdits, MarkerDrawing):
             self.load(iid)
 
     def next_image(self) -> None:
+        """The first unlabelled image that matches; where every one is labelled, say so and stay on this image."""
         self._fill_images()
+        left = [k for k in self._options if not k.startswith("✓ ")]
+        if not left:
+            self._run(self._say, "Every image that matches is labelled: none is left to label (choose another "
+                                 "capture, or change the Find fields).")
+            return
+        self.image_dd.value = left[0]
         self.load_selected()
+
+    def _say(self, note: str) -> None:
+        with self.lock:
+            self.note = note
 
     def load(self, image_id: int) -> None:
         """Show image `image_id` (looked up in the store) and reset the clicks; the pointer goes to the wrist."""

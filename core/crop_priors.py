@@ -36,6 +36,18 @@ def upright_angle(direction: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(a) & (np.abs(d).sum(axis=-1) > 0), a, np.nan)
 
 
+def knuckle_direction(kp: np.ndarray) -> np.ndarray:
+    """Wrist → middle MCP `(..., 2)` of keypoints `(..., 21, 2)`; where the middle MCP is missing, wrist → the mean
+    of the finite MCPs; NaN where the wrist or every MCP is missing."""
+    kp = np.asarray(kp, np.float64)
+    mcp = kp[..., [5, 9, 13, 17], :]
+    ok = np.isfinite(mcp).all(axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(ok, mcp, 0.0).sum(axis=-2) / ok.sum(axis=-2)
+    target = np.where(np.isfinite(kp[..., 9, :]).all(-1, keepdims=True), kp[..., 9, :], mean)
+    return target - kp[..., 0, :]
+
+
 def _reliable(angles: np.ndarray, length_px: np.ndarray, hand_px: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(length_px) & (length_px >= MIN_DIRECTION_SHARE * hand_px)
@@ -64,12 +76,7 @@ def priors_from_hands(rig: Rig, hands3d: np.ndarray, hand_size: float, scale: fl
     side = metric_boxes(rig, np.where(n[:, None] > 0, mean3d, np.nan), hand_size, scale)[..., 2]  # (F, V)
     boxes = np.concatenate([centre, side[..., None]], axis=-1)
     boxes = np.where(np.isfinite(boxes).all(axis=-1, keepdims=True), boxes, np.nan)
-    mcp = uv[:, :, [5, 9, 13, 17]]
-    n_mcp = np.isfinite(mcp).all(axis=-1).sum(axis=2)[..., None]  # (F, V, 1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mcp_mean = np.where(np.isfinite(mcp), mcp, 0.0).sum(axis=2) / n_mcp
-    target = np.where(np.isfinite(uv[:, :, 9]).all(-1, keepdims=True), uv[:, :, 9], mcp_mean)
-    d = target - uv[:, :, 0]
+    d = knuckle_direction(uv)
     angles = _reliable(upright_angle(d), np.linalg.norm(d, axis=-1), side / scale)
     angles = np.where(np.isfinite(boxes).all(axis=-1), angles, np.nan)
     return boxes.reshape(F, V, 3), angles.reshape(F, V)

@@ -71,9 +71,6 @@ def image_problem(path: str | Path) -> tuple[str, str] | None:
         raw = read_image_file(path)
     except ImageFileError as exc:
         return exc.status, str(exc).removeprefix(f"{path}: ")
-    why = decodable(raw)
-    if why is not None:
-        return "corrupt", why
     if raw[:2] == b"\xff\xd8" or raw[:8] == b"\x89PNG\r\n\x1a\n":
         status, _, _, why = probe_image_bytes(raw)
         return None if status == "ok" else ("corrupt", str(why))

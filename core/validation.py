@@ -147,7 +147,8 @@ def compare(data: HeldOut, seed: int = 0, n_boot: int = BOOTSTRAP, metric: str =
         hb, ha = np.bincount(cl, sb[k], C), np.bincount(cl, sa[k], C)
         if C and tot.sum():
             pick = rng.integers(0, C, (n_boot, C))
-            counts = np.stack([np.bincount(row, minlength=C) for row in pick])  # (B, C) resampled multiplicities
+            counts = np.zeros((n_boot, C))  # (B, C): how often each cluster is drawn in each resample
+            np.add.at(counts, (np.arange(n_boot)[:, None], pick), 1.0)
             denom = counts @ tot
             with np.errstate(invalid="ignore", divide="ignore"):
                 diffs = (counts @ ha - counts @ hb) / denom

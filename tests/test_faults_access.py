@@ -24,6 +24,7 @@ import pytest
 
 from app.ui.access import Access
 from tests.browser import ARGS, CHROMIUM, open_page
+from tests.test_ui_token import capture_dir, review  # noqa: F401 - the review store fixtures
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = "shared-token-0123456789abcdef"
@@ -61,25 +62,8 @@ def request(port: int, host: str | None, origin: str | None = None, upgrade: boo
 
 
 # -- fixtures --------------------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def capture_dir(tmp_path_factory):
-    from app.ui.sample import make_capture
-
-    return make_capture(tmp_path_factory.mktemp("faults_access") / "cap", rig="dome10", frames=12, width=240,
-                        height=180)
-
-
 @pytest.fixture
-def review(tmp_path, capture_dir):
-    from app.ui.sample import build_review_store
-
-    info = build_review_store(tmp_path / "ui.db", capture_dir)
-    yield info
-    info["store"].close()
-
-
-@pytest.fixture
-def open_ui(review):
+def open_ui(review):  # noqa: F811
     """The loopback server as `mvboot serve` runs it by default: no token."""
     from app.ui.server import UIServer
 
@@ -157,7 +141,7 @@ def foreign():
 
 
 # -- 1. no Origin or Host check on the loopback server without a token ----------------------------------------------
-def test_a_page_from_another_origin_cannot_open_the_review(browser, open_ui, review, foreign):
+def test_a_page_from_another_origin_cannot_open_the_review(browser, open_ui, review, foreign):  # noqa: F811
     site = foreign(open_ui.server.get_port())
     ctx = browser.new_context()
     try:
@@ -192,7 +176,7 @@ def test_forged_host_and_origin_are_refused_in_one_line(open_ui):
 
 
 # -- 2. --require-token: the cookie travels to every port of the host -----------------------------------------------
-def test_the_token_cookie_does_not_let_another_port_in(browser, review, foreign):
+def test_the_token_cookie_does_not_let_another_port_in(browser, review, foreign):  # noqa: F811
     from app.ui.server import UIServer
 
     ui = UIServer(review["store"], "127.0.0.1", free_port(), access=Access({SHARED: None}), prefetch=0).start()
@@ -225,7 +209,7 @@ def test_job_summary_escapes_the_error_for_markdown_and_html():
     assert "&lt;iframe id=pwn srcdoc=pwned&gt;" in shown
 
 
-def test_a_failed_retrain_shows_its_error_as_text(browser, review, tmp_path):
+def test_a_failed_retrain_shows_its_error_as_text(browser, review, tmp_path):  # noqa: F811
     from app.loop.models_home import MODELS_DIR_KEY
     from app.ui.server import UIServer
     from db.models import Meta

@@ -5,6 +5,8 @@ the error."""
 
 from __future__ import annotations
 
+import html
+import re
 import threading
 import time
 import traceback
@@ -185,9 +187,6 @@ class JobRunner:
 def markdown_text(text: str) -> str:
     """Plain text for a markdown element: HTML escaped, and markdown's punctuation backslash-escaped, so names
     from the store are shown as they are and never become markup."""
-    import html
-    import re
-
     return re.sub(r"([\\`*_{}\[\]()#+!|<>~-])", r"\\\1", html.escape(str(text), quote=False))
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from core.crop import check_boxes, crop_images, crop_matrices, crop_to_image
+from core.crop_priors import knuckle_direction, upright_angle
 from core.detector.detector import _as_left
 from core.detector.graph_model import GraphModel, make_runner
 
@@ -69,11 +70,7 @@ class CropCounts:
 def upright_angles(kp: np.ndarray) -> np.ndarray:
     """Crop angles `(N,)` (degrees, for `crop_matrices`) that turn wrist → middle MCP of keypoints `(N, 21, 2)`
     upright; where either joint is missing, wrist → the mean of the finite MCPs, else 0."""
-    kp = np.asarray(kp, np.float64)
-    mcp = kp[:, [5, 9, 13, 17]]
-    target = np.where(np.isfinite(kp[:, 9]).all(-1, keepdims=True), kp[:, 9], np.nanmean(mcp, axis=1))
-    d = target - kp[:, 0]
-    a = np.degrees(np.arctan2(d[:, 0], -d[:, 1]))
+    a = upright_angle(knuckle_direction(kp))
     return np.where(np.isfinite(a), a, 0.0)
 
 

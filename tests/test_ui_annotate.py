@@ -281,7 +281,7 @@ def test_image_keeps_one_size_and_never_sits_under_the_panel(browser, server, ex
     ctx, page, ui = open_annotate(browser, server)
     try:
         ann = ui.annotate
-        boxes = {}
+        boxes, first = {}, ann.image_id
         for size, image_id in [((240, 180), ann.image_id), *extra_images.items()]:
             if image_id != ann.image_id:
                 load(page, ui, image_id)
@@ -299,7 +299,12 @@ def test_image_keeps_one_size_and_never_sits_under_the_panel(browser, server, ex
         ann.capture_dd.value = singles  # the images are found by capture too
         wait_status(page, f"{len(extra_images)} image(s) match")
         assert sorted(ann._options.values()) == sorted(extra_images.values())
-        same = [boxes[(240, 180)], boxes[(480, 360)]]  # one aspect, two resolutions: one on-screen box
+        # One aspect, two resolutions: one on-screen box. Both measured again back to back: the first reading comes
+        # right after the page opened, and the browser's framing can still move by a few pixels after it.
+        for size, image_id in (((240, 180), first), ((480, 360), extra_images[(480, 360)])):
+            load(page, ui, image_id)
+            boxes[size] = settled_image_box(page)
+        same = [boxes[(240, 180)], boxes[(480, 360)]]
         assert all(abs(same[0][k] - same[1][k]) <= 2 for k in ("x", "y", "width", "height")), same
         canvas = canvas_box(page)
         assert canvas["x"] + canvas["width"] <= panel_box(page)["x"] + 1  # Annotate: the panel is docked

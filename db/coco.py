@@ -14,15 +14,15 @@ from core.formats.atomic import write_bytes
 from core.formats.coco import CocoItem, read_coco, write_coco
 from core.skeleton import HANDS
 from db.panoptic import CaptureImportError, image_inside, probe_image
-from db.store import Store
+from db.store import ROUND_SOURCES, Store
 
 MAX_CROP_SIZE = 4096  # px: a crop side beyond this is a typo (100000 px would take 28 GiB per crop)
 
 
 def bootstrap_rounds(store: Store) -> list[int]:
-    """Round indices that have standing bootstrap labels."""
+    """Round indices that have standing labels of their own (bootstrap or corrected)."""
     return sorted({int(lb["round_index"]) for lb in store.status()["labels"]
-                   if lb["source"] == "bootstrap" and lb["round_index"] is not None and not lb["superseded"]})
+                   if lb["source"] in ROUND_SOURCES and lb["round_index"] is not None and not lb["superseded"]})
 
 
 def export_training_coco(store: Store, out_dir: str | Path, *, rounds: Sequence[int] | None = None,

@@ -30,12 +30,15 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 from db.arrays import NDArray
 
-SCHEMA_VERSION = 2  # meta.schema_version at the head revision (db/migrations); 2: a label names its round
+SCHEMA_VERSION = 3  # meta.schema_version at the head revision (db/migrations); 2: a label names its round;
+# 3: a reviewer's corrected hand (table correction)
 P = 21  # keypoints per hand
 
 DECISIONS = ("accept", "reject", "skip")
 UNDO = "undo"  # a verdict row that only withdraws the one it supersedes
-LABEL_SOURCES = ("manual", "bootstrap")
+LABEL_SOURCES = ("manual", "bootstrap", "corrected")
+ROUND_SOURCES = ("bootstrap", "corrected")  # labels a round makes: from its accepted hands, as triangulated or as
+# a reviewer corrected them (one standing label per image and hand across both)
 IMAGE_STATUSES = ("ok", "missing", "corrupt", "size_mismatch", "unchecked")
 
 
@@ -271,6 +274,23 @@ class Verdict(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 
+class Correction(Base):
+    """A reviewer's corrected 3D hand: the joints they clicked (view, joint, pixel) and the hand re-triangulated
+    with them (core.correction), stored with the accept verdict that takes it. The candidate's triangulation and the
+    detections it came from are left as they were: they are the correction's lineage."""
+
+    __tablename__ = "correction"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    verdict_id: Mapped[int] = mapped_column(ForeignKey("verdict.id"), unique=True)
+    triangulation_id: Mapped[int] = mapped_column(ForeignKey("triangulation.id"))  # the hand it corrects
+    points: Mapped[Any] = mapped_column(NDArray("<f8", (P, 3)))  # world units; NaN where not triangulated
+    inliers: Mapped[Any] = mapped_column(NDArray("|b1", (None, P)))  # (V, 21): clicked views are inliers
+    residuals: Mapped[Any] = mapped_column(NDArray("<f4", (None, P)))  # (V, 21) px against click or detection
+    reproj_error: Mapped[Any] = mapped_column(NDArray("<f4", (P,)))
+    clicks: Mapped[Any] = mapped_column(NDArray("<f4", (None, P, 2)))  # (V, 21, 2) px; NaN where not clicked
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
 class Label(Base):
     """Training keypoints of one hand in one image. Superseded labels stay, with `superseded = True`."""
 
@@ -283,8 +303,8 @@ class Label(Base):
     keypoints: Mapped[Any] = mapped_column(NDArray("<f4", (P, 2)))
     weight: Mapped[Any] = mapped_column(NDArray("<f4", (P,)))
     visible: Mapped[Any] = mapped_column(NDArray("|b1", (P,)))
-    source: Mapped[str] = mapped_column(String(16))  # 'manual' | 'bootstrap'
-    round_index: Mapped[int | None] = mapped_column(Integer)  # bootstrap round k
+    source: Mapped[str] = mapped_column(String(16))  # LABEL_SOURCES
+    round_index: Mapped[int | None] = mapped_column(Integer)  # the round k that made it (ROUND_SOURCES)
     triangulation_id: Mapped[int | None] = mapped_column(ForeignKey("triangulation.id"))
     verdict_id: Mapped[int | None] = mapped_column(ForeignKey("verdict.id"))
     created_by: Mapped[str | None] = mapped_column(String(200))

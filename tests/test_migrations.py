@@ -259,6 +259,7 @@ CREATE INDEX ix_label_image_id ON label (image_id);
 """
 V1_NAMES = ["meta", "capture", "model", "camera", "frame", "round", "image", "body3d", "hand3d", "triangulation",
             "detection", "candidate", "hand2d_gt", "verdict", "label"]
+ADDED_TABLES = ["correction"]  # created by revisions after version 1
 NOW = "2026-01-02 03:04:05.000000"
 
 
@@ -371,6 +372,8 @@ def test_a_store_of_an_older_release_upgrades_in_place_and_keeps_every_row(db_ur
     with Store(db_url, create=False) as store:
         assert store.schema_revision() == head_revision() and store.schema_version() == SCHEMA_VERSION
         after = table_rows(db_url)
+        added = {t: after.pop(t) for t in set(after) - set(before) - {"alembic_version"}}
+        assert added == {t: 0 for t in ADDED_TABLES}  # the tables later revisions create start empty
         assert after.pop("alembic_version") == 1 and after == before
         assert _label_rounds(db_url) == [None, 0, 1]
         assert store.training_labels(rounds=[0], manual=False).triangulation_ids.tolist() == [1]
@@ -432,7 +435,8 @@ def test_the_revisions_build_todays_tables(db_url):
     if fresh:
         with Store(fresh) as store:
             assert store.schema_revision() == head_revision()
-            assert set(inspect(store.engine).get_table_names()) == set(V1_NAMES) | {"alembic_version"}
+            assert set(inspect(store.engine).get_table_names()) == set(V1_NAMES) | set(ADDED_TABLES) | {
+                "alembic_version"}
         assert _schema_diff(fresh) == []
 
 

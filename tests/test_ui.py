@@ -484,7 +484,31 @@ def test_dashboard_flags_offset_camera(tmp_path, capture_dir):
     html = dashboard_html(App(info["store"]))
     assert "likely calibration fault" in html and "Section 5 prediction" in html
     table = html.split("id='mvb-camera-residuals'", 1)[1].split("</table>", 1)[0]
-    assert table.count("<tr") == len(cr["names"]) + 1 and "fault?" in table  # one row per camera, and a header
+    assert table.count("<tr") == len(cr["names"]) + 1 and "calibration?" in table  # one row per camera, a header
+    assert cr["consistency"][3] > 0.9 and cr["detector"] == []
+    info["store"].close()
+
+
+def test_dashboard_calls_a_camera_the_detector_is_bad_at_a_detector_residual_not_a_calibration_fault(
+        tmp_path, capture_dir):
+    """A view with large residuals in every direction (the detector is worse there; the calibration is exact) is
+    named a high detector residual, never a calibration fault."""
+    from app.ui.dashboard import camera_residuals, dashboard_html
+    from app.ui.state import App
+
+    info = build_review_store(tmp_path / "noisy.db", capture_dir, noisy_view=3, noisy_px=20.0)
+    cr = camera_residuals(info["store"], info["round_id"], info["capture_id"])
+    assert cr["detector"] == [cr["names"][3]] and cr["flagged"] == []
+    assert cr["consistency"][3] < 0.3
+    app = App(info["store"])
+    html = dashboard_html(app)
+    assert "likely calibration fault" not in html and "high detector residual" in html
+    # Section 5 beside it: the detector's PCK within the round's σ, measured on the round's own detections
+    from app.ui.dashboard import prediction
+
+    pred = prediction(app, info["store"].get_round(0), info["capture_id"])
+    assert pred["sigma"] == 4.0 and 0.5 < pred["pck_known"] < 0.99
+    assert f"measured PCK within σ {pred['pck_known']:.2f}" in html and "assumed" not in html
     info["store"].close()
 
 

@@ -369,3 +369,51 @@ def test_next_unlabelled_image_says_so_when_none_is_left(browser, server, extra_
         assert ann.image_id == before and before not in ids  # stayed on the image it had, not a labelled one
     finally:
         ctx.close()
+
+
+@pytest.fixture
+def t0_singles(review, tmp_path):
+    """T0 singles (import_singles: kind 'singles') with a left-hand image whose label is taken away (unlabelled)."""
+    import json
+
+    from core.synth.capture import write_singles
+    from db.singles import import_singles
+
+    folder = write_singles(tmp_path / "t0", count=4, seed=3, size=128)
+    doc = json.loads((folder / "labels.json").read_text())
+    doc["items"][1]["hand"] = "left"
+    (folder / "labels.json").write_text(json.dumps(doc))
+    store = review["store"]
+    import_singles(store, folder)
+    cap = next(c for c in store.captures() if c.kind == "singles")
+    images = store.images(capture_id=cap.id)
+    left = next(r for r in images if r.extra.get("hand") == "left")
+    store.retire_labels([lb.id for lb in store.labels_for_image(left.id)], "test: to be labelled again")
+    return {"capture": cap, "left": left.id}
+
+
+def test_annotate_opens_on_t0_and_takes_a_left_hand_singles_hand_and_save_replaces(browser, server,
+                                                                                  t0_singles):  # noqa: F811
+    """Annotate opens on T0's singles (not the multiview capture), on the unlabelled left-hand image with the Hand
+    list on 'left'; saving again with the other hand replaces the label (one standing label per single)."""
+    ctx, page, ui = open_annotate(browser, server)
+    try:
+        ann = ui.annotate
+        store = ui.app.store
+        assert ann.capture_dd.value == f"{t0_singles['capture'].id}: {t0_singles['capture'].name}"
+        assert ann.image_id == t0_singles["left"] and ann.hand_dd.value == "left"
+        page.wait_for_function("() => document.querySelector('#mvb-hand-ref')?.dataset.hand === 'left'",
+                               timeout=10_000)
+        for k in range(NUM_KEYPOINTS):
+            ann.place(20.0 + 3 * k, 30.0 + 2 * k)
+        first = ann.save()
+        standing = [lb for lb in store.labels_for_image(ann.image_id) if lb.source == "manual"]
+        assert [lb.id for lb in standing] == [first] and standing[0].hand == 1
+        ann.hand_dd.value = "right"
+        page.wait_for_function("() => document.querySelector('#mvb-hand-ref')?.dataset.hand === 'right'",
+                               timeout=10_000)
+        second = ann.save()
+        standing = [lb for lb in store.labels_for_image(ann.image_id) if lb.source == "manual"]
+        assert [lb.id for lb in standing] == [second] and standing[0].hand == 0
+    finally:
+        ctx.close()

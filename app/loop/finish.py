@@ -36,12 +36,12 @@ log = logging.getLogger("mvboot.loop")
 
 
 def build_labels(store: Store, round_index: int | None = None, created_by: str = "bootstrap") -> int:
-    """T_{i+1}: accepted 3D hands reprojected into every view where triangulated, in the image and not occluded
-    by the body; rejected fingers get weight 0. Each joint's visibility in each view comes from the hand itself
-    (core.visibility: rays against its finger, palm and forearm capsules); hidden joints keep their weight and are
-    stored as not visible. Stored with round_index i, the round that produced them (its triangulations and
-    verdicts). Labels whose verdict no longer stands are retired first (kept, flagged).
-    Idempotent. Returns the number of labels (images) written."""
+    """T_{i+1}: accepted 3D hands (as a reviewer corrected them, where they did: source 'corrected') reprojected
+    into every view where triangulated, in the image and not occluded by the body; rejected fingers get weight 0.
+    Each joint's visibility in each view comes from the hand itself (core.visibility: rays against its finger, palm
+    and forearm capsules); hidden joints keep their weight and are stored as not visible. Stored with round_index
+    i, the round that produced them (its triangulations and verdicts). Labels whose verdict no longer stands are
+    retired first (kept, flagged). Idempotent. Returns the number of labels (images) written."""
     rnd = open_round(store, round_index)
     accepted = store.effective_verdicts(rnd.id, decisions=["accept"])
     # A verdict changed since the labels were built (rejected, undone, re-judged): its labels leave training.
@@ -52,6 +52,7 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
         return 0
     tris = store.get_triangulations(rnd.id, ids=[v.triangulation_id for v in accepted if v.triangulation_id])
     by_id = {int(t): i for i, t in enumerate(tris.ids)}
+    fixes = store.corrections([v.verdict_id for v in accepted if v.corrected])
     params = BootstrapParams.from_dict(rnd.params)
     total = 0
     for cid in np.unique(tris.capture_ids):
@@ -64,26 +65,41 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
             continue
         sub = tris.rows([i for _, i in sel])  # in the order of `sel`
         rej = np.array([[name in (v.rejected_fingers or {}) for name in FINGER_NAMES] for v, _ in sel])
+        X, inliers, clicked = corrected_geometry(sub, [fixes.get(v.verdict_id) for v, _ in sel])
         body = bodies_on_grid(store, int(cid), sub.frame_ids)
         # The synthetic renderer draws the forearm but no torso or head: only its elbows take part there.
         torso = None if cap.kind == "synthetic" else body
-        X = sub.tri.points3d
         occ = occlusion_by_body(rig, X, torso, cap.metres_per_unit, params)
-        keep = finger_mask(rej) & supported_joints(sub.tri.inliers, params.min_label_inliers)
+        # a joint a reviewer clicked in two views is supported by them, whatever the detections said
+        keep = finger_mask(rej) & (supported_joints(inliers, params.min_label_inliers) | (clicked >= 2))
         hidden = self_occlusion(rig, X, elbows_from_body(body, sub.hands))
         kp, w, vis = reprojected_labels(rig, X, occ, keep, hidden)
         rows = grid_rows(grid, sub.frame_ids)
         img = grid.image_ids[rows]  # (n, V)
         use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)
-        fi, vi = np.nonzero(use)
-        if not len(fi):
-            continue
-        store.add_labels(img[fi, vi], kp[fi, vi], w[fi, vi], vis[fi, vi], source="bootstrap",
-                         round_index=rnd.index, triangulation_ids=sub.ids[fi].tolist(),
-                         verdict_ids=[sel[f][0].verdict_id for f in fi], created_by=created_by,
-                         hands=sub.hands[fi].tolist())
-        total += len(fi)
+        fixed = np.array([v.verdict_id in fixes for v, _ in sel])
+        for source, part in (("bootstrap", use & ~fixed[:, None]), ("corrected", use & fixed[:, None])):
+            fi, vi = np.nonzero(part)
+            if not len(fi):
+                continue
+            store.add_labels(img[fi, vi], kp[fi, vi], w[fi, vi], vis[fi, vi], source=source,
+                             round_index=rnd.index, triangulation_ids=sub.ids[fi].tolist(),
+                             verdict_ids=[sel[f][0].verdict_id for f in fi], created_by=created_by,
+                             hands=sub.hands[fi].tolist())
+            total += len(fi)
     return total
+
+
+def corrected_geometry(tris, fixes: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The accepted hands' points (N, 21, 3) and inliers (N, V, 21), with a reviewer's corrected hand in place of the
+    triangulation where `fixes[i]` (a StoredCorrection) is given, and how many views each joint was clicked in
+    (N, 21)."""
+    X, inliers = tris.tri.points3d.copy(), tris.tri.inliers.copy()
+    clicked = np.zeros(X.shape[:2], np.int64)
+    for i, fix in enumerate(fixes):
+        if fix is not None:
+            X[i], inliers[i], clicked[i] = fix.hand.points3d, fix.hand.inliers, fix.hand.click_views
+    return X, inliers, clicked
 
 
 def samples_from_labels(labels, occluded_weight: float = 1.0) -> list[Sample]:

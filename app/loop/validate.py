@@ -13,7 +13,7 @@ from core.params import BootstrapParams
 from core.progress import Progress
 from core.samples import Sample
 from core.validation import HeldOut, compare, holdout, leave_one_view_out, view_geometry
-from db.store import Store
+from db.store import ROUND_SOURCES, Store
 
 FRAME_SHARE = 0.15  # of the round's accepted frames, held out whole
 MIN_HELD_FRAMES = 6  # at least (where MIN_TRAIN_FRAMES stay to train on): core.validation.MIN_CLUSTERS
@@ -24,7 +24,7 @@ MIN_TRAIN_FRAMES = 3  # below this many accepted frames left to train on, nothin
 def held_out_labels(labels, seed: int, frame_share: float = FRAME_SHARE, t0_share: float = T0_SHARE) -> np.ndarray:
     """(N,) bool over `labels` (LabelArrays): every label of a held-out accepted frame (its triangulation: all its
     views, so nothing of a held-out frame trains), and held-out T0 images."""
-    boot = np.array([s == "bootstrap" for s in labels.sources], bool)
+    boot = np.array([s in ROUND_SOURCES for s in labels.sources], bool)
     out = np.zeros(len(labels.label_ids), bool)
     if boot.any():
         out[boot] = holdout(labels.triangulation_ids[boot], frame_share, seed, MIN_TRAIN_FRAMES, MIN_HELD_FRAMES)
@@ -37,7 +37,7 @@ def validate(store: Store, rnd, model_in, model_out, labels, held: np.ndarray, p
              progress: Progress | None = None) -> dict:
     """d_i against d_{i+1} on the held-out labels: core.validation.compare's report plus what it was measured on."""
     parts, frames, t0_images = [], 0, 0
-    boot = np.array([s == "bootstrap" for s in labels.sources], bool)
+    boot = np.array([s in ROUND_SOURCES for s in labels.sources], bool)
     tri_ids = np.unique(labels.triangulation_ids[held & boot])
     if len(tri_ids):
         tris = store.get_triangulations(rnd.id, ids=[int(t) for t in tri_ids])

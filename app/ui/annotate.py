@@ -25,7 +25,7 @@ from app.ui.annotate_markers import MarkerDrawing
 from app.ui.annotate_pointer_js import POINTER_SPACER_JS
 from app.ui.ordered_worker import OrderedWorker
 from app.ui.reference_hand import ABSENT, PLACED, UNSET, reference_hand_svg
-from core.skeleton import KEYPOINT_NAMES, NUM_KEYPOINTS
+from core.skeleton import HANDS, KEYPOINT_NAMES, NUM_KEYPOINTS
 
 
 class AnnotateView(JointEdits, MarkerDrawing):
@@ -52,7 +52,8 @@ class AnnotateView(JointEdits, MarkerDrawing):
         self.note = ""  # the outcome of the last save or load, shown under the status until the next change
         self._markers: dict[str, object] = {}  # the marker nodes of the shown image
         gui = client.gui
-        caps = list(app.store.captures())
+        # T0 is labelled on single images: their captures come first, so Annotate opens on T0
+        caps = sorted(app.store.captures(), key=lambda c: (c.kind != "singles", c.id))
         opts = [f"{c.id}: {c.name}" for c in caps] or ["(no capture)"]
         self.capture_dd = gui.add_dropdown("Capture", opts, initial_value=opts[0])
         self.frame_txt = gui.add_text("Find: frame", "", hint="a frame number (empty: all)")
@@ -135,6 +136,20 @@ class AnnotateView(JointEdits, MarkerDrawing):
         self.image_dd.value = left[0]
         self.load_selected()
 
+    def open_first(self) -> None:
+        """Entering Annotate with no image: the first capture (T0's singles first) with an unlabelled image, and
+        that image; where every image is labelled, the first capture, saying so."""
+        options = list(self.capture_dd.options)
+        for opt in options:
+            self.capture_dd.value = opt
+            self._fill_images()
+            if any(not k.startswith("✓ ") for k in self._options):
+                self.next_image()
+                return
+        if options:
+            self.capture_dd.value = options[0]
+        self.next_image()
+
     def _say(self, note: str) -> None:
         with self.lock:
             self.note = note
@@ -152,6 +167,9 @@ class AnnotateView(JointEdits, MarkerDrawing):
         with self.lock:
             self.note = ""
             self.image_id, self.image = image_id, im
+            hand = image_hand(rows[0].extra, self.app.store.labels_for_image(image_id))
+            if hand is not None and self.hand_dd.value != hand:
+                self.hand_dd.value = hand  # the image's own hand: a left-hand single is labelled as one
             self.points[:] = np.nan
             self.visible[:] = True
             self.state[:] = UNSET
@@ -288,7 +306,23 @@ class AnnotateView(JointEdits, MarkerDrawing):
             w = placed.astype(np.float32)  # a joint marked not visible (X): no position, weight 0
             kp = np.where(placed[:, None], self.points, np.nan).astype(np.float32)
             vis = (self.visible & placed)[None]
+            hand = HANDS.index(self.hand_dd.value)
             ids = self.app.store.add_labels([self.image_id], kp[None], w[None], vis, source="manual",
-                                            created_by=self.reviewer, hands=0 if self.hand_dd.value == "right" else 1)
+                                            created_by=self.reviewer, hands=hand)
+            # a single holds one hand: a label saved with the other hand replaces that one, never stands beside it
+            other = [lb.id for lb in self.app.store.labels_for_image(self.image_id)
+                     if lb.source == "manual" and lb.person == 0 and lb.hand != hand and lb.id != ids[0]]
+            if other and "hand" in (self.app.store.images(image_ids=[self.image_id])[0].extra or {}):
+                self.app.store.retire_labels(other, f"replaced by label {ids[0]} ({self.hand_dd.value} hand)")
             self.note = f"Saved label #{ids[0]} for image #{self.image_id}."
         return ids[0]
+
+
+def image_hand(extra: dict | None, labels) -> str | None:
+    """The hand an image shows: a single's own ('hand' in its metadata), else that of its standing manual label,
+    else None (keep the list as it is)."""
+    hand = (extra or {}).get("hand")
+    if hand in HANDS:
+        return hand
+    manual = [lb for lb in labels if lb.source == "manual"]
+    return HANDS[manual[-1].hand] if manual and 0 <= manual[-1].hand < len(HANDS) else None

@@ -1,7 +1,7 @@
-"""The Dashboard: rounds, label counts by source, PCK per round (a plot), mean residual per camera with a
-calibration-fault flag, the paper's Section 5 prediction for this rig and detector (core.theory.predict), and
-beside its FDR the rates the reviewers observed in the round (their verdicts are the only truth a real capture
-has)."""
+"""The Dashboard: rounds, label counts by source, PCK per round (a plot), median residual per camera with a
+calibration-fault flag (only where the residuals point one way) or a high-detector-residual note, the paper's
+Section 5 prediction for this rig and detector (core.theory.predict), and beside its FDR the rates the reviewers
+observed in the round (their verdicts are the only truth a real capture has)."""
 
 from __future__ import annotations
 
@@ -17,20 +17,66 @@ from app.ui.retrain import pck_of
 from core.reprojection import median_per_view
 
 _RED = "color:#ff6b6b;font-weight:bold"
-FAULT_FACTOR = 2.5  # a camera whose median residual is this many times the rig's median is flagged
+_AMBER = "color:#f0a020"
+FAULT_FACTOR = 2.5  # a camera whose median residual is this many times the rig's median stands out
+# Calibration evidence: a calibration error moves every joint of a view the same way (a hand is small in the
+# image), a detector's errors point every which way. A camera that stands out is called a calibration fault when
+# its mean residual vector is at least this share of its mean residual length, over at least MIN_EVIDENCE joints
+# in MIN_FRAMES frames; otherwise "high detector residual".
+CONSISTENCY = 0.6
+MIN_EVIDENCE, MIN_FRAMES = 30, 5
 
 
 def camera_residuals(store, round_id: int, capture_id: int) -> dict[str, Any]:
-    """Median residual (px) per camera over the round's triangulated keypoints, and the flagged cameras."""
+    """Per camera over the round's triangulated keypoints: the median residual (px); the consistency of the signed
+    residuals (|mean vector| / mean length, detections of the round's model against the reprojected points);
+    the cameras that stand out, split into `flagged` (calibration evidence) and `detector` (high detector
+    residual)."""
     tris = store.get_triangulations(round_id, capture_id=capture_id)
     if len(tris) == 0:
-        return {"names": [], "median": np.zeros(0), "flagged": []}
+        return {"names": [], "median": np.zeros(0), "flagged": [], "detector": []}
     med = median_per_view(tris.tri.residuals)  # (N, V, 21) -> (V,)
     names = store.rig(capture_id).names
     overall = float(np.nanmedian(med)) if np.isfinite(med).any() else float("nan")
-    flagged = [names[v] for v in range(len(med))
-               if np.isfinite(med[v]) and np.isfinite(overall) and med[v] > FAULT_FACTOR * overall and med[v] > 4.0]
-    return {"names": names, "median": med, "overall": overall, "flagged": flagged}
+    high = [v for v in range(len(med))
+            if np.isfinite(med[v]) and np.isfinite(overall) and med[v] > FAULT_FACTOR * overall and med[v] > 4.0]
+    consistency, evidence = signed_consistency(store, round_id, capture_id, tris)
+    calib = [v for v in high if evidence[v] and consistency[v] >= CONSISTENCY]
+    return {"names": names, "median": med, "overall": overall, "consistency": consistency,
+            "flagged": [names[v] for v in calib], "detector": [names[v] for v in high if v not in calib]}
+
+
+def signed_consistency(store, round_id: int, capture_id: int, tris) -> tuple[np.ndarray, np.ndarray]:
+    """(V,) |mean residual vector| / mean residual length of each camera (detection − reprojection over the
+    triangulated joints of the round's frames), and (V,) whether there is enough of it (MIN_EVIDENCE joints in
+    MIN_FRAMES frames)."""
+    rig = store.rig(capture_id)
+    V = len(rig)
+    rnd = store.get_round(id=round_id)
+    model = rnd.model_in_id if rnd is not None else None
+    d_all = np.zeros((0, V, tris.tri.points3d.shape[1], 2))
+    if model is not None:
+        parts = []
+        for hand in np.unique(tris.hands):
+            det = store.get_detections(capture_id, int(model), hand=int(hand))
+            row = {int(f): i for i, f in enumerate(det.frame_ids)}
+            sel = np.flatnonzero((tris.hands == hand) & np.isin(tris.frame_ids, det.frame_ids))
+            if not len(sel):
+                continue
+            obs = det.keypoints[[row[int(f)] for f in tris.frame_ids[sel]]].astype(np.float64)  # (n, V, 21, 2)
+            obs = np.where(det.found[[row[int(f)] for f in tris.frame_ids[sel]]][..., None, None], obs, np.nan)
+            parts.append(obs - rig.project(tris.tri.points3d[sel]))
+        if parts:
+            d_all = np.concatenate(parts)
+    ok = np.isfinite(d_all).all(axis=-1)  # (n, V, 21)
+    n = ok.sum(axis=(0, 2))
+    frames = ok.any(axis=2).sum(axis=0)
+    d = np.where(ok[..., None], d_all, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_vec = d.sum(axis=(0, 2)) / np.maximum(n, 1)[:, None]
+        mean_len = np.linalg.norm(d, axis=-1).sum(axis=(0, 2)) / np.maximum(n, 1)
+        consistency = np.where(mean_len > 0, np.linalg.norm(mean_vec, axis=-1) / mean_len, np.nan)
+    return consistency, (n >= MIN_EVIDENCE) & (frames >= MIN_FRAMES)
 
 
 def pck_plot_png(rows: list[tuple[int, float | None, float | None]]) -> bytes | None:
@@ -106,18 +152,29 @@ def dashboard_html(app) -> str:
             cr = camera_residuals(store, rnd.id, cid)
             if not cr["names"]:
                 continue
+            mark = {**{n: "high detector residual" for n in cr["detector"]}, **{n: "⚠ calibration?"
+                                                                               for n in cr["flagged"]}}
             rows_html = "".join(
-                f"<tr style='{_RED if n in cr['flagged'] else ''}'><td>{html.escape(str(n))}</td>"
+                f"<tr style='{_RED if n in cr['flagged'] else _AMBER if n in cr['detector'] else ''}'>"
+                f"<td>{html.escape(str(n))}</td>"
                 f"<td style='text-align:right'>{'–' if not np.isfinite(m) else f'{m:.1f}'}</td>"
-                f"<td>{'⚠ fault?' if n in cr['flagged'] else ''}</td></tr>"
-                for n, m in zip(cr["names"], cr["median"], strict=True))
+                f"<td style='text-align:right'>{'–' if not np.isfinite(c) else f'{c:.2f}'}</td>"
+                f"<td>{mark.get(n, '')}</td></tr>"
+                for n, m, c in zip(cr["names"], cr["median"], cr["consistency"], strict=True))
             parts.append(f"<b>Median residual per camera (px), round {rnd.index}, capture {cid}</b>"
                          "<table id='mvb-camera-residuals' style='font-size:11px'><tr><th>camera</th>"
-                         f"<th>median px</th><th></th></tr>{rows_html}</table>")
+                         f"<th>median px</th><th title='|mean residual vector| / mean residual: 1 when every "
+                         f"joint is off the same way'>same way</th><th></th></tr>{rows_html}</table>")
             if cr["flagged"]:
                 parts.append(f"<span id='mvb-calib-flag' style='color:#ff6b6b'>⚠ likely calibration fault: "
                              f"{html.escape(', '.join(cr['flagged']))} (residual > {FAULT_FACTOR}× the rig's median "
-                             f"{cr['overall']:.1f} px)</span><br>")
+                             f"{cr['overall']:.1f} px, every joint off the same way: consistency ≥ "
+                             f"{CONSISTENCY})</span><br>")
+            if cr["detector"]:
+                parts.append(f"<span id='mvb-detector-flag' style='{_AMBER}'>high detector residual: "
+                             f"{html.escape(', '.join(cr['detector']))} (residual > {FAULT_FACTOR}× the rig's median "
+                             f"{cr['overall']:.1f} px in no one direction, or too few joints to tell: the detector is "
+                             "worse there, not the calibration)</span><br>")
         pred = prediction(app, rnd, caps[0] if caps else None)
         parts.append(prediction_html(pred))
         parts.append(observed_html(rnd.index, observed_rates(store, rnd.id), pred))
@@ -126,30 +183,50 @@ def dashboard_html(app) -> str:
 
 
 def prediction(app, rnd, capture_id: int | None) -> dict | None:
-    """Section 5 for this round: {V, width, source, rows: [(PCK, {ft, tp_point, ..., fdr})], pck_known}."""
+    """Section 5 for this round: {V, width, sigma, source, rows: [(PCK, {ft, tp_point, ..., fdr})], pck_known}.
+    PCK is the detector's measured share of detections within the round's σ of its triangulated hands (every view
+    of the triangulated joints, confidence > 0), the width its median crop side on the capture; both from the
+    round's own detections, so they need no ground truth."""
     from core.theory import predict
 
     if capture_id is None:
         return None
     cap = app.capture(capture_id)
     V = len(cap.rig)
-    tris = app.store.get_triangulations(rnd.id, capture_id=capture_id, passed_only=True)
-    width = 368.0
-    if len(tris):
-        from app.ui.frames import crop_boxes
-
-        sides = []
-        for i in range(min(len(tris), 50)):
-            b = crop_boxes(cap.rig.project(tris.tri.points3d[i]), cap.sizes, scale=2.2 / 1.0)
-            sides += [s for s in b[:, 2] if np.isfinite(s)]
-        if sides:
-            width = float(np.median(sides))
-    prev = [r for r in app.store.rounds() if pck_of(r.metrics, "pck_after") is not None]
-    pck_known = pck_of(rnd.metrics, "pck_before") or (pck_of(prev[-1].metrics, "pck_after") if prev else None)
+    sigma = app.round_sigma(rnd.id)
+    pck_known, width = measured_detector(app.store, rnd, capture_id, cap.rig, sigma)
     pcks = [pck_known] if pck_known is not None else [0.3, 0.5, 0.7]
-    rows = [(p, predict(V, 3, p, sigma=4.0, width=width, keypoints=21).as_dict()) for p in pcks]
-    src = "the round's detector" if pck_known is not None else "assumed PCK values (no evaluation yet)"
-    return {"V": V, "width": width, "source": src, "rows": rows, "pck_known": pck_known}
+    w = width if width is not None else 368.0
+    rows = [(p, predict(V, 3, p, sigma=sigma, width=w, keypoints=21).as_dict()) for p in pcks]
+    src = ("PCK within σ measured on the round's detections against its triangulated hands" if pck_known is not None
+           else "assumed PCK values (no detections to measure)")
+    return {"V": V, "width": w, "sigma": sigma, "source": src, "rows": rows, "pck_known": pck_known}
+
+
+def measured_detector(store, rnd, capture_id: int, rig, sigma: float) -> tuple[float | None, float | None]:
+    """(share of the round model's detections within σ px of the reprojected triangulated joints, median crop side
+    px) on a capture; None where there is nothing to measure."""
+    if rnd.model_in_id is None:
+        return None, None
+    tris = store.get_triangulations(rnd.id, capture_id=capture_id)
+    hits = total = 0
+    widths: list[np.ndarray] = []
+    for hand in np.unique(tris.hands) if len(tris) else []:
+        det = store.get_detections(capture_id, int(rnd.model_in_id), hand=int(hand))
+        b = det.boxes[det.found]
+        widths.append((b[:, 2] - b[:, 0])[np.isfinite(b[:, 0])])
+        row = {int(f): i for i, f in enumerate(det.frame_ids)}
+        sel = np.flatnonzero((tris.hands == hand) & np.isin(tris.frame_ids, det.frame_ids))
+        if not len(sel):
+            continue
+        rows = [row[int(f)] for f in tris.frame_ids[sel]]
+        proj = rig.project(tris.tri.points3d[sel])  # (n, V, 21, 2)
+        seen = (det.confidence[rows] > 0) & det.found[rows][..., None] & np.isfinite(proj).all(axis=-1)
+        e = np.linalg.norm(det.keypoints[rows].astype(np.float64) - proj, axis=-1)
+        hits += int((seen & (e <= sigma)).sum())
+        total += int(seen.sum())
+    w = np.concatenate(widths) if widths else np.zeros(0)
+    return (hits / total if total else None), (float(np.median(w)) if len(w) else None)
 
 
 def prediction_html(pred: dict | None) -> str:
@@ -159,8 +236,9 @@ def prediction_html(pred: dict | None) -> str:
     head = "".join(f"<th>{k}</th>" for k in keys)
     rows = "".join("<tr>" + f"<td>{p:.2f}</td>" + "".join(f"<td>{v:.3g}</td>" for v in pr.values()) + "</tr>"
                    for p, pr in pred["rows"])
-    return (f"<b>Section 5 prediction</b> (V = {pred['V']}, n = 3, σ = 4 px, crop width {pred['width']:.0f} px, "
-            f"{pred['source']})<table style='width:100%;font-size:11px'><tr><th>PCK</th>{head}</tr>{rows}</table>")
+    return (f"<b>Section 5 prediction</b> (V = {pred['V']}, n = 3, σ = {pred['sigma']:g} px (the round's), crop "
+            f"width {pred['width']:.0f} px, {pred['source']})<table id='mvb-theory' style='width:100%;font-size:11px'>"
+            f"<tr><th>PCK</th>{head}</tr>{rows}</table>")
 
 
 def observed_rates(store, round_id: int) -> dict[str, int]:
@@ -187,7 +265,7 @@ def observed_html(round_index: int, obs: dict[str, int], pred: dict | None) -> s
     if pred is None:
         fdr = "–"
     elif pred["pck_known"] is not None:
-        fdr = f"{pred['rows'][0][1]['fdr']:.3g} (PCK {pred['pck_known']:.2f})"
+        fdr = f"{pred['rows'][0][1]['fdr']:.3g} (measured PCK within σ {pred['pck_known']:.2f})"
     else:
         fdr = " / ".join(f"{pr['fdr']:.3g}" for _, pr in pred["rows"]) + " (PCK " + " / ".join(
             f"{p:.1f}" for p, _ in pred["rows"]) + ", assumed)"

@@ -14,16 +14,17 @@ import html
 import threading
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from time import perf_counter
 
 import cv2
 import numpy as np
 
 from core.camera import Rig
+from core.correction import CorrectedHand
 from core.draw import draw_hand
 from core.reprojection import median_per_view
-from core.skeleton import FINGER_COLORS, FINGERS, keypoint_colors
+from core.skeleton import FINGER_COLORS, FINGERS, KEYPOINT_NAMES, keypoint_colors
 from db.store import CandidateInfo, StoredTriangulations
 
 TILE = 144
@@ -120,16 +121,31 @@ def to_tile(points: np.ndarray, M: np.ndarray) -> np.ndarray:
     return points @ M[:, :2].T + M[:, 2]
 
 
+def from_tile(points: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """The inverse of to_tile for an axis-aligned map (tile_affine's): tile pixels → image pixels."""
+    return (np.asarray(points, np.float64) - M[:, 2]) / np.diag(M[:, :2])
+
+
+def zoom_side(fr: FrameData, v: int) -> int:
+    """Side (px) of view v's enlarged image: its crop at native resolution, within ZOOM_MIN..ZOOM_MAX."""
+    return int(np.clip(round(float(fr.boxes[v, 2])), ZOOM_MIN, ZOOM_MAX))
+
+
+def zoom_affine(fr: FrameData, v: int) -> np.ndarray:
+    """(2, 3) image → enlarged-view pixel map of view v."""
+    return tile_affine(fr.boxes[v], zoom_side(fr, v))
+
+
 _KCOLS = [tuple(int(c) for c in col) for col in keypoint_colors()]
 
 
 ZOOM_LABEL = "Enlarged view"  # the Verify text field a click on a tile writes the view's index into
 
 
-def _set_field_js(value_js: str) -> str:
-    """Inline JS (for an onclick attribute): write `value_js` into the `ZOOM_LABEL` text field of viser's panel
-    and fire its input event, which reaches the server as the field's on_update."""
-    return ("const l=[...document.querySelectorAll('label')].find(e=>e.textContent.trim()==='" + ZOOM_LABEL + "');"
+def _set_field_js(value_js: str, label: str = ZOOM_LABEL) -> str:
+    """Inline JS (for an onclick attribute): write `value_js` into the text field `label` of viser's panel and fire
+    its input event, which reaches the server as the field's on_update."""
+    return ("const l=[...document.querySelectorAll('label')].find(e=>e.textContent.trim()==='" + label + "');"
             "let e=l;while(e&&!e.querySelector('input'))e=e.parentElement;if(!e)return;"
             "const i=e.querySelector('input');"
             "Object.getOwnPropertyDescriptor(HTMLInputElement.prototype,'value').set.call(i," + value_js + ");"
@@ -229,6 +245,27 @@ class FrameData:
     names: list[str]
     detections: np.ndarray | None = None  # (V, 21, 2)
     sigma: float = 4.0  # the round's inlier threshold (px), for colouring residuals
+    correction: CorrectedHand | None = None  # the hand as the reviewer corrected it (then drawn instead)
+    revision: int = 0  # how many corrections the drawing shows (a drawn grid is cached per revision)
+
+    def corrected(self, hand: CorrectedHand, rig: Rig, revision: int) -> FrameData:
+        """This frame showing a corrected hand: projections from its points, the crop boxes kept (tiles stay put)."""
+        return replace(self, correction=hand, proj=rig.project(hand.points3d), revision=int(revision))
+
+    @property
+    def points3d(self) -> np.ndarray:
+        """(21, 3) the hand shown: corrected, else as triangulated."""
+        return self.triangulation.tri.points3d[0] if self.correction is None else self.correction.points3d
+
+    @property
+    def inliers(self) -> np.ndarray:
+        """(V, 21) inlier views of each joint of the hand shown."""
+        return self.triangulation.tri.inliers[0] if self.correction is None else self.correction.inliers
+
+    @property
+    def residuals(self) -> np.ndarray:
+        """(V, 21) px of the hand shown against each view's detection (or the reviewer's click)."""
+        return self.triangulation.tri.residuals[0] if self.correction is None else self.correction.residuals
 
     @property
     def filters(self) -> dict:
@@ -248,24 +285,23 @@ class FrameData:
 
     @property
     def inlier_views(self) -> np.ndarray:
-        return self.triangulation.tri.inliers[0].any(axis=1)
+        return self.inliers.any(axis=1)
 
     @property
     def view_residual(self) -> np.ndarray:
         """(V,) median residual (px) over the view's triangulated keypoints with a detection; NaN where none."""
-        return median_per_view(self.triangulation.tri.residuals[0])
+        return median_per_view(self.residuals)
 
     @property
     def mean_error(self) -> float:
-        e = self.triangulation.tri.reproj_error[0]
+        e = (self.triangulation.tri.reproj_error[0] if self.correction is None else self.correction.reproj_error)
         e = e[np.isfinite(e)]
         return float(e.mean()) if len(e) else float("nan")
 
     @property
     def mean_inliers(self) -> float:
-        tri = self.triangulation.tri
-        valid = tri.valid[0]
-        return float(tri.inliers[0][:, valid].sum(0).mean()) if valid.any() else 0.0
+        valid = np.all(np.isfinite(self.points3d), axis=-1)
+        return float(self.inliers[:, valid].sum(0).mean()) if valid.any() else 0.0
 
 
 def load_frame(store, cand: CandidateInfo, cap: CaptureInfo, sigma: float = 4.0) -> FrameData:
@@ -334,7 +370,7 @@ class FrameRenderer:
     def has(self, triangulation_id: int) -> bool:
         """Whether this triangulation's grid (without detections) is drawn or being drawn."""
         with self._lock:
-            return (int(triangulation_id), False) in self._rendered or int(triangulation_id) in self._pending
+            return (int(triangulation_id), False, 0) in self._rendered or int(triangulation_id) in self._pending
 
     def prefetch(self, frames: list[FrameData]) -> None:
         """Decode, crop, draw and encode these frames in the background (the next candidates of the queue), so the
@@ -347,17 +383,17 @@ class FrameRenderer:
         """The frame's tiles and HTML grid; cached by (triangulation, detections shown). A grid another thread is
         drawing right now (the prefetch) is waited for, not drawn a second time (two renders would share the
         two cores)."""
-        key = (fr.candidate.triangulation_id, bool(detections and fr.detections is not None))
+        key = (fr.candidate.triangulation_id, bool(detections and fr.detections is not None), fr.revision)
         while True:
             with self._lock:
                 got = self._rendered.get(key)
                 if got is not None:
                     self._rendered.move_to_end(key)
                     return RenderedFrame(got.html, got.tiles, {"cached": 1.0, "total_ms": 0.0})
-                busy = self._pending.get(fr.candidate.triangulation_id) if not key[1] else None
+                busy = self._pending.get(fr.candidate.triangulation_id) if not (key[1] or key[2]) else None
                 if busy is None:
                     mine = threading.Event()
-                    if not key[1]:
+                    if not (key[1] or key[2]):
                         self._pending[fr.candidate.triangulation_id] = mine
                     break
             if not busy.wait(timeout=10.0):
@@ -377,22 +413,32 @@ class FrameRenderer:
                         del self._pending[fr.candidate.triangulation_id]
                 mine.set()
 
-    def render_zoom(self, fr: FrameData, v: int, *, detections: bool = False) -> bytes | None:
+    def render_zoom(self, fr: FrameData, v: int, *, detections: bool = False, joint: int | None = None
+                    ) -> bytes | None:
         """View `v` enlarged: its crop from the full-resolution image (at native scale, within ZOOM_MIN..ZOOM_MAX
-        px), with thicker bones, outlined joint markers and, if asked, the raw detections. JPEG, or None."""
+        px), with thicker bones, outlined joint markers and, if asked, the raw detections; the joint being
+        corrected ringed in white and the reviewer's clicks as white crosses. JPEG, or None."""
         if not np.isfinite(fr.boxes[v, 0]):
             return None
         im = self.images.get(fr.paths[v], 1)
         if im is None:
             return None
-        size = int(np.clip(round(float(fr.boxes[v, 2])), ZOOM_MIN, ZOOM_MAX))
-        M = tile_affine(fr.boxes[v], size)
+        M = zoom_affine(fr, v)
+        size = zoom_side(fr, v)
         out = cv2.warpAffine(im, M, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                              borderValue=BACKGROUND)
         if detections and fr.detections is not None:
             draw_detections(out, to_tile(fr.detections[v].astype(np.float64), M), size=max(7, size // 60))
         draw_skeleton(out, to_tile(fr.proj[v], M), thickness=max(2, size // 240), radius=max(3, size // 120),
                       outline=True)
+        if fr.correction is not None:
+            clicked = np.flatnonzero(np.isfinite(fr.correction.clicks[v, :, 0]))
+            for x, y in to_tile(fr.correction.clicks[v, clicked], M):
+                cv2.drawMarker(out, (int(round(x)), int(round(y))), (255, 255, 255), cv2.MARKER_CROSS,
+                               max(9, size // 40), 2)
+        if joint is not None and np.isfinite(fr.proj[v, joint]).all():
+            x, y = to_tile(fr.proj[v, joint][None], M)[0]
+            cv2.circle(out, (int(round(x)), int(round(y))), max(8, size // 45), (255, 255, 255), 2, cv2.LINE_AA)
         return encode_jpeg(out, 90)
 
     def _render(self, fr: FrameData, *, detections: bool = False, columns: int | None = None) -> RenderedFrame:
@@ -401,7 +447,7 @@ class FrameRenderer:
         t1 = perf_counter()
         inl = fr.inlier_views
         res = fr.view_residual
-        n_inl = fr.triangulation.tri.inliers[0].sum(axis=1)
+        n_inl = fr.inliers.sum(axis=1)
         res_cls = residual_class(res, fr.sigma)
         tiles: list[bytes | None] = []
         for v in range(fr.views):
@@ -448,22 +494,48 @@ class FrameRenderer:
                                            "html_ms": (t3 - t2) * 1e3, "total_ms": (t3 - t0) * 1e3})
 
 
-def zoom_html(fr: FrameData, v: int, jpeg: bytes | None) -> str:
-    """The enlarged view `v` of a frame: a caption (name, residual coloured against σ, inliers) over the image;
-    a click on it closes it."""
+CORRECTION_LABEL = "Correction click"  # the Verify text field a click on the enlarged view writes into
+
+
+def _correction_onclick() -> str:
+    """Inline JS for the enlarged image: while a joint is picked for correction (data-joint on #mvb-zoom), the
+    click's pixel in the enlarged image goes to the CORRECTION_LABEL field as 'candidate:view:x:y:time'; else the
+    click closes the view."""
+    return ("(function(ev){const z=document.getElementById('mvb-zoom');if(!z)return;"
+            "if(z.dataset.joint===''){" + _set_field_js("''") + "return;}"
+            "const r=ev.target.getBoundingClientRect();const im=ev.target;"
+            "const x=(ev.clientX-r.left)*im.naturalWidth/r.width-0.5;"
+            "const y=(ev.clientY-r.top)*im.naturalHeight/r.height-0.5;"
+            "const v=[z.dataset.candidate,z.dataset.view,x.toFixed(2),y.toFixed(2),Date.now()].join(':');"
+            + _set_field_js("v", CORRECTION_LABEL) + "})(event)")
+
+
+_CORRECTION_ONCLICK = _correction_onclick()
+_SHOW_ONLOAD = "this.scrollIntoView({block:'nearest'})"  # an enlarged view opened from a tile low in the grid
+
+
+def zoom_html(fr: FrameData, v: int, jpeg: bytes | None, joint: int | None = None) -> str:
+    """The enlarged view `v` of a frame: a caption (name, residual coloured against σ, inliers) over the image. A
+    click on the caption closes it; a click on the image places `joint` there (a correction), or closes it when no
+    joint is picked."""
     name = html.escape(fr.names[v])
     res = fr.view_residual[v]
     cls = residual_class(np.array([res]), fr.sigma)[0]
     r = "–" if not np.isfinite(res) else f"{res:.1f} px"
-    head = (f'<div style="font:12px monospace;color:#ddd;padding:2px 4px">view {v}: {name} · residual '
+    what = (f"click the image where <b>{html.escape(KEYPOINT_NAMES[joint])}</b> is (J / Shift+J: next / previous "
+            "joint, V: next view)" if joint is not None else "click the image or V to go on; J to correct a joint")
+    head = (f'<div class="mvb-zoom-caption" onclick="{_UNZOOM_ONCLICK}" style="font:12px monospace;color:#ddd;'
+            f'padding:2px 4px;cursor:zoom-out">view {v}: {name} · residual '
             f'<span style="color:{RESIDUAL_CSS[cls]}">{r}</span> (σ = {fr.sigma:g} px) · '
-            f'{int(fr.triangulation.tri.inliers[0, v].sum())} inlier keypoints · click the image or V to go on</div>')
+            f'{int(fr.inliers[v].sum())} inlier keypoints · {what}</div>')
+    cursor = "crosshair" if joint is not None else "zoom-out"
     img = ('<div style="color:#888;padding:8px">no image for this view</div>' if jpeg is None else
            f'<img src="data:image/jpeg;base64,{base64.b64encode(jpeg).decode("ascii")}" '
-           f'style="display:block;max-width:100%;max-height:60vh;margin:auto;cursor:zoom-out" alt="{name}">')
+           f'onclick="{_CORRECTION_ONCLICK}" onload="{_SHOW_ONLOAD}" style="display:block;max-width:100%;'
+           f'max-height:60vh;margin:auto;cursor:{cursor}" alt="{name}">')
     return (f'<div id="mvb-zoom" data-candidate="{fr.candidate.id}" data-view="{v}" data-residual="{cls}" '
-            f'onclick="{_UNZOOM_ONCLICK}" style="border:2px solid {RESIDUAL_CSS[cls]};background:#111;'
-            f'margin-bottom:4px">{head}{img}</div>')
+            f'data-joint="{"" if joint is None else int(joint)}" data-revision="{fr.revision}" '
+            f'style="border:2px solid {RESIDUAL_CSS[cls]};background:#111;margin-bottom:4px">{head}{img}</div>')
 
 
 def naive_render(fr: FrameData, tile: int = TILE) -> list[bytes]:

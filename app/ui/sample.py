@@ -28,10 +28,12 @@ def make_capture(out: str | Path, *, rig: str = "dome10", frames: int = 12, widt
 
 def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: float = 1.5, outlier_rate: float = 0.05,
                        window: int = 1, n_best: int | None = None, seed: int = 0,
-                       offset_view: int | None = None, offset_px: float = 15.0) -> dict:
+                       offset_view: int | None = None, offset_px: float = 15.0, noisy_view: int | None = None,
+                       noisy_px: float = 20.0) -> dict:
     """Import `capture_dir` into the store at `db` and queue round 0 from noisy ground truth. Idempotent.
 
-    offset_view: shift that view's detections by `offset_px` (a systematic offset, like a calibration fault).
+    offset_view: shift that view's detections by `offset_px` (a systematic offset, like a calibration fault);
+    noisy_view: add `noisy_px` of Gaussian noise to that view's detections (a view the detector is bad at).
     Returns {"store": Store, "capture_id", "round_id", "model_id", "candidates": [ids]}."""
     from app.loop.start import start_round
     from db.panoptic import import_panoptic
@@ -43,7 +45,7 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
     rnd = store.get_round(0)
     if rnd is None or not store.candidates(rnd.id):
         fake_detections(store, cid, model.id, noise_px=noise_px, outlier_rate=outlier_rate, seed=seed,
-                        offset_view=offset_view, offset_px=offset_px)
+                        offset_view=offset_view, offset_px=offset_px, noisy_view=noisy_view, noisy_px=noisy_px)
         frames = len(store.image_grid(cid).frame_ids)
         rnd = start_round(store, round_index=0, model=model.id, capture_ids=[cid],
                           params={"window": window, "n_best": n_best if n_best is not None else frames,
@@ -53,7 +55,8 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
 
 
 def fake_detections(store: Store, cid: int, model_id: int, *, noise_px: float = 1.5, outlier_rate: float = 0.05,
-                    seed: int = 0, offset_view: int | None = None, offset_px: float = 15.0) -> int:
+                    seed: int = 0, offset_view: int | None = None, offset_px: float = 15.0,
+                    noisy_view: int | None = None, noisy_px: float = 20.0) -> int:
     """Store 'detections' for `model_id` on every image of capture `cid`: the right hand's 2D ground truth + Gaussian
     noise, a share of gross outliers, lower confidence on hidden joints. Returns the number of detections stored."""
     gt = store.get_gt_hands2d(cid)
@@ -66,6 +69,8 @@ def fake_detections(store: Store, cid: int, model_id: int, *, noise_px: float = 
     noisy[bad] += rng.normal(0, 40, (int(bad.sum()), 2))
     if offset_view is not None:
         noisy[:, offset_view] += offset_px / np.sqrt(2)
+    if noisy_view is not None:
+        noisy[:, noisy_view] += rng.normal(0, noisy_px, noisy[:, noisy_view].shape)
     conf = np.where(np.isfinite(noisy[..., 0]), rng.uniform(0.5, 0.95, (F, V, 21)), 0.0)
     conf = np.where(gt["visible"][:, :, 0], conf, conf * 0.3)
     # Every readable image gets a row (NaN and confidence 0 where the hand is not in it), as a detector's run leaves

@@ -1,6 +1,7 @@
 """The viser server: one App (shared state) and, per browser, its own GUI and scene (Verify, Annotate, Dashboard,
 Retrain). Hotkeys are per-client commands (gui.add_command): Y accept, N reject, K skip, U undo, 1–5 finger
-rejects, R raw detections, V enlarge the next view; in Annotate O (next click occluded), X (joint absent),
+rejects, R raw detections, V enlarge the next view, Z enlarge the worst view, J / Shift+J the next / previous joint
+to correct (then a click on the enlarged view places it); in Annotate O (next click occluded), X (joint absent),
 U (undo click). W A S D Q E and the arrows are left to viser's camera."""
 
 from __future__ import annotations
@@ -134,6 +135,8 @@ class ClientUI:
              if self.mode == "Annotate" else None),
             ("Raw detections", "R", lambda: self.verify.toggle_detections() if self.mode == "Verify" else None),
             ("Enlarge next view", "V", lambda: self.verify.next_zoom() if self.mode == "Verify" else None),
+            ("Enlarge the worst view", "Z", lambda: self.verify.enlarge_worst() if self.mode == "Verify" else None),
+            ("Correct the next joint", "J", lambda: self.verify.next_joint(1) if self.mode == "Verify" else None),
             ("Next click occluded", "O", lambda: self.annotate.mark_occluded() if self.mode == "Annotate" else None),
             ("Joint absent", "X", lambda: self.annotate.mark_absent() if self.mode == "Annotate" else None),
         ]
@@ -143,9 +146,12 @@ class ClientUI:
             # Keys act only in the mode they belong to: 1-5 in Annotate must not tick Verify's finger boxes.
             table.append((f"Toggle {name} reject", str(i + 1),
                           lambda i=i: self.verify.toggle_finger(i) if self.mode == "Verify" else None))
+        table.append(("Correct the previous joint", ("J", "shift"),
+                      lambda: self.verify.next_joint(-1) if self.mode == "Verify" else None))
         self.commands = []
         for label, key, fn in table:
-            cmd = gui.add_command(label, hotkey=key)
+            key, modifier = key if isinstance(key, tuple) else (key, None)
+            cmd = gui.add_command(label, hotkey=key, modifier=modifier)
             cmd.on_trigger(lambda _ev, fn=fn: self._safe(fn))
             self.commands.append(cmd)
 
@@ -169,7 +175,7 @@ class ClientUI:
             self.verify._camera_set = False
             self.verify.redraw()
         elif mode == "Annotate" and self.annotate.image is None:
-            self.annotate.next_image()
+            self.annotate.open_first()
 
     def refresh_dashboard(self) -> None:
         self._safe(lambda: setattr(self.dash, "content", dashboard_html(self.app)))

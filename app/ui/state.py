@@ -49,7 +49,7 @@ class App:
         self.renderer = FrameRenderer(self.images)
         self.jobs = JobRunner(store, finish_kwargs=finish_kwargs, start_kwargs=start_kwargs)
         self._caps: dict[int, CaptureInfo] = {}
-        self._dets: dict[tuple[int, int, int], tuple[dict[int, int], np.ndarray]] = {}
+        self._dets: dict[tuple[int, int, int], tuple[dict[int, int], np.ndarray, np.ndarray]] = {}
         self._sessions: dict[str, ReviewerSession] = {}
         self._sigma: dict[int, float] = {}  # round id -> its inlier threshold
         self._lock = threading.RLock()
@@ -90,6 +90,12 @@ class App:
 
     def detections(self, fr: FrameData, model_id: int | None) -> np.ndarray | None:
         """Raw detections (V, 21, 2) of the round's input model for this frame (the capture's loaded once)."""
+        got = self.detections_and_confidence(fr, model_id)
+        return None if got is None else got[0]
+
+    def detections_and_confidence(self, fr: FrameData, model_id: int | None
+                                  ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Detections (V, 21, 2) and confidences (V, 21) of `model_id` for this frame; None where it has none."""
         if model_id is None:
             return None
         c = fr.candidate
@@ -99,11 +105,12 @@ class App:
         if got is None:
             det = self.store.get_detections(c.capture_id, int(model_id), hand=int(c.hand))
             kp = np.where(det.found[..., None, None], det.keypoints, np.nan)
-            got = ({int(f): i for i, f in enumerate(det.frame_ids)}, kp)
+            conf = np.where(det.found[..., None], det.confidence, 0.0)
+            got = ({int(f): i for i, f in enumerate(det.frame_ids)}, kp, conf)
             with self._lock:
                 self._dets[key] = got
         row = got[0].get(int(c.frame_id))
-        return None if row is None else got[1][row]
+        return None if row is None else (got[1][row], got[2][row])
 
     def prefetch_after(self, round_id: int, current_id: int | None) -> None:
         """Decode and crop the next few open candidates nobody holds (what this reviewer will likely get next),

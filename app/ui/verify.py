@@ -18,8 +18,17 @@ import numpy as np
 import viser
 import viser.transforms as tf
 
-from app.ui.frames import ZOOM_LABEL, FrameData, zoom_html
-from core.skeleton import BONES, FINGER_COLORS, FINGER_NAMES, FINGERS, bone_colors, keypoint_colors
+from app.ui.corrections import NO_JOINT, CorrectionEdits
+from app.ui.frames import CORRECTION_LABEL, ZOOM_LABEL, FrameData, zoom_html
+from core.skeleton import (
+    BONES,
+    FINGER_COLORS,
+    FINGER_NAMES,
+    FINGERS,
+    KEYPOINT_NAMES,
+    bone_colors,
+    keypoint_colors,
+)
 from db.models import RoundStatus
 from db.store import LeaseError, StaleVerdictError, StoreError
 
@@ -30,7 +39,7 @@ def _fmt(x: float, nd: int = 1) -> str:
     return "–" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
 
 
-class VerifyView:
+class VerifyView(CorrectionEdits):
     def __init__(self, app, client: viser.ClientHandle, reviewer: str):
         self.app = app
         self.client = client
@@ -57,6 +66,12 @@ class VerifyView:
             self.fingers = [gui.add_checkbox(finger_label(i), False) for i in range(len(FINGER_NAMES))]
             self.premarked_html = gui.add_html("")
             self.reason = gui.add_text("Reason", "")
+        with gui.add_folder("Correct joints (J)", expand_by_default=True) as self.correct_folder:
+            self.joint_dd = gui.add_dropdown("Joint to correct", [NO_JOINT, *KEYPOINT_NAMES], initial_value=NO_JOINT)
+            self.correction_field = gui.add_text(CORRECTION_LABEL, "", hint="written by a click on the enlarged "
+                                                 "view: the picked joint is there")
+            self.correction_md = gui.add_markdown("")
+            self.b_clear = gui.add_button("Clear corrections", icon=viser.Icon.ERASER)
         self.show_dets = gui.add_checkbox("Raw detections (R)", False)
         self.zoom_field = gui.add_text(ZOOM_LABEL, "", hint="a view's index or camera name: that view at full "
                                        "resolution (click a tile, or V for the next view)")
@@ -67,7 +82,13 @@ class VerifyView:
         self.b_undo.on_click(lambda _: self.undo())
         self.show_dets.on_update(lambda _: self.redraw())
         self.zoom_field.on_update(lambda _: self._zoom_from_field())
+        self.joint_dd.on_update(lambda _: self._joint_from_dropdown())
+        self.correction_field.on_update(lambda _: self._correction_from_field())
+        self.b_clear.on_click(lambda _: self.clear_corrections())
         self.zoom_view: int | None = None
+        self.joint: int | None = None  # the joint a click on the enlarged view places
+        self.clicks: np.ndarray | None = None  # (V, 21, 2) the reviewer's clicks on the shown frame, NaN elsewhere
+        self.n_clicks = 0
         self.premarked: dict[str, str] = {}  # the shown frame's fingers flagged by the checks: {name: reason}
 
         self.panel = gui.add_panel()
@@ -108,9 +129,11 @@ class VerifyView:
             if decision == "reject" and rejected:
                 rejected = {}  # the whole hand is rejected anyway
             secs = time.time() - self.session.shown_at
+            fix = fr.correction if decision == "accept" and fr.correction is not None else None
             try:
                 self.app.store.add_verdict(c.id, self.reviewer, decision, rejected_fingers=rejected or None,
-                                           reason=self.reason.value or None, seconds=secs, based_on=c.verdict_id)
+                                           reason=self.reason.value or None, seconds=secs, based_on=c.verdict_id,
+                                           correction=fix if fix is not None and fix.changed.any() else None)
             except (StaleVerdictError, LeaseError):
                 self.client.add_notification("Verdict not stored", f"frame {c.frame_number} {self._why_gone(fr)}; "
                                              "your verdict was not stored. Showing the next frame.",
@@ -228,8 +251,8 @@ class VerifyView:
             if self.zoom_field.value:
                 self.zoom_field.value = ""
             return
-        jpeg = self.app.renderer.render_zoom(fr, v, detections=self.show_dets.value)
-        self.zoom.content = zoom_html(fr, v, jpeg)
+        jpeg = self.app.renderer.render_zoom(fr, v, detections=self.show_dets.value, joint=self.joint)
+        self.zoom.content = zoom_html(fr, v, jpeg, joint=self.joint)
         if self.zoom_field.value != str(v):
             self.zoom_field.value = str(v)
 
@@ -288,7 +311,10 @@ class VerifyView:
         if fr is None or shown is None or not _same_state(fr, shown):
             self._set_fingers_for(fr)  # a new frame (or a new state of it): the checks' marks, no enlarged view
             self.zoom_view = None
+            self._reset_corrections(fr)
             self._show_zoom()
+        elif shown.correction is not None:
+            fr = fr.corrected(shown.correction, self.app.capture(fr.candidate.capture_id).rig, shown.revision)
         if fr is None:
             self.frame = None
             return
@@ -298,7 +324,7 @@ class VerifyView:
     def _controls(self, frame: bool, undo: bool = True) -> None:
         """The verdict buttons and finger boxes only while a frame is shown (Undo also after the queue is done,
         to take the last verdict back; not once the round trains or is finished, when the store refuses it)."""
-        for h in (self.b_accept, self.b_reject, self.b_skip, self.finger_folder):
+        for h in (self.b_accept, self.b_reject, self.b_skip, self.finger_folder, self.correct_folder):
             h.visible = frame
         self.b_undo.visible = frame or undo
 
@@ -352,7 +378,7 @@ class VerifyView:
             self._update_scene(fr)
             failed = [f"{k}: {v.get('reason')}" for k, v in fr.filters.items()
                       if isinstance(v, dict) and not v.get("ok", True)]
-            missing = untriangulated_fingers(fr.triangulation.tri.points3d[0])
+            missing = untriangulated_fingers(fr.points3d)
             self.info_md.content = (("Filters: all passed" if not failed else "Filters failed: " + "; ".join(failed))
                                     + ("  \n**Not triangulated:** " + ", ".join(missing) if missing else ""))
             self._progress(self.round)
@@ -401,7 +427,7 @@ class VerifyView:
             col = (40, 200, 70) if inl[v] else (150, 150, 150)
             if tuple(h.color) != col:
                 h.color = col
-        pts = fr.triangulation.tri.points3d[0]
+        pts = fr.points3d
         ok = np.all(np.isfinite(pts), axis=1)
         segs = [(a, b) for a, b in BONES if ok[a] and ok[b]]
         bcol = bone_colors()
@@ -463,3 +489,4 @@ def untriangulated_fingers(points: np.ndarray) -> list[str]:
     bad = ~np.isfinite(np.asarray(points, np.float64)).all(axis=-1)
     return [f"{name} ({int(bad[list(chain)].sum())} of {len(chain)} joints)"
             for name, chain in zip(FINGER_NAMES, FINGERS, strict=True) if bad[list(chain)].any()]
+

@@ -33,6 +33,7 @@ from db.engine import (
     database_url,
     resolve_url,
 )
+from db.models import ROUND_SOURCES
 from db.store.captures import CapturesArea
 from db.store.detections import DetectionsArea
 from db.store.labels import LabelsArea
@@ -43,6 +44,7 @@ from db.store.records import (
     ImageGrid,
     ImageRow,
     LabelArrays,
+    StoredCorrection,
     StoredTriangulations,
 )
 from db.store.review import LEASE_SECONDS, ReviewArea
@@ -56,7 +58,7 @@ class Store(TruthArea, DetectionsArea, CapturesArea, RoundsArea, ReviewArea, Lab
 
 
 __all__ = [
-    "DEFAULT_DB", "ENV_VAR", "LEASE_SECONDS", "CandidateInfo", "DetectionArrays", "EffectiveVerdict", "ImageGrid",
-    "ImageRow", "LabelArrays", "LeaseError", "SchemaVersionError", "StaleVerdictError", "Store", "StoreError",
-    "StoredTriangulations", "database_url", "resolve_url",
+    "DEFAULT_DB", "ENV_VAR", "LEASE_SECONDS", "ROUND_SOURCES", "CandidateInfo", "DetectionArrays", "EffectiveVerdict",
+    "ImageGrid", "ImageRow", "LabelArrays", "LeaseError", "SchemaVersionError", "StaleVerdictError", "Store",
+    "StoreError", "StoredCorrection", "StoredTriangulations", "database_url", "resolve_url",
 ]

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from db.arrays import decode_many, raw
 from db.engine import StoreError
-from db.models import LABEL_SOURCES, Camera, Capture, Image, Label, P, utcnow
+from db.models import LABEL_SOURCES, ROUND_SOURCES, Camera, Capture, Image, Label, P, utcnow
 from db.store.base import StoreCore
 from db.store.records import LabelArrays, empty_labels
 from db.store.values import check_shape, chunks, optional_ids, per_row
@@ -19,10 +19,12 @@ from db.store.values import check_shape, chunks, optional_ids, per_row
 
 def _standing_labels(s: Session, image_ids: Iterable[int], source: str, round_index: int | None
                      ) -> dict[tuple[int, int, int], Label]:
-    """{(image, person, hand): the standing label of that source and round} for these images."""
+    """{(image, person, hand): the standing label of that source and round} for these images; a round's labels
+    (ROUND_SOURCES: as triangulated or as corrected) stand one per image and hand, whichever source."""
     standing: dict[tuple[int, int, int], Label] = {}
+    sources = list(ROUND_SOURCES) if source in ROUND_SOURCES else [source]
     for chunk in chunks(sorted(set(image_ids))):
-        q = select(Label).where(Label.image_id.in_(chunk), Label.superseded.is_(False), Label.source == source)
+        q = select(Label).where(Label.image_id.in_(chunk), Label.superseded.is_(False), Label.source.in_(sources))
         q = q.where(Label.round_index.is_(None) if round_index is None else Label.round_index == round_index)
         standing.update({(lb.image_id, lb.person, lb.hand): lb for lb in s.scalars(q)})
     return standing
@@ -38,13 +40,14 @@ class LabelsArea(StoreCore):
                    hands: int | Sequence[int] = 0, persons: int | Sequence[int] = 0) -> list[int]:
         """Add N labels: keypoints (N, 21, 2) pixels, weights (N, 21), visible (N, 21) (default weights > 0).
 
-        source 'manual' (T0) or 'bootstrap' (with round_index k). A standing label of the same image, person,
+        source 'manual' (T0), or 'bootstrap' / 'corrected' (a round's: from an accepted hand as triangulated or as
+        a reviewer corrected it, with round_index k). A standing label of the same image, person,
         hand, source and round is superseded by the new one (kept, flagged); an identical one is reused, so
         rerunning a step adds nothing. One transaction. Returns label ids in input order."""
         if source not in LABEL_SOURCES:
             raise StoreError(f"unknown label source {source!r} (one of {LABEL_SOURCES})")
-        if source == "bootstrap" and round_index is None:
-            raise StoreError("bootstrap labels need round_index")
+        if source in ROUND_SOURCES and round_index is None:
+            raise StoreError(f"{source} labels need round_index")
         image_ids = np.asarray(image_ids, dtype=np.int64).ravel()
         n = len(image_ids)
         kp = np.asarray(keypoints, dtype=np.float32)
@@ -93,7 +96,8 @@ class LabelsArea(StoreCore):
         n = 0
         with self.session(write=True) as s:
             rows = s.execute(select(Label.id, Label.verdict_id).where(
-                Label.superseded.is_(False), Label.source == "bootstrap", Label.round_index == int(round_index))).all()
+                Label.superseded.is_(False), Label.source.in_(ROUND_SOURCES),
+                Label.round_index == int(round_index))).all()
             stale: dict[int, list[int]] = {}
             for lid, vid in rows:
                 if vid is not None and int(vid) not in keep:
@@ -122,14 +126,14 @@ class LabelsArea(StoreCore):
 
     def training_labels(self, rounds: Iterable[int] = (), *, manual: bool = True,
                         capture_ids: Sequence[int] | None = None) -> LabelArrays:
-        """T0 (manual labels, when `manual`) ∪ bootstrap labels of the given round indices; standing labels on
-        'ok' images only. Ordered by label id."""
+        """T0 (manual labels, when `manual`) ∪ the labels the given rounds made (bootstrap and corrected); standing
+        labels on 'ok' images only. Ordered by label id."""
         rounds = [int(r) for r in rounds]
         conds = []
         if manual:
             conds.append(Label.source == "manual")
         if rounds:
-            conds.append((Label.source == "bootstrap") & Label.round_index.in_(rounds))
+            conds.append(Label.source.in_(ROUND_SOURCES) & Label.round_index.in_(rounds))
         if not conds:
             return empty_labels()
         cond = conds[0] if len(conds) == 1 else conds[0] | conds[1]

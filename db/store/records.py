@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from core.correction import CorrectedHand
 from core.triangulate import Triangulation
 from db.models import P
 
@@ -119,6 +120,16 @@ class EffectiveVerdict:
     reviewer: str
     seconds: float | None
     created_at: datetime
+    corrected: bool = False  # the reviewer corrected the hand: `Store.corrections` gives it
+
+
+@dataclass
+class StoredCorrection:
+    """A reviewer's corrected hand as stored with its accept verdict; `triangulation_id` the hand it corrects."""
+
+    verdict_id: int
+    triangulation_id: int
+    hand: CorrectedHand
 
 
 @dataclass

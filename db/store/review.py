@@ -6,13 +6,27 @@ from collections.abc import Sequence
 from datetime import timedelta
 from typing import Any
 
+import numpy as np
 from sqlalchemy import func, select, update
 
+from core.correction import CorrectedHand
 from core.skeleton import FINGER_NAMES
 from db.engine import LeaseError, StaleVerdictError, StoreError
-from db.models import DECISIONS, UNDO, Candidate, Meta, Round, RoundStatus, Verdict, utcnow
+from db.models import (
+    DECISIONS,
+    UNDO,
+    Candidate,
+    Correction,
+    Meta,
+    P,
+    Round,
+    RoundStatus,
+    Triangulation,
+    Verdict,
+    utcnow,
+)
 from db.store.base import StoreCore
-from db.store.records import CandidateInfo, EffectiveVerdict
+from db.store.records import CandidateInfo, EffectiveVerdict, StoredCorrection
 from db.store.rounds import candidate_info, verdict_head
 from db.store.values import chunks, jsonable
 
@@ -46,6 +60,21 @@ def _check_texts(reviewer: str, reason: str | None, fingers: dict[str, Any] | No
 # Verdicts after `round finish` has built a round's labels would be stored and never become labels.
 CLOSED = (RoundStatus.TRAINING.value, RoundStatus.FINISHED.value)
 FINISH_LOCK = "lock:round_finish:{index}"  # app.locks' row while `round finish` runs (taken before it builds labels)
+
+
+def _correction_row(verdict_id: int, triangulation_id: int, V: int, hand: CorrectedHand, now) -> Correction:
+    """The row of a corrected hand of a V-view capture, its arrays' shapes checked."""
+    arrays = {"points": (hand.points3d, (P, 3)), "inliers": (hand.inliers, (V, P)),
+              "residuals": (hand.residuals, (V, P)), "reproj_error": (hand.reproj_error, (P,)),
+              "clicks": (hand.clicks, (V, P, 2))}
+    for name, (a, shape) in arrays.items():
+        if np.shape(a) != shape:
+            raise StoreError(f"correction {name}: shape {np.shape(a)}, expected {shape}")
+    return Correction(verdict_id=verdict_id, triangulation_id=int(triangulation_id),
+                      points=np.asarray(hand.points3d, np.float64), inliers=np.asarray(hand.inliers, bool),
+                      residuals=np.asarray(hand.residuals, np.float32),
+                      reproj_error=np.asarray(hand.reproj_error, np.float32),
+                      clicks=np.asarray(hand.clicks, np.float32), created_at=now)
 
 
 def _refuse_closed_rounds(s, round_ids, n: int) -> None:
@@ -131,7 +160,7 @@ class ReviewArea(StoreCore):
     def add_verdict(self, candidate_id: int, reviewer: str, decision: str, *,
                     rejected_fingers: dict[str, str] | Sequence[str] | None = None, reason: str | None = None,
                     seconds: float | None = None, ignore_lease: bool = False,
-                    based_on: int | None | object = ...) -> Verdict:
+                    based_on: int | None | object = ..., correction: CorrectedHand | None = None) -> Verdict:
         """Record and commit a verdict ('accept', 'reject' or 'skip') before returning.
 
         `based_on`: the candidate's `verdict_id` when the reviewer saw it (None: no verdict yet). When given, the
@@ -140,9 +169,13 @@ class ReviewArea(StoreCore):
         `rejected_fingers` ({finger name: reason} or a list of names; names from core.skeleton.FINGER_NAMES)
         marks fingers as wrong; with 'accept' the rest of the hand is accepted. A verdict on a candidate that
         already has one supersedes it. Refused while another reviewer holds an unexpired lease on it, unless
-        ignore_lease. Clears the lease."""
+        ignore_lease. Clears the lease.
+        `correction` (with 'accept' only): the hand as the reviewer corrected it (core.correction.correct_hand on
+        the candidate's triangulation), stored with the verdict; the round's labels are then built from it."""
         if decision not in DECISIONS:
             raise StoreError(f"unknown decision {decision!r} (one of {DECISIONS})")
+        if correction is not None and decision != "accept":
+            raise StoreError(f"a corrected hand is stored with an accept, not with {decision!r}")
         fingers: dict[str, Any] = {}
         if rejected_fingers:
             fingers = (dict(rejected_fingers) if isinstance(rejected_fingers, dict)
@@ -177,6 +210,12 @@ class ReviewArea(StoreCore):
             cand.decision = decision
             cand.lease_reviewer, cand.lease_expires_at = None, None
             s.flush()
+            if correction is not None:
+                tri = s.get(Triangulation, cand.triangulation_id) if cand.triangulation_id is not None else None
+                if tri is None:
+                    raise StoreError(f"candidate {candidate_id}: a correction needs its triangulation")
+                s.add(_correction_row(v.id, tri.id, len(tri.inliers), correction, now))
+                s.flush()
             return v
 
     def add_verdicts(self, candidate_ids: Sequence[int], reviewer: str, decisions: Sequence[str], *,
@@ -268,15 +307,32 @@ class ReviewArea(StoreCore):
         is not an undo), in candidate rank order."""
         latest = (select(func.max(Verdict.id).label("vid")).join(Candidate, Candidate.id == Verdict.candidate_id)
                   .where(Candidate.round_id == round_id).group_by(Verdict.candidate_id).subquery())
-        q = (select(Verdict, Candidate).join(latest, latest.c.vid == Verdict.id)
-             .join(Candidate, Candidate.id == Verdict.candidate_id).where(Verdict.decision != UNDO)
+        q = (select(Verdict, Candidate, Correction.id).join(latest, latest.c.vid == Verdict.id)
+             .join(Candidate, Candidate.id == Verdict.candidate_id)
+             .outerjoin(Correction, Correction.verdict_id == Verdict.id).where(Verdict.decision != UNDO)
              .order_by(Candidate.rank, Candidate.id))
         if decisions is not None:
             q = q.where(Verdict.decision.in_(list(decisions)))
         with self.session() as s:
             return [EffectiveVerdict(v.id, c.id, c.frame_id, c.person, c.hand, c.triangulation_id, v.decision,
-                                     dict(v.rejected_fingers or {}), v.reason, v.reviewer, v.seconds, v.created_at)
-                    for v, c in s.execute(q)]
+                                     dict(v.rejected_fingers or {}), v.reason, v.reviewer, v.seconds, v.created_at,
+                                     corrected=k is not None)
+                    for v, c, k in s.execute(q)]
+
+    def corrections(self, verdict_ids: Sequence[int]) -> dict[int, StoredCorrection]:
+        """{verdict id: the corrected hand stored with it} for those of `verdict_ids` that carry one."""
+        out: dict[int, StoredCorrection] = {}
+        with self.session() as s:
+            for chunk in chunks(sorted({int(v) for v in verdict_ids})):
+                for row in s.scalars(select(Correction).where(Correction.verdict_id.in_(chunk))):
+                    clicks = np.asarray(row.clicks, np.float64)
+                    hand = CorrectedHand(np.asarray(row.points, np.float64), np.asarray(row.inliers, bool),
+                                         np.asarray(row.residuals, np.float64),
+                                         np.asarray(row.reproj_error, np.float64), clicks,
+                                         changed=np.isfinite(clicks[..., 0]).any(axis=0),
+                                         unresolved=np.zeros(clicks.shape[1], bool))
+                    out[row.verdict_id] = StoredCorrection(row.verdict_id, row.triangulation_id, hand)
+        return out
 
     def verdict_history(self, candidate_id: int) -> list[Verdict]:
         """Every verdict row of a candidate, oldest first (the audit trail)."""

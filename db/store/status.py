@@ -7,6 +7,7 @@ from typing import Any
 from sqlalchemy import func, select
 
 from db.models import (
+    ROUND_SOURCES,
     SCHEMA_VERSION,
     Body3D,
     Camera,
@@ -79,7 +80,7 @@ class StatusArea(StoreCore):
                     "verdict_rows": count(select(func.count()).select_from(Verdict).join(Candidate)
                                           .where(Candidate.round_id == r.id)),
                     "labels": count(select(func.count()).select_from(Label).where(
-                        Label.source == "bootstrap", Label.round_index == r.index, Label.superseded.is_(False))),
+                        Label.source.in_(ROUND_SOURCES), Label.round_index == r.index, Label.superseded.is_(False))),
                     "counts": r.counts, "metrics": r.metrics})
             labels = []
             for src, rnd, sup, n in s.execute(select(Label.source, Label.round_index, Label.superseded, func.count())

@@ -16,6 +16,7 @@ from sqlalchemy.orm import DeclarativeBase, Session
 from sqlalchemy.pool import StaticPool
 
 from db.arrays import NDArray
+from db.wal import wal_damage
 
 DEFAULT_DB = "mvboot.db"
 ENV_VAR = "MVBOOT_DB"
@@ -120,6 +121,15 @@ def _processes_with_open(path: Path) -> list[str]:
         except OSError:  # gone, or not ours to look at
             continue
     return out
+
+
+def refuse_damaged_wal(path: Path) -> None:
+    """Refuse (one line) to open an SQLite store whose `-wal` file holds committed transactions SQLite could not
+    read (db.wal); a log that another process has open is live, not damaged, and is left to SQLite."""
+    why = wal_damage(path)
+    if why and not _processes_with_open(path):
+        raise StoreError(f"{why}; the store was not opened, so nothing is lost yet: put back the file it was, or move "
+                         f"{path.name}-wal aside to open the store without those transactions")
 
 
 def _locked_message(path: Path | None, limit: float) -> str:

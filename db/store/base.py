@@ -18,7 +18,7 @@ from sqlalchemy import inspect
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
-from db.engine import SchemaVersionError, StoreError, database_url, make_engine, resolve_url
+from db.engine import SchemaVersionError, StoreError, database_url, make_engine, refuse_damaged_wal, resolve_url
 from db.migrations import prepare
 from db.models import Base, Meta
 
@@ -34,6 +34,8 @@ class StoreCore:
                              "or check the path)")
         if create and self.path is not None and not self.path.parent.is_dir():
             raise StoreError(f"{self.path}: cannot open the database: folder {self.path.parent} does not exist")
+        if self.path is not None:
+            refuse_damaged_wal(self.path)
         self.engine = make_engine(url, self.path)
         self._read = sessionmaker(bind=self.engine, expire_on_commit=False)
         self._write = sessionmaker(bind=self.engine.execution_options(mvboot_write=True), expire_on_commit=False)

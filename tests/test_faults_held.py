@@ -26,6 +26,7 @@ import pytest
 
 from app.cli import main
 from core.synth.capture import write_capture, write_singles
+from db.models import SCHEMA_VERSION
 from db.store import Store
 from tests.test_db_import import make_panoptic, table_counts
 from tests.test_faults import integrity, run_cli
@@ -428,7 +429,7 @@ def test_a_store_of_a_newer_schema_is_named_and_left_alone(world, tmp_path, caps
     assert "use a matching mvboot" in err[0]
     assert table_counts(db) == before and integrity(db) == "ok" and not (tmp_path / "x").exists()
     con = sqlite3.connect(db)
-    con.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")  # the matching version: it runs
+    con.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))  # it runs
     con.commit()
     con.close()
     assert run_cli(["status", "--db", str(db)], capsys)[0] == 0

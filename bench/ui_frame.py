@@ -14,9 +14,11 @@ Measured per frame, same process, same candidates:
 With --browser: the same store served to headless Debian chromium; key press (Y) → next frame's grid in the DOM,
 for every frame of the queue, median and max (software WebGL on this machine, so an upper bound).
 With --screenshot DIR: the pictures of docs/ui.md, taken on a fresh store before the timed run: Verify with a frame
-on screen (a frame with a pre-marked finger when the queue has one), its enlarged view, the Dashboard after a few
-verdicts, and Annotate with 13 joints placed (ui_verify.png, ui_verify_enlarged.png, ui_dashboard.png,
-ui_annotate.png; PNG, reduced to a 256-colour palette to stay small).
+on screen (a frame with a pre-marked finger when the queue has one, its thumb moved about 0.2 hand sizes off), its
+worst view enlarged (Z) with the raw detections (R) and the thumb tip picked for correction (J), the same view after
+the thumb was clicked at the detections in two views, the Dashboard after a few verdicts, and Annotate with 13
+joints placed (ui_verify.png, ui_verify_enlarged.png, ui_verify_corrected.png, ui_dashboard.png, ui_annotate.png;
+PNG, reduced to a 256-colour palette to stay small).
 """
 
 from __future__ import annotations
@@ -204,6 +206,41 @@ def place_joints(ui, review: dict, n: int) -> None:
             ann.place(float(x), float(y), k)
 
 
+THUMB_OFF_CM = (2.5, -2.0, 1.5)  # 3.5 cm: about 0.2 hand sizes (the synthetic hand is some 18 cm long)
+
+
+def shift_thumb(db: Path, triangulation_id: int, offset_cm) -> None:
+    """Move the thumb of a stored triangulation (a hand the solver got wrong), for the pictures."""
+    import sqlite3
+
+    from core.skeleton import FINGERS
+
+    con = sqlite3.connect(db)
+    try:
+        raw = con.execute("SELECT points FROM triangulation WHERE id = ?", (triangulation_id,)).fetchone()[0]
+        pts = np.frombuffer(raw, "<f8").reshape(21, 3).copy()
+        pts[list(FINGERS[0])] += np.asarray(offset_cm, np.float64)
+        con.execute("UPDATE triangulation SET points = ? WHERE id = ?", (pts.tobytes(), triangulation_id))
+        con.commit()
+    finally:
+        con.close()
+
+
+def correct_thumb(ui, info: dict) -> None:
+    """Verify: the shown frame's thumb joints clicked at the stored detections (ground truth + noise) in the two
+    views with the largest residual, through the view's own correction path."""
+    from core.skeleton import FINGERS
+
+    view = next(iter(ui.clients.values())).verify
+    with view.lock:
+        fr = view.frame
+        det = ui.app.detections(fr, info["model_id"])
+        order = [v for v in np.argsort(-np.nan_to_num(fr.view_residual, nan=-1.0)) if np.isfinite(det[v]).all()]
+        for v in order[:2]:
+            for k in FINGERS[0]:
+                view.correct(int(v), int(k), det[v, k])
+
+
 def screenshots(db: Path, cap: Path, out: Path) -> None:
     from playwright.sync_api import sync_playwright
 
@@ -212,6 +249,8 @@ def screenshots(db: Path, cap: Path, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     info = fresh_review_store(db, cap)
     shown = premarked_first(info)
+    if shown is not None:
+        shift_thumb(db, info["store"].get_candidate(shown).triangulation_id, THUMB_OFF_CM)
     ui = UIServer(info["store"], "127.0.0.1", free_port()).start()
     hide_notes = "document.querySelectorAll('[class*=Notification]').forEach(e => e.remove())"
     try:
@@ -222,15 +261,24 @@ def screenshots(db: Path, cap: Path, out: Path) -> None:
             page.evaluate(hide_notes)
             page.wait_for_timeout(2000)
             save_png(page, out / "ui_verify.png")
-            page.keyboard.press("r")  # the raw detections too: the offset camera's sit beside the reprojection
+            page.keyboard.press("r")  # the raw detections too: crosses where the detector put the joints
             page.wait_for_timeout(500)
-            for _ in range(6):  # V steps through the views: enlarge the sixth (the offset camera)
-                page.keyboard.press("v")
-                page.wait_for_timeout(250)
+            page.keyboard.press("z")  # the worst view enlarged
             page.wait_for_selector("#mvb-zoom img", timeout=20_000)
+            for _ in range(5):  # J five times: the thumb tip is the joint to correct (ringed in white)
+                page.keyboard.press("j")
+                page.wait_for_timeout(250)
+            page.wait_for_function("() => document.querySelector('#mvb-zoom')?.dataset.joint === '4'",
+                                   timeout=20_000)
             page.evaluate(hide_notes)
             page.wait_for_timeout(1500)
             save_png(page, out / "ui_verify_enlarged.png")
+            correct_thumb(ui, info)  # the thumb's joints put at the detections in two views, as clicks would
+            page.wait_for_function("() => document.querySelector('#mvb-zoom')?.dataset.revision !== '0'",
+                                   timeout=20_000)
+            page.evaluate(hide_notes)
+            page.wait_for_timeout(1500)
+            save_png(page, out / "ui_verify_corrected.png")
             for keys in (["y"], ["n"], ["2", "y"], ["y"]):  # verdicts for the Dashboard's observed rates
                 before = page.locator("#mvb-grid").get_attribute("data-candidate")
                 for k in keys:

@@ -239,7 +239,11 @@ def test_click_or_v_enlarges_a_view_at_full_resolution(browser, server, review):
         candidate(page)
         ui = next(iter(server.clients.values()))
         fr = ui.verify.frame
-        tiles = [v for v in range(fr.views) if np.isfinite(fr.boxes[v, 0])]
+        # the grid shows the views worst residual first, and V steps through them in that order
+        tiles = [int(t.get_attribute("data-view")) for t in page.locator("#mvb-grid .mvb-tile").all()
+                 if t.locator("img").count()]
+        res = fr.view_residual[tiles]
+        assert list(np.nan_to_num(res, nan=-1)) == sorted(np.nan_to_num(res, nan=-1), reverse=True)
         page.locator(f"#mvb-grid .mvb-tile[data-view='{tiles[1]}'] img").click()
         zoom = page.locator("#mvb-zoom")
         zoom.wait_for(timeout=10_000)
@@ -381,3 +385,32 @@ def test_a_frame_being_prefetched_is_not_drawn_twice(review):
     for t in threads:
         t.join(10)
     assert len(calls) == 1 and len(got) == 2 and got[0].html == got[1].html
+
+
+def test_the_3d_hand_shows_beside_the_control_panel_not_under_it(browser, server, review):
+    from tests.test_ui import _screen_xy
+
+    ctx, page = open_page(browser, server.url)
+    try:
+        ui = next(iter(server.clients.values()))
+        fr = ui.verify.frame
+        cam = ui.client.camera
+        pts = fr.points3d[np.isfinite(fr.points3d).all(axis=1)]
+        panel = page.get_by_role("button", name="Accept (Y)").bounding_box()
+        panel_left = panel["x"] - 16  # the panel's padding left of its buttons
+
+        def on_screen():
+            box = page.evaluate("() => { const c = [...document.querySelectorAll('canvas')].sort((a, b) => "
+                                "b.width * b.height - a.width * a.height)[0].getBoundingClientRect(); "
+                                "return {x: c.x, y: c.y, width: c.width, height: c.height}; }")
+            return box, np.array([_screen_xy(cam, X, box) for X in pts])
+
+        assert wait_until(lambda: ui.verify._camera_set, timeout=10)
+        page.wait_for_timeout(1000)  # the browser applies the camera the server set and reports it back
+        box, xy = on_screen()
+        assert (xy[:, 0] > box["x"]).all() and (xy[:, 0] < panel_left).all(), (xy[:, 0].min(), xy[:, 0].max(),
+                                                                                  box, panel_left)
+        free_mid = (box["x"] + panel_left) / 2
+        assert abs(xy[:, 0].mean() - free_mid) < 0.15 * (panel_left - box["x"])  # centred in the free canvas
+    finally:
+        ctx.close()

@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from app.ui.frames import FrameData, from_tile, zoom_affine
+from app.ui.frames import FrameData, from_tile, worst_first, zoom_affine
 from core.correction import CorrectedHand, correct_hand
 from core.skeleton import KEYPOINT_NAMES, finger_of
 
@@ -52,13 +52,11 @@ class CorrectionEdits:
             self.joint_dd.value = label
 
     def _worst_view(self) -> int | None:
-        """The view with a crop whose residual is largest (views without one last)."""
+        """The view with a crop whose residual is largest (the grid's first tile)."""
         fr = self.frame
-        have = [v for v in range(fr.views) if np.isfinite(fr.boxes[v, 0])]
-        if not have:
-            return None
-        res = np.nan_to_num(fr.view_residual[have], nan=-1.0)
-        return have[int(np.argmax(res))]
+        shown = list(np.isfinite(fr.boxes[:, 0]))
+        order = [v for v in worst_first(fr.view_residual, shown) if shown[v]]
+        return order[0] if order else None
 
     def _correction_from_field(self) -> None:
         """A click on the enlarged view ('candidate:view:x:y:time', enlarged-image pixels): the picked joint is

@@ -450,6 +450,7 @@ class FrameRenderer:
         n_inl = fr.inliers.sum(axis=1)
         res_cls = residual_class(res, fr.sigma)
         tiles: list[bytes | None] = []
+        thickness, radius = max(1, self.tile // 64), max(2, self.tile // 40)  # readable at the tile's size
         for v in range(fr.views):
             crop = crops[v]
             if crop is None:
@@ -458,8 +459,8 @@ class FrameRenderer:
             tile = crop.copy()
             M = tile_affine(fr.boxes[v], self.tile)
             if detections and fr.detections is not None:
-                draw_detections(tile, to_tile(fr.detections[v].astype(np.float64), M))
-            draw_skeleton(tile, to_tile(fr.proj[v], M))
+                draw_detections(tile, to_tile(fr.detections[v].astype(np.float64), M), size=max(5, self.tile // 24))
+            draw_skeleton(tile, to_tile(fr.proj[v], M), thickness=thickness, radius=radius, outline=True)
             col = INLIER_RGB if inl[v] else OUTLIER_RGB
             cv2.rectangle(tile, (1, 1), (self.tile - 2, self.tile - 2), col, 3)
             tiles.append(encode_jpeg(tile, self.quality))
@@ -470,7 +471,7 @@ class FrameRenderer:
         def inl_txt(v: int) -> str:
             return f" · {int(n_inl[v])} inl" if cols <= 4 else ""
 
-        for v in range(fr.views):
+        for v in worst_first(res, [t is not None for t in tiles]):
             name = html.escape(fr.names[v])
             r = "–" if not np.isfinite(res[v]) else f"{res[v]:.1f} px"
             border = RESIDUAL_CSS[res_cls[v]]
@@ -512,6 +513,15 @@ def _correction_onclick() -> str:
 
 _CORRECTION_ONCLICK = _correction_onclick()
 _SHOW_ONLOAD = "this.scrollIntoView({block:'nearest'})"  # an enlarged view opened from a tile low in the grid
+
+
+def worst_first(residual: np.ndarray, shown: list[bool]) -> list[int]:
+    """View order of the grid: views with a tile by residual, largest first (where the hand is most likely wrong),
+    then views with a tile and no residual, then views without a tile; ties in view order."""
+    r = np.asarray(residual, np.float64)
+    key = [(0 if s and np.isfinite(x) else 1 if s else 2, -x if np.isfinite(x) else 0.0, v)
+           for v, (x, s) in enumerate(zip(r, shown, strict=True))]
+    return [k[2] for k in sorted(key)]
 
 
 def zoom_html(fr: FrameData, v: int, jpeg: bytes | None, joint: int | None = None) -> str:

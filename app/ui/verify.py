@@ -19,7 +19,7 @@ import viser
 import viser.transforms as tf
 
 from app.ui.corrections import NO_JOINT, CorrectionEdits
-from app.ui.frames import CORRECTION_LABEL, ZOOM_LABEL, FrameData, zoom_html
+from app.ui.frames import CORRECTION_LABEL, ZOOM_LABEL, FrameData, worst_first, zoom_html
 from core.skeleton import (
     BONES,
     FINGER_COLORS,
@@ -213,14 +213,16 @@ class VerifyView(CorrectionEdits):
             self._show_zoom()
 
     def next_zoom(self) -> None:
-        """Key V: enlarge the next view that has a crop; after the last one, close."""
+        """Key V: enlarge the next view that has a crop, in the grid's order (worst residual first); after the last
+        one, close."""
         with self.lock:
             fr = self.frame
             if fr is None:
                 return
-            have = [v for v in range(fr.views) if np.isfinite(fr.boxes[v, 0])]
-            later = [v for v in have if self.zoom_view is None or v > self.zoom_view]
-            self.zoom_view = later[0] if later else None
+            have = [v for v in worst_first(fr.view_residual, list(np.isfinite(fr.boxes[:, 0])))
+                    if np.isfinite(fr.boxes[v, 0])]
+            at = have.index(self.zoom_view) if self.zoom_view in have else -1
+            self.zoom_view = have[at + 1] if at + 1 < len(have) else None
             self._show_zoom()
 
     def _zoom_from_field(self) -> None:
@@ -444,14 +446,31 @@ class VerifyView(CorrectionEdits):
             up = -rig.R[:, 1, :].mean(0)
             up = up / (np.linalg.norm(up) or 1.0)
             eye = c + 0.8 * (rig.centers[0] - c)
+            shift = beside_panel_shift(eye, c, up, self.client.camera)
             self.client.camera.up_direction = up
-            self.client.camera.position = eye  # position first: viser moves look_at along with it
-            self.client.camera.look_at = c
+            self.client.camera.position = eye + shift  # position first: viser moves look_at along with it
+            self.client.camera.look_at = c + shift
             self._camera_set = True
 
     def set_visible(self, visible: bool) -> None:
         self.scene_root.visible = visible
         self.panel.visible = visible
+
+
+CONTROL_PANEL_PX = 320  # viser's floating control panel (top right of the canvas), in CSS pixels
+
+
+def beside_panel_shift(eye: np.ndarray, target: np.ndarray, up: np.ndarray, camera) -> np.ndarray:
+    """The world offset that moves the view (eye and target together) so `target` shows in the middle of the canvas
+    left of the floating control panel instead of half behind it: half the panel's width, in the camera's right
+    direction at the target's distance."""
+    f = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
+    dist = float(np.linalg.norm(f)) or 1.0
+    right = np.cross(f / dist, up)
+    right /= np.linalg.norm(right) or 1.0
+    h = float(camera.image_height or 0) or 800.0
+    fov = float(camera.fov or 1.3)
+    return right * (CONTROL_PANEL_PX / 2) * (2 * dist * np.tan(fov / 2) / h)
 
 
 def _same_state(a: FrameData, b: FrameData) -> bool:

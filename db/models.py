@@ -30,8 +30,8 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 from db.arrays import NDArray
 
-SCHEMA_VERSION = 3  # meta.schema_version at the head revision (db/migrations); 2: a label names its round;
-# 3: a reviewer's corrected hand (table correction)
+SCHEMA_VERSION = 4  # meta.schema_version at the head revision (db/migrations); 2: a label names its round;
+# 3: a reviewer's corrected hand (table correction); 4: a frame labelled in several views at once (frame_label)
 P = 21  # keypoints per hand
 
 DECISIONS = ("accept", "reject", "skip")
@@ -288,6 +288,24 @@ class Correction(Base):
     residuals: Mapped[Any] = mapped_column(NDArray("<f4", (None, P)))  # (V, 21) px against click or detection
     reproj_error: Mapped[Any] = mapped_column(NDArray("<f4", (P,)))
     clicks: Mapped[Any] = mapped_column(NDArray("<f4", (None, P, 2)))  # (V, 21, 2) px; NaN where not clicked
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class FrameLabel(Base):
+    """A person's T0 labels of one hand on every view of a multiview frame (Annotate): the joints they clicked and
+    dropped, the joints triangulated through the clicks, and the labels (one per view) that gave. A frame labelled
+    again gets a new row; its labels supersede the old ones."""
+
+    __tablename__ = "frame_label"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    frame_id: Mapped[int] = mapped_column(ForeignKey("frame.id"), index=True)
+    person: Mapped[int] = mapped_column(Integer, default=0)
+    hand: Mapped[int] = mapped_column(Integer)
+    points: Mapped[Any] = mapped_column(NDArray("<f8", (P, 3)))  # world units; NaN where clicked in < 2 views
+    clicks: Mapped[Any] = mapped_column(NDArray("<f4", (None, P, 2)))  # (V, 21, 2) px; NaN where not clicked
+    dropped: Mapped[Any] = mapped_column(NDArray("|b1", (None, P)))  # (V, 21): hidden there, says the person
+    label_ids: Mapped[list[int]] = mapped_column(JSON, default=list)
+    created_by: Mapped[str | None] = mapped_column(String(200))
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 

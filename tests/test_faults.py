@@ -389,7 +389,8 @@ def test_an_old_store_with_training_set_indices_is_read_as_the_producing_round(d
     con = sqlite3.connect(db)
     con.execute("UPDATE label SET round_index = round_index + 1 WHERE source = 'bootstrap'")  # the old meaning
     con.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
-    con.execute("DROP TABLE correction")  # made by a later revision: a version-1 store has none
+    for table in ("correction", "frame_label"):  # made by later revisions: a version-1 store has none
+        con.execute(f"DROP TABLE {table}")
     con.commit()
     con.close()
     with Store(db, create=False) as store:

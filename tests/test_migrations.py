@@ -259,7 +259,7 @@ CREATE INDEX ix_label_image_id ON label (image_id);
 """
 V1_NAMES = ["meta", "capture", "model", "camera", "frame", "round", "image", "body3d", "hand3d", "triangulation",
             "detection", "candidate", "hand2d_gt", "verdict", "label"]
-ADDED_TABLES = ["correction"]  # created by revisions after version 1
+ADDED_TABLES = ["correction", "frame_label"]  # created by revisions after version 1
 NOW = "2026-01-02 03:04:05.000000"
 
 

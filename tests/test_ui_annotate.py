@@ -417,3 +417,75 @@ def test_annotate_opens_on_t0_and_takes_a_left_hand_singles_hand_and_save_replac
         assert [lb.id for lb in standing] == [second] and standing[0].hand == 0
     finally:
         ctx.close()
+
+
+def _screen_targets(page, ui, pixels: np.ndarray) -> list:
+    """Screen points of image pixels (21, 2) of the shown image (None where off the bare canvas)."""
+    ann = ui.annotate
+    H, W = ann.image.shape[:2]
+    box = canvas_box(page)
+    out = []
+    for px in pixels:
+        sxy = _screen_xy(ui.client.camera, pixel_to_world(px[0], px[1], ann.render_wh, (W, H)), box)
+        out.append(sxy if on_canvas(page, sxy) else None)
+    return out
+
+
+def test_a_frame_labelled_in_two_views_gives_labels_in_every_view(browser, server, review):  # noqa: F811
+    """Label every view of the frame: 21 clicks at the truth in one view, V to another, 21 there; every other view
+    gets its labels from the triangulated joints. Clicks and seconds per labelled view, against the 21 clicks of a
+    single image (the first view's own time)."""
+    store = review["store"]
+    cid = review["capture_id"]
+    gt = store.get_gt_hands2d(cid)
+    grid = store.image_grid(cid)
+    f = 3
+    inside = gt["in_image"][f, :, 0].all(axis=-1) & (grid.image_ids[f] >= 0)
+    a, b = (int(v) for v in np.flatnonzero(inside)[:2])
+    ctx, page, ui = open_annotate(browser, server)
+    try:
+        ann = ui.annotate
+        ann.all_views.value = True
+        load(page, ui, int(grid.image_ids[f, a]))
+        wait_status(page, "joints in 3D")
+        t0 = time.perf_counter()
+        seconds = []
+        for v in (a, b):
+            if v != a:
+                while ann.frame_ctx.view != v:  # V: the frame's next view, its clicks kept
+                    shown = ann.image_id
+                    page.keyboard.press("v")
+                    deadline = time.time() + 10
+                    while ann.image_id == shown and time.time() < deadline:
+                        time.sleep(0.05)
+                settle(page, ui)
+            ts = time.perf_counter()
+            targets = _screen_targets(page, ui, gt["points"][f, v, 0].astype(float))
+            assert all(t is not None for t in targets), "a joint lies off the bare canvas"
+            click_at_rate(page, targets, 0.15)
+            wait_status(page, f"here {NUM_KEYPOINTS} clicked")
+            seconds.append(time.perf_counter() - ts)
+        wait_status(page, f"{NUM_KEYPOINTS} of {NUM_KEYPOINTS} joints in 3D")
+        page.get_by_role("button", name="Save label").click()
+        wait_status(page, "Saved")
+        total = time.perf_counter() - t0
+        labels = [lb for i in grid.image_ids[f] if i >= 0 for lb in store.labels_for_image(int(i))
+                  if lb.source == "manual"]
+        views = {int(np.flatnonzero(grid.image_ids[f] == lb.image_id)[0]): lb for lb in labels}
+        err = np.concatenate([np.linalg.norm(np.asarray(lb.keypoints, float) - gt["points"][f, v, 0], axis=-1)[
+            (lb.weight > 0) & gt["in_image"][f, v, 0]] for v, lb in views.items()])
+        vis_agree = np.mean(np.concatenate([np.asarray(lb.visible)[lb.weight > 0] == gt["visible"][f, v, 0][
+            lb.weight > 0] for v, lb in views.items()]))
+        n = len(views)
+        print(f"frame labelled in {n} views from 2 × {NUM_KEYPOINTS} clicks: {2 * NUM_KEYPOINTS / n:.1f} clicks and "
+              f"{total / n:.1f} s per labelled view (single image: {NUM_KEYPOINTS} clicks, {seconds[0]:.1f} s); "
+              f"label error median {np.median(err):.2f} px, 95th percentile {np.percentile(err, 95):.2f} px; "
+              f"visibility agrees with the truth on {vis_agree:.0%} of joints")
+        assert n == int((grid.image_ids[f] >= 0).sum())  # every view of the frame got its label
+        assert np.median(err) < 1.0 and np.percentile(err, 95) < 3.0
+        assert total / n < seconds[0]  # faster per labelled view than one image labelled alone
+        row = store.frame_label(grid.frame_ids[f])
+        assert row is not None and sorted(row.label_ids) == sorted(lb.id for lb in labels)
+        assert np.isfinite(np.asarray(row.points)).all()
+    finally:
+        ctx.close()

@@ -20,6 +20,7 @@ import viser
 from viser._messages import RunJavascriptMessage
 
 from app.ui.annotate_edits import JointEdits
+from app.ui.annotate_frame import FrameAnnotation
 from app.ui.annotate_geometry import IMAGE_HEIGHT, ROOT, fit_distance, ray_to_pixel
 from app.ui.annotate_markers import MarkerDrawing
 from app.ui.annotate_pointer_js import POINTER_SPACER_JS
@@ -27,8 +28,10 @@ from app.ui.ordered_worker import OrderedWorker
 from app.ui.reference_hand import ABSENT, PLACED, UNSET, reference_hand_svg
 from core.skeleton import HANDS, KEYPOINT_NAMES, NUM_KEYPOINTS
 
+ALL_VIEWS = "Label every view of the frame"
 
-class AnnotateView(JointEdits, MarkerDrawing):
+
+class AnnotateView(JointEdits, MarkerDrawing, FrameAnnotation):
     def __init__(self, app, client: viser.ClientHandle, reviewer: str):
         self.app = app
         self.client = client
@@ -49,6 +52,8 @@ class AnnotateView(JointEdits, MarkerDrawing):
         self.pointer: int | None = 0  # the joint the next click sets (None: every joint decided)
         self.history: list[tuple[int, np.ndarray, bool, int]] = []
         self.occluded_next = False
+        self.frame_ctx = None  # a multiview frame being labelled in several views (app/ui/annotate_frame.py)
+        self.proposed = np.zeros(NUM_KEYPOINTS, bool)  # joints of the shown view proposed from other views' clicks
         self.note = ""  # the outcome of the last save or load, shown under the status until the next change
         self._markers: dict[str, object] = {}  # the marker nodes of the shown image
         gui = client.gui
@@ -63,6 +68,8 @@ class AnnotateView(JointEdits, MarkerDrawing):
         self.b_load = gui.add_button("Load image", icon=viser.Icon.PHOTO)
         self.b_next = gui.add_button("Next unlabelled image", icon=viser.Icon.PLAYER_TRACK_NEXT)
         self.hand_dd = gui.add_dropdown("Hand", ["right", "left"], initial_value="right")
+        self.all_views = gui.add_checkbox(ALL_VIEWS, False, hint="on a frame of a multiview capture: a joint "
+                                          "clicked in two views is proposed in every other view (V: next view)")
         self.ref_html = gui.add_html(reference_hand_svg("right", self.state, None))
         self.status = gui.add_markdown("Choose an image.")
         self.joint_dd = gui.add_dropdown("Joint to place", list(KEYPOINT_NAMES), initial_value=KEYPOINT_NAMES[0])
@@ -74,6 +81,7 @@ class AnnotateView(JointEdits, MarkerDrawing):
         self.frame_txt.on_update(lambda _: self._fill_images())
         self.camera_txt.on_update(lambda _: self._fill_images())
         self.hand_dd.on_update(lambda _: self.worker.submit(lambda: None))  # redraw the reference hand
+        self.all_views.on_update(lambda _: self._reload())
         self.joint_dd.on_update(lambda _: self._on_joint_picked())
         self.b_load.on_click(lambda _: self.load_selected())
         self.b_next.on_click(lambda _: self.next_image())
@@ -150,6 +158,12 @@ class AnnotateView(JointEdits, MarkerDrawing):
             self.capture_dd.value = options[0]
         self.next_image()
 
+    def _reload(self) -> None:
+        """The frame mode was switched: the shown image again, in the new mode (its clicks start over)."""
+        if self.image_id is not None:
+            self.frame_ctx = None
+            self.load(self.image_id)
+
     def _say(self, note: str) -> None:
         with self.lock:
             self.note = note
@@ -167,6 +181,7 @@ class AnnotateView(JointEdits, MarkerDrawing):
         with self.lock:
             self.note = ""
             self.image_id, self.image = image_id, im
+            self.frame_ctx = self._frame_context_for(rows[0]) if self.all_views.value else None
             hand = image_hand(rows[0].extra, self.app.store.labels_for_image(image_id))
             if hand is not None and self.hand_dd.value != hand:
                 self.hand_dd.value = hand  # the image's own hand: a left-hand single is labelled as one
@@ -176,6 +191,12 @@ class AnnotateView(JointEdits, MarkerDrawing):
             self.pointer = 0  # every image starts at the wrist
             self.history.clear()
             self.occluded_next = False
+            self.proposed[:] = False
+            if self.frame_ctx is not None:  # a view of a frame: its clicks and proposals so far
+                if self.frame_ctx.labels is None:
+                    self.frame_ctx.relabel()
+                self._view_state()
+                self.pointer = self._first_unset()
             H, W = im.shape[:2]
             self.render_wh = (IMAGE_HEIGHT * W / H, IMAGE_HEIGHT)
             self.handle = self.client.scene.add_image(f"{ROOT}/image", im, self.render_wh[0], self.render_wh[1],
@@ -282,8 +303,9 @@ class AnnotateView(JointEdits, MarkerDrawing):
             nxt = (f"next: **{KEYPOINT_NAMES[self.pointer]}**" if self.pointer is not None
                    else "all joints set: **Save**")
             occ = " (occluded)" if self.occluded_next else ""
+            frame = f"  \n{self._frame_status()}" if self.frame_ctx is not None else ""
             self.status.content = (f"Image #{self.image_id}: {placed} placed, {absent} absent of {NUM_KEYPOINTS} · "
-                                   f"{nxt}{occ}" + (f"  \n{self.note}" if self.note else ""))
+                                   f"{nxt}{occ}{frame}" + (f"  \n{self.note}" if self.note else ""))
 
     # -- saving -----------------------------------------------------------------------------------------------------
     def save(self) -> int | None:
@@ -294,6 +316,8 @@ class AnnotateView(JointEdits, MarkerDrawing):
         """The outcome goes to the status line, not a notification: viser's notifications sit over the canvas's
         top-left corner, where the image is."""
         with self.lock:
+            if self.frame_ctx is not None:
+                return self._frame_save()
             if self.image_id is None or not (self.state == PLACED).any():
                 self.note = "Nothing to save: place some keypoints first."
                 return None

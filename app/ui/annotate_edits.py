@@ -23,6 +23,10 @@ class JointEdits:
             H, W = self.image.shape[:2]
             if k is None or not (-0.5 <= x <= W - 0.5 and -0.5 <= y <= H - 0.5):
                 return  # every joint decided (pick one to move it), or off the image
+            if self.frame_ctx is not None:
+                self.note = ""
+                self._frame_place(k, x, y)
+                return
             self._remember(k)
             self.note = ""
             self.points[k] = (x, y)
@@ -41,6 +45,10 @@ class JointEdits:
             k = self.pointer
             if self.image is None or k is None:
                 return
+            if self.frame_ctx is not None:
+                self.note = ""
+                self._frame_drop(k)
+                return
             self._remember(k)
             self.note = ""
             self.points[k] = np.nan
@@ -51,6 +59,10 @@ class JointEdits:
 
     def _undo(self) -> None:
         with self.lock:
+            if self.frame_ctx is not None:
+                self.note = ""
+                self._frame_undo()
+                return
             if not self.history:
                 return
             k, p, vis, st = self.history.pop()

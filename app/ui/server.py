@@ -1,8 +1,9 @@
 """The viser server: one App (shared state) and, per browser, its own GUI and scene (Verify, Annotate, Dashboard,
 Retrain). Hotkeys are per-client commands (gui.add_command): Y accept, N reject, K skip, U undo, 1–5 finger
 rejects, R raw detections, V enlarge the next view, Z enlarge the worst view, J / Shift+J the next / previous joint
-to correct (then a click on the enlarged view places it); in Annotate O (next click occluded), X (joint absent),
-U (undo click). W A S D Q E and the arrows are left to viser's camera."""
+to correct (then a click on the enlarged view places it); in Annotate O (next click occluded), X (joint absent; on
+a multiview frame: hidden in this view), U (undo click), V / Shift+V (the frame's next / previous view). W A S D Q E
+and the arrows are left to viser's camera."""
 
 from __future__ import annotations
 
@@ -134,7 +135,8 @@ class ClientUI:
             ("Undo", "U", lambda: self.verify.undo() if self.mode == "Verify" else self.annotate.undo()
              if self.mode == "Annotate" else None),
             ("Raw detections", "R", lambda: self.verify.toggle_detections() if self.mode == "Verify" else None),
-            ("Enlarge next view", "V", lambda: self.verify.next_zoom() if self.mode == "Verify" else None),
+            ("Next view", "V", lambda: self.verify.next_zoom() if self.mode == "Verify" else
+             self.annotate.next_view(1) if self.mode == "Annotate" else None),
             ("Enlarge the worst view", "Z", lambda: self.verify.enlarge_worst() if self.mode == "Verify" else None),
             ("Correct the next joint", "J", lambda: self.verify.next_joint(1) if self.mode == "Verify" else None),
             ("Next click occluded", "O", lambda: self.annotate.mark_occluded() if self.mode == "Annotate" else None),
@@ -148,6 +150,8 @@ class ClientUI:
                           lambda i=i: self.verify.toggle_finger(i) if self.mode == "Verify" else None))
         table.append(("Correct the previous joint", ("J", "shift"),
                       lambda: self.verify.next_joint(-1) if self.mode == "Verify" else None))
+        table.append(("Previous view of the frame", ("V", "shift"),
+                      lambda: self.annotate.next_view(-1) if self.mode == "Annotate" else None))
         self.commands = []
         for label, key, fn in table:
             key, modifier = key if isinstance(key, tuple) else (key, None)

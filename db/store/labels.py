@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from db.arrays import decode_many, raw
 from db.engine import StoreError
-from db.models import LABEL_SOURCES, ROUND_SOURCES, Camera, Capture, Image, Label, P, utcnow
+from db.models import LABEL_SOURCES, ROUND_SOURCES, Camera, Capture, FrameLabel, Image, Label, P, utcnow
 from db.store.base import StoreCore
 from db.store.records import LabelArrays, empty_labels
 from db.store.values import check_shape, chunks, optional_ids, per_row
@@ -87,6 +87,35 @@ class LabelsArea(StoreCore):
                 old.superseded_reason = f"superseded by label {new.id}"
             s.flush()
             return [lb.id for lb in out]
+
+    def add_frame_labels(self, frame_id: int, image_ids: Sequence[int], labels, clicks: np.ndarray,
+                         dropped: np.ndarray, *, hand: int = 0, person: int = 0, created_by: str | None = None
+                         ) -> list[int]:
+        """T0 labels of one hand on every view of a frame (core.frame_labels.FrameLabels `labels`, views in the
+        rig's order, `image_ids` (V,) -1 where a view has no image) and the frame_label row that keeps the clicks
+        (V, 21, 2), the drops (V, 21) and the triangulated joints, in one transaction. Views without a weighted
+        joint get no label. Returns the label ids (view order, views with a label)."""
+        ids = np.asarray(image_ids, np.int64)
+        V = len(ids)
+        check_shape("clicks", np.asarray(clicks), (V, P, 2))
+        check_shape("dropped", np.asarray(dropped), (V, P))
+        check_shape("keypoints", np.asarray(labels.keypoints), (V, P, 2))
+        use = (ids >= 0) & (np.asarray(labels.weight).sum(axis=-1) > 0)
+        with self.transaction() as s:
+            out = self.add_labels(ids[use], labels.keypoints[use], labels.weight[use], labels.visible[use],
+                                  source="manual", created_by=created_by, hands=hand, persons=person)
+            s.add(FrameLabel(frame_id=int(frame_id), person=int(person), hand=int(hand),
+                             points=np.asarray(labels.points3d, np.float64),
+                             clicks=np.asarray(clicks, np.float32), dropped=np.asarray(dropped, bool),
+                             label_ids=[int(i) for i in out], created_by=created_by, created_at=utcnow()))
+        return out
+
+    def frame_label(self, frame_id: int, hand: int = 0, person: int = 0) -> FrameLabel | None:
+        """The latest frame_label row of a frame's hand (None: never labelled in several views)."""
+        with self.session() as s:
+            return s.scalar(select(FrameLabel).where(FrameLabel.frame_id == int(frame_id), FrameLabel.hand == hand,
+                                                     FrameLabel.person == person).order_by(FrameLabel.id.desc())
+                            .limit(1))
 
     def retire_stale_bootstrap_labels(self, round_index: int, standing_verdict_ids: Iterable[int]) -> int:
         """Retire (keep, flag superseded) the standing bootstrap labels round `round_index` made whose verdict no longer

@@ -489,3 +489,34 @@ def test_a_frame_labelled_in_two_views_gives_labels_in_every_view(browser, serve
         assert np.isfinite(np.asarray(row.points)).all()
     finally:
         ctx.close()
+
+
+def test_a_key_pressed_as_a_click_is_released_comes_after_that_click(browser, server, review):  # noqa: F811
+    """Click a joint and press X for the next one at once (the next joint is hidden), over and over: every click
+    sets the joint it was meant for and every X the one after it, never the other way round."""
+    ctx, page, ui = open_annotate(browser, server)
+    try:
+        ann = ui.annotate
+        image_id = ann.image_id
+        targets = targets_on_image(page, ui, NUM_KEYPOINTS, seed=5)
+        pairs = range(0, NUM_KEYPOINTS - 1, 2)  # click joint k, X for joint k + 1
+        for k in pairs:
+            page.mouse.move(*targets[k][1])
+            page.mouse.down()
+            page.wait_for_timeout(40)
+            page.mouse.up()
+            page.keyboard.press("x")  # the instant the click is released
+        human_click(page, targets[NUM_KEYPOINTS - 1][1])
+        n_x = len(pairs)
+        wait_status(page, f"{NUM_KEYPOINTS - n_x} placed, {n_x} absent")
+        page.get_by_role("button", name="Save label").click()
+        wait_status(page, "Saved label")
+        (label,) = review["store"].labels_for_image(image_id)
+        kp, w = np.asarray(label.keypoints, float), np.asarray(label.weight)
+        clicked = [k for k in pairs] + [NUM_KEYPOINTS - 1]
+        hidden = [k + 1 for k in pairs]
+        err = np.linalg.norm(kp[clicked] - np.array([targets[k][0] for k in clicked]), axis=1)
+        assert (w[hidden] == 0).all() and np.isnan(kp[hidden]).all(), np.flatnonzero(w == 0).tolist()
+        assert err.max() <= 1.0, np.round(err, 1).tolist()
+    finally:
+        ctx.close()

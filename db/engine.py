@@ -38,6 +38,10 @@ class LeaseError(StoreError):
     """The candidate is leased to another reviewer."""
 
 
+class ReadOnlyStoreError(StoreError):
+    """A write on a store opened read-only."""
+
+
 # -- opening ----------------------------------------------------------------------------------------------
 log = logging.getLogger("mvboot.store")
 LOCK_ENV_VAR = "MVBOOT_LOCK_TIMEOUT"
@@ -123,6 +127,12 @@ def _processes_with_open(path: Path) -> list[str]:
     return out
 
 
+def not_writable(path: Path) -> bool:
+    """Whether this process may not write an existing SQLite file or its folder (where SQLite keeps -wal and
+    -shm): such a store can only be read (Store(read_only=True))."""
+    return path.exists() and not (os.access(path, os.W_OK) and os.access(path.parent, os.W_OK | os.X_OK))
+
+
 def refuse_damaged_wal(path: Path) -> None:
     """Refuse (one line) to open an SQLite store whose `-wal` file holds committed transactions SQLite could not
     read (db.wal); a log that another process has open is live, not damaged, and is left to SQLite."""
@@ -177,7 +187,7 @@ def _begin_with_retry(conn, sql: str, path: Path | None, busy_s: float) -> None:
             conn.exec_driver_sql(f"PRAGMA busy_timeout={int(busy_s * 1000)}")
 
 
-def make_engine(url: URL, path: Path | None = None) -> Engine:
+def make_engine(url: URL, path: Path | None = None, read_only: bool = False) -> Engine:
     if url.get_backend_name() != "sqlite":
         kwargs: dict[str, Any] = {"pool_pre_ping": True}
         if url.get_backend_name() == "postgresql":
@@ -205,7 +215,7 @@ def make_engine(url: URL, path: Path | None = None) -> Engine:
         cur.execute("PRAGMA foreign_keys=ON")
         cur.execute(f"PRAGMA busy_timeout={int(busy_s * 1000)}")
         tables = {r[0] for r in cur.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-        if not memory and (not tables or "meta" in tables):  # another program's database is left as it is
+        if not memory and not read_only and (not tables or "meta" in tables):  # another program's: left as it is
             cur.execute("PRAGMA journal_mode=WAL")
             cur.execute("PRAGMA synchronous=FULL")  # a committed verdict survives power loss too
         cur.close()
@@ -213,6 +223,9 @@ def make_engine(url: URL, path: Path | None = None) -> Engine:
     @event.listens_for(engine, "begin")
     def _on_begin(conn):  # noqa: ANN001
         write = conn.get_execution_options().get("mvboot_write", False)
+        if write and read_only:
+            raise ReadOnlyStoreError(f"{path}: the store is open read-only (this process may not write the file "
+                                     "or its folder): nothing can be stored")
         _begin_with_retry(conn, "BEGIN IMMEDIATE" if write else "BEGIN", path, busy_s)
 
     return engine

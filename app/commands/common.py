@@ -11,7 +11,7 @@ from contextlib import contextmanager
 from app.loop.common import PipelineError
 from core.params import Bound
 from core.skeleton import HANDS
-from db.store import DEFAULT_DB, ENV_VAR, Store
+from db.store import DEFAULT_DB, ENV_VAR, Store, database_url, not_writable
 
 
 def number(kind: type, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
@@ -57,9 +57,15 @@ def add_models_dir_argument(parser: argparse.ArgumentParser) -> None:
                              "store; required once for PostgreSQL)")
 
 
-def open_store(args: argparse.Namespace, create: bool = False) -> Store:
-    """The store named by --db; a missing one is an error naming `mvboot init` unless `create` (init, import)."""
-    return Store.open(getattr(args, "db", None), create=create)
+def open_store(args: argparse.Namespace, create: bool = False, read_only_if_not_writable: bool = False) -> Store:
+    """The store named by --db; a missing one is an error naming `mvboot init` unless `create` (init, import).
+    `read_only_if_not_writable`: an SQLite file (or folder) this process may not write is opened read-only."""
+    db = getattr(args, "db", None)
+    if read_only_if_not_writable:
+        _, path = database_url(db)
+        if path is not None and not_writable(path):
+            return Store.open(db, create=False, read_only=True)
+    return Store.open(db, create=create)
 
 
 def parse_hands(text: str, flag: str = "--hands") -> tuple[str, ...]:

@@ -25,12 +25,17 @@ def register(subparsers) -> None:
 
 
 def cmd_serve(args) -> int:
+    import sys
+
     from app.commands.common import open_store
     from app.ui.access import access_from_args
     from app.ui.launch import serve
 
     access = access_from_args(args, args.host)  # a bad tokens file: one line before the store is opened
-    store = open_store(args, create=False)
+    store = open_store(args, create=False, read_only_if_not_writable=True)
+    if store.read_only:
+        print(f"mvboot serve: {store.path} cannot be written by this process: serving it read-only (browse the "
+              "queue and the Dashboard; verdicts, labels and training are off)", file=sys.stderr)
     serve(store, args.host, args.port, epochs=args.epochs, lease=args.lease, min_dwell_s=args.min_dwell,
           access=access)
     return 0

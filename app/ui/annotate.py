@@ -316,6 +316,9 @@ class AnnotateView(JointEdits, MarkerDrawing, FrameAnnotation):
         """The outcome goes to the status line, not a notification: viser's notifications sit over the canvas's
         top-left corner, where the image is."""
         with self.lock:
+            if self.app.read_only:
+                self.note = "Not saved: the store is served read-only (this process may not write it)."
+                return None
             if self.frame_ctx is not None:
                 return self._frame_save()
             if self.image_id is None or not (self.state == PLACED).any():

@@ -29,7 +29,7 @@ from app.ui.annotate import AnnotateView
 from app.ui.dashboard import dashboard_html
 from app.ui.retrain import JobState, markdown_text, pck_of
 from app.ui.state import App
-from app.ui.verify import VerifyView
+from app.ui.verify import READ_ONLY_NOTE, VerifyView
 from db.models import RoundStatus
 
 STORAGE_KEY = "mvboot_reviewer"
@@ -186,6 +186,9 @@ class ClientUI:
 
     # -- jobs -------------------------------------------------------------------------------------------------------
     def start_job(self, kind: str) -> None:
+        if self.app.read_only:
+            self.client.add_notification("Read-only store", READ_ONLY_NOTE, color="yellow", auto_close_seconds=5)
+            return
         rnd = self.app.current_round()
         if kind == "retrain" and rnd is None:
             self.client.add_notification("No round", "start a round first", color="red", auto_close_seconds=4)
@@ -205,9 +208,10 @@ class ClientUI:
             if val:
                 text += f"  \nvalidation on held-out labels: {markdown_text(val)}"
         self.job_md.content = text
-        self.b_retrain.disabled = st.running
+        self.b_retrain.disabled = st.running or self.app.read_only
         rnd = self.app.current_round()
-        self.b_next_round.disabled = st.running or rnd is None or rnd.status != RoundStatus.FINISHED
+        self.b_next_round.disabled = (st.running or self.app.read_only or rnd is None
+                                      or rnd.status != RoundStatus.FINISHED)
 
     def on_job_done(self, st: JobState) -> None:
         if not st.error or st.kind == "retrain":
@@ -221,7 +225,7 @@ class ClientUI:
                 lst.remove(fn)
         self.verify.stop()  # no heartbeat after the release below
         fr = self.verify.frame
-        if fr is not None:  # a closed tab keeps no claim: the frame goes back to the queue at once
+        if fr is not None and not self.app.read_only:  # a closed tab keeps no claim: the frame goes back at once
             try:
                 self.app.store.release_candidate(fr.candidate.id, self.verify.reviewer)
             except Exception:  # noqa: BLE001 - the store may be closing with the server

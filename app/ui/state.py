@@ -39,6 +39,7 @@ class App:
                  finish_kwargs: dict | None = None, start_kwargs: dict | None = None,
                  image_cache_bytes: int = 512 << 20, min_dwell_s: float = 0.15):
         self.store = store
+        self.read_only = bool(getattr(store, "read_only", False))  # a store this process may not write: browse only
         self.min_dwell_s = float(min_dwell_s)  # verdicts sooner than this after a frame was sent are ignored
         self.lease_seconds = float(lease_seconds)  # a shown frame's claim is renewed every quarter of this
         if self.lease_seconds <= 0:
@@ -111,6 +112,17 @@ class App:
                 self._dets[key] = got
         row = got[0].get(int(c.frame_id))
         return None if row is None else (got[1][row], got[2][row])
+
+    def browse_candidate(self, round_id: int, after_id: int | None):
+        """Read-only stores: the round's candidate after `after_id` in rank order (the first after the last), open
+        ones first; nothing is claimed."""
+        cands = [c for c in self.store.candidates(round_id) if c.triangulation_id is not None]
+        if not cands:
+            return None
+        ids = [c.id for c in cands]
+        start = ids.index(after_id) + 1 if after_id in ids else 0
+        order = cands[start:] + cands[:start]
+        return next((c for c in order if c.decision is None), order[0])
 
     def prefetch_after(self, round_id: int, current_id: int | None) -> None:
         """Decode and crop the next few open candidates nobody holds (what this reviewer will likely get next),

@@ -33,6 +33,8 @@ from db.models import RoundStatus
 from db.store import LeaseError, StaleVerdictError, StoreError
 
 ROOT = "/verify"
+READ_ONLY_NOTE = ("this process may not write the store, so it is served read-only: verdicts, corrections, labels "
+                  "and training are off.")
 
 
 def _fmt(x: float, nd: int = 1) -> str:
@@ -115,6 +117,13 @@ class VerifyView(CorrectionEdits):
             fr = self.frame
             if fr is None:
                 return
+            if self.app.read_only:
+                if decision == "skip":
+                    self._load_next()  # browsing: the next frame of the queue
+                else:
+                    self.client.add_notification("Read-only store", READ_ONLY_NOTE, color="yellow",
+                                                 auto_close_seconds=5)
+                return
             if time.time() - self._pushed_at < self.app.min_dwell_s:
                 # a key repeat or a double press: the browser cannot have shown this frame yet
                 self.client.add_notification("Ignored", "that key came before the frame was on screen",
@@ -185,7 +194,7 @@ class VerifyView(CorrectionEdits):
         tell the reviewer and show the next frame. False when the claim was lost."""
         with self.lock:
             fr = self.frame
-            if fr is None or self._stop.is_set():
+            if fr is None or self._stop.is_set() or self.app.read_only:
                 return True
             if self.app.store.renew_lease(fr.candidate.id, self.reviewer, self.app.lease_seconds):
                 return True
@@ -282,6 +291,9 @@ class VerifyView(CorrectionEdits):
             rnd = self.app.current_round()
             if rnd is None:
                 return
+            if self.app.read_only:
+                self.client.add_notification("Read-only store", READ_ONLY_NOTE, color="yellow", auto_close_seconds=5)
+                return
             if rnd.status in (RoundStatus.TRAINING, RoundStatus.FINISHED):
                 self.client.add_notification("Round closed", f"round {rnd.index} is {rnd.status}: its labels are "
                                              "built, so its verdicts stay", auto_close_seconds=4)
@@ -326,9 +338,11 @@ class VerifyView(CorrectionEdits):
     def _controls(self, frame: bool, undo: bool = True) -> None:
         """The verdict buttons and finger boxes only while a frame is shown (Undo also after the queue is done,
         to take the last verdict back; not once the round trains or is finished, when the store refuses it)."""
-        for h in (self.b_accept, self.b_reject, self.b_skip, self.finger_folder, self.correct_folder):
-            h.visible = frame
-        self.b_undo.visible = frame or undo
+        writable = not self.app.read_only
+        for h in (self.b_accept, self.b_reject, self.finger_folder, self.correct_folder):
+            h.visible = frame and writable
+        self.b_skip.visible = frame
+        self.b_undo.visible = (frame or undo) and writable
 
     def _claim_next(self) -> FrameData | None:
         """The next frame claimed for this reviewer, or None after showing why there is none."""
@@ -352,7 +366,11 @@ class VerifyView(CorrectionEdits):
             self.grid.content = f"<div id='mvb-grid' data-candidate='none'>round {rnd.status}</div>"
             self._progress(rnd)
             return None
-        cand = self.app.store.next_candidate(rnd.id, self.reviewer, lease_seconds=self.app.lease_seconds)
+        if self.app.read_only:  # nothing can be claimed: browse the queue in rank order
+            shown = self.frame.candidate.id if self.frame is not None else None
+            cand = self.app.browse_candidate(rnd.id, shown)
+        else:
+            cand = self.app.store.next_candidate(rnd.id, self.reviewer, lease_seconds=self.app.lease_seconds)
         if cand is None or cand.triangulation_id is None:
             counts = self.app.queue_counts(rnd.id)
             self.header.content = (f"**Round {rnd.index}: queue done** ({counts['done']} of {counts['total']} "
@@ -372,7 +390,9 @@ class VerifyView(CorrectionEdits):
         with self.client.atomic():  # the views first: the browser shows them before it redraws the 3D scene
             self.grid.content = out.html
             c = fr.candidate
-            self.header.content = (f"**Round {c.round_index} · frame {c.frame_number}** · rank {c.rank + 1} · "
+            self.header.content = (("**Read-only store**: " + READ_ONLY_NOTE + " K: next frame.  \n"
+                                    if self.app.read_only else "") +
+                                   f"**Round {c.round_index} · frame {c.frame_number}** · rank {c.rank + 1} · "
                                    f"candidate #{c.id}  \nscore {fr.triangulation.scores[0]:.1f} · "
                                    f"{int(fr.inlier_views.sum())}/{fr.views} inlier views · mean inliers "
                                    f"{fr.mean_inliers:.1f} · mean error {_fmt(fr.mean_error, 2)} px")

@@ -119,12 +119,15 @@ def plan(state: SchemaState, url: str, create: bool) -> str | None:
     return None if start == state.revision == head_revision() else start
 
 
-def prepare(engine: Engine, url: str, create: bool) -> None:
+def prepare(engine: Engine, url: str, create: bool, read_only: bool = False) -> None:
     """Bring the database at `engine` to the head revision (see the module's docstring), or refuse it."""
     with engine.connect() as conn:  # the common case, an up-to-date store, takes no write lock
         start = plan(read_state(conn, url), url, create)
     if start is None:
         return
+    if read_only:
+        raise StoreError(f"{url}: the store is at an older schema and open read-only, so it cannot be upgraded: "
+                         "open it once where it can be written (any mvboot command does it)")
     with engine.execution_options(mvboot_write=True).begin() as conn:
         start = plan(read_state(conn, url), url, create)  # again, now that we hold the write lock
         if start == CREATE:

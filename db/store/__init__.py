@@ -27,10 +27,12 @@ from db.engine import (
     DEFAULT_DB,
     ENV_VAR,
     LeaseError,
+    ReadOnlyStoreError,
     SchemaVersionError,
     StaleVerdictError,
     StoreError,
     database_url,
+    not_writable,
     resolve_url,
 )
 from db.models import ROUND_SOURCES
@@ -59,6 +61,7 @@ class Store(TruthArea, DetectionsArea, CapturesArea, RoundsArea, ReviewArea, Lab
 
 __all__ = [
     "DEFAULT_DB", "ENV_VAR", "LEASE_SECONDS", "ROUND_SOURCES", "CandidateInfo", "DetectionArrays", "EffectiveVerdict",
-    "ImageGrid", "ImageRow", "LabelArrays", "LeaseError", "SchemaVersionError", "StaleVerdictError", "Store",
-    "StoreError", "StoredCorrection", "StoredTriangulations", "database_url", "resolve_url",
+    "ImageGrid", "ImageRow", "LabelArrays", "LeaseError", "ReadOnlyStoreError", "SchemaVersionError",
+    "StaleVerdictError", "Store", "StoreError", "StoredCorrection", "StoredTriangulations", "database_url",
+    "not_writable", "resolve_url",
 ]

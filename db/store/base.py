@@ -15,6 +15,7 @@ from typing import Self
 
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import inspect
+from sqlalchemy.engine import URL
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -26,9 +27,16 @@ from db.models import Base, Meta
 class StoreCore:
     """Engine, sessions and transactions of a store; open with `Store.open(db)` or `Store(url_or_path)`."""
 
-    def __init__(self, db: str | os.PathLike | None = None, create: bool = True):
+    def __init__(self, db: str | os.PathLike | None = None, create: bool = True, read_only: bool = False):
         url, self.path = database_url(db)
         self.url = resolve_url(db)
+        self.read_only = bool(read_only)
+        if self.read_only:
+            if self.path is None:
+                raise StoreError(f"{self.url}: only an SQLite file can be opened read-only")
+            create = False
+            # a file we may not write: SQLite reads it as it is, with no -wal or -shm beside it to create
+            url = URL.create("sqlite", database=f"file:{self.path}?mode=ro&immutable=1", query={"uri": "true"})
         if not create and self.path is not None and not self.path.exists():
             raise StoreError(f"{self.path}: no mvboot store here (create one with `mvboot init --db {self.path}`, "
                              "or check the path)")
@@ -36,7 +44,7 @@ class StoreCore:
             raise StoreError(f"{self.path}: cannot open the database: folder {self.path.parent} does not exist")
         if self.path is not None:
             refuse_damaged_wal(self.path)
-        self.engine = make_engine(url, self.path)
+        self.engine = make_engine(url, self.path, read_only=self.read_only)
         self._read = sessionmaker(bind=self.engine, expire_on_commit=False)
         self._write = sessionmaker(bind=self.engine.execution_options(mvboot_write=True), expire_on_commit=False)
         self._local = threading.local()  # .session: this thread's open write transaction, which calls join
@@ -51,9 +59,10 @@ class StoreCore:
             raise
 
     @classmethod
-    def open(cls, db: str | os.PathLike | None = None, create: bool = True) -> Self:
-        """The store at `db`; with create=False a missing one is a StoreError naming `mvboot init`."""
-        return cls(db, create=create)
+    def open(cls, db: str | os.PathLike | None = None, create: bool = True, read_only: bool = False) -> Self:
+        """The store at `db`; with create=False a missing one is a StoreError naming `mvboot init`; read_only: an
+        SQLite file this process may not write, read as it is (every write is refused with ReadOnlyStoreError)."""
+        return cls(db, create=create, read_only=read_only)
 
     def close(self) -> None:
         self.engine.dispose()
@@ -102,7 +111,7 @@ class StoreCore:
     # -- schema -------------------------------------------------------------------------------------------
     def _check_schema(self, create: bool) -> None:
         """Create, stamp or upgrade the schema (db/migrations), then check that every table and column is there."""
-        prepare(self.engine, self.url, create)
+        prepare(self.engine, self.url, create, read_only=self.read_only)
         self._check_tables()
 
     def _check_tables(self) -> None:

@@ -108,15 +108,16 @@ def lock_timeout_s() -> float:
     return value
 
 
-def _processes_with_open(path: Path) -> list[str]:
-    """'PID (command)' of the other processes that have the database (or its WAL) open, where /proc tells."""
+def _processes_with_open(path: Path, include_self: bool = False) -> list[str]:
+    """'PID (command)' of the other processes (and this one, with include_self) that have the database (or its WAL)
+    open, where /proc tells."""
     names = {str(path), str(path) + "-wal", str(path) + "-shm"}
     out = []
     proc = Path("/proc")
     if not proc.is_dir():
         return out
     for pid_dir in proc.iterdir():
-        if not pid_dir.name.isdigit() or int(pid_dir.name) == os.getpid():
+        if not pid_dir.name.isdigit() or (int(pid_dir.name) == os.getpid() and not include_self):
             continue
         try:
             if any(os.readlink(fd) in names for fd in (pid_dir / "fd").iterdir()):
@@ -135,11 +136,11 @@ def not_writable(path: Path) -> bool:
 
 def refuse_damaged_wal(path: Path) -> None:
     """Refuse (one line) to open an SQLite store whose `-wal` file holds committed transactions SQLite could not
-    read (db.wal); a log that another process has open is live, not damaged, and is left to SQLite."""
+    read (db.wal); a log that a process (this one too) has open is live, not damaged, and is left to SQLite."""
     why = wal_damage(path)
-    if why and not _processes_with_open(path):
+    if why and not _processes_with_open(path, include_self=True):
         raise StoreError(f"{why}; the store was not opened, so nothing is lost yet: put back the file it was, or move "
-                         f"{path.name}-wal aside to open the store without those transactions")
+                         f"{path.name}-wal and {path.name}-shm aside to open the store without those transactions")
 
 
 def _locked_message(path: Path | None, limit: float) -> str:

@@ -1,5 +1,5 @@
-"""A write-ahead log damaged after its commits: the store refuses to open in one line instead of opening without
-the committed transactions (SQLite would drop them silently); an intact or merely unfinished log opens."""
+"""A write-ahead log damaged or deleted after its commits: the store refuses to open in one line instead of opening
+without the committed transactions (SQLite would drop them silently); an intact or merely unfinished log opens."""
 
 from __future__ import annotations
 
@@ -71,5 +71,30 @@ def test_a_log_damaged_after_its_commits_is_refused_in_one_line(crashed, where):
     msg = str(err.value)
     assert "\n" not in msg and str(wal) in msg and "would be lost" in msg and "move" in msg
     assert (db.read_bytes(), wal.read_bytes()) == before  # nothing touched: the log can still be put back
-    wal.rename(wal.with_name(wal.name + ".damaged"))  # the way out the message names
+    for f in (wal, db.with_name(db.name + "-shm")):  # the way out the message names
+        f.rename(f.with_name(f.name + ".damaged"))
     assert "committed-0" not in keys(db)  # opens, without the log's transactions
+
+
+def test_a_log_deleted_after_its_commits_is_refused_while_its_index_remembers_them(crashed):
+    db, wal = crashed
+    wal.unlink()
+    shm = db.with_name(db.name + "-shm")
+    before = (db.read_bytes(), shm.read_bytes())
+    with pytest.raises(StoreError) as err:
+        Store(db, create=False)
+    msg = str(err.value)
+    assert "\n" not in msg and "is missing" in msg and "committed frame(s)" in msg and "would be lost" in msg
+    assert (db.read_bytes(), shm.read_bytes()) == before
+    assert "-shm aside" in msg
+    shm.rename(shm.with_name(shm.name + ".moved"))  # the way out the message names
+    assert "committed-0" not in keys(db)
+
+
+def test_a_live_log_of_this_process_is_left_to_sqlite(tmp_path):
+    """Another store object of this process has the file open and writing: its log is live, never damage."""
+    db = tmp_path / "mvboot.db"
+    with Store(db) as first:
+        first.add_model("m1")
+        with Store(db, create=False) as second:
+            assert second.get_model("m1") is not None

@@ -490,7 +490,7 @@ def test_dashboard_flags_offset_camera(tmp_path, capture_dir):
 
 
 def test_dashboard_calls_a_camera_the_detector_is_bad_at_a_detector_residual_not_a_calibration_fault(
-        tmp_path, capture_dir):
+        tmp_path, capture_dir, browser):
     """A view with large residuals in every direction (the detector is worse there; the calibration is exact) is
     named a high detector residual, never a calibration fault."""
     from app.ui.dashboard import camera_residuals, dashboard_html
@@ -509,7 +509,22 @@ def test_dashboard_calls_a_camera_the_detector_is_bad_at_a_detector_residual_not
     pred = prediction(app, info["store"].get_round(0), info["capture_id"])
     assert pred["sigma"] == 4.0 and 0.5 < pred["pck_known"] < 0.99
     assert f"measured PCK within σ {pred['pck_known']:.2f}" in html and "assumed" not in html
-    info["store"].close()
+    # and so in the browser's Dashboard
+    ui = UIServer(info["store"], "127.0.0.1", free_port(), prefetch=0).start()
+    try:
+        ctx, page = open_page(browser, ui.url)
+        try:
+            page.get_by_role("button", name="Dashboard").click()
+            page.locator("#mvb-detector-flag").wait_for(timeout=20_000)
+            assert cr["names"][3] in page.locator("#mvb-detector-flag").inner_text()
+            assert page.locator("#mvb-calib-flag").count() == 0
+            theory = page.locator("#mvb-theory-head").inner_text()
+            assert "σ = 4 px (the round's)" in theory and "measured on the round's detections" in theory
+        finally:
+            ctx.close()
+    finally:
+        ui.stop()
+        info["store"].close()
 
 
 def test_store_strings_reaching_html_never_run_script(browser, review):

@@ -236,9 +236,9 @@ def prediction_html(pred: dict | None) -> str:
     head = "".join(f"<th>{k}</th>" for k in keys)
     rows = "".join("<tr>" + f"<td>{p:.2f}</td>" + "".join(f"<td>{v:.3g}</td>" for v in pr.values()) + "</tr>"
                    for p, pr in pred["rows"])
-    return (f"<b>Section 5 prediction</b> (V = {pred['V']}, n = 3, σ = {pred['sigma']:g} px (the round's), crop "
-            f"width {pred['width']:.0f} px, {pred['source']})<table id='mvb-theory' style='width:100%;font-size:11px'>"
-            f"<tr><th>PCK</th>{head}</tr>{rows}</table>")
+    return (f"<span id='mvb-theory-head'><b>Section 5 prediction</b> (V = {pred['V']}, n = 3, σ = {pred['sigma']:g} "
+            f"px (the round's), crop width {pred['width']:.0f} px, {pred['source']})</span>"
+            f"<table id='mvb-theory' style='width:100%;font-size:11px'><tr><th>PCK</th>{head}</tr>{rows}</table>")
 
 
 def observed_rates(store, round_id: int) -> dict[str, int]:

@@ -11,9 +11,8 @@ import importlib
 import pkgutil
 import sys
 
-from sqlalchemy.exc import DBAPIError
-
 from app import commands
+from db.store import DatabaseError
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -52,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         # Bad input: one clear line, no traceback.
         print(f"mvboot {args.command}: error: {exc}", file=sys.stderr)
         return 1
-    except DBAPIError as exc:  # a database fault the store did not foresee: still one line, not a traceback
+    except DatabaseError as exc:  # a database fault the store did not foresee: still one line, not a traceback
         print(f"mvboot {args.command}: error: database: {' '.join(str(exc.orig).split())}", file=sys.stderr)
         return 1
 

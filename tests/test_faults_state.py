@@ -19,7 +19,6 @@ from pathlib import Path
 import pytest
 from sqlalchemy import delete
 
-from app import locks
 from app.loop import start as loop_start
 from app.loop.common import PipelineError
 from app.loop.detectors import load_detector, resolve_model
@@ -31,7 +30,7 @@ from core.train import TrainConfig, load_singles, train
 from db.models import Detection, Meta, utcnow
 from db.panoptic import import_panoptic
 from db.singles import import_singles
-from db.store import Store, StoreError
+from db.store import Store, StoreError, locks
 from tests.postgres import table_rows
 from tests.test_faults import gt_detections, run_cli
 

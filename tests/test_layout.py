@@ -1,5 +1,6 @@
-"""The layering (core/ never imports db/ or app/; db/ never imports app/) and no import circles anywhere in app/,
-core/ and db/, with imports at the top of a module and inside functions counted alike."""
+"""The layering (core/ never imports db/ or app/; db/ never imports app/; app/ reaches the database only through
+db.store) and no import circles anywhere in app/, core/ and db/, with imports at the top of a module and inside
+functions counted alike."""
 
 import ast
 from pathlib import Path
@@ -72,6 +73,18 @@ def test_layering(package):
         hits = {m.split(".")[0] for m in imported_modules(path)} & set(FORBIDDEN[package])
         if hits:
             bad.append(f"{path.relative_to(ROOT)} imports {sorted(hits)}")
+    assert not bad, "\n".join(bad)
+
+
+def test_the_store_is_the_only_way_into_the_database():
+    """app/ reaches the database through db.store alone: no SQLAlchemy, no ORM models (their queries live in the
+    store's areas)."""
+    bad = []
+    for path in sorted((ROOT / "app").rglob("*.py")):
+        hits = sorted(m for m in imported_modules(path) if m.split(".")[0] == "sqlalchemy"
+                      or m == "db.models" or m.startswith("db.models."))
+        if hits:
+            bad.append(f"{path.relative_to(ROOT)} imports {hits}")
     assert not bad, "\n".join(bad)
 
 

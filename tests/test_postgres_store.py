@@ -208,8 +208,8 @@ def test_arrays_are_little_endian_bytes_in_bytea(postgres):
 def test_two_takers_of_a_store_lock_at_once_get_one_clear_refusal(postgres):
     """The second taker's insert waits on the first's uncommitted lock row, then reads it and is refused with
     LockHeld (not a primary-key error)."""
-    from app.locks import LockHeld, store_lock
     from db.models import Meta
+    from db.store.locks import LockHeld, store_lock
 
     url = postgres.create_database()
     first, second = Store(url), Store(url)

@@ -180,9 +180,9 @@ def cmd_round_finish(args) -> int:
 
 def cmd_round_unlock(args) -> int:
     """Clear a round's finish lock by hand, after a confirmation, and put a round left 'training' back in review."""
-    from app.locks import clear_lock, describe, live_local_holder, lock_holder
     from app.loop.common import open_round
-    from db.models import RoundStatus
+    from db.store import RoundStatus
+    from db.store.locks import clear_lock, describe, live_local_holder, lock_holder
 
     with open_store(args) as store, loop_errors():
         rnd = open_round(store, args.round)

@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from db.models import RoundStatus
+from db.store import RoundStatus
 
 ROOT = Path(__file__).resolve().parents[2]
 STATIC_D0 = ROOT / "static" / "d0.pt"

@@ -12,9 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy.engine import make_url
 
-from app.locks import LockHeld, store_lock
 from app.loop import models_home
 from app.loop.common import PipelineError, bodies_on_grid, grid_rows, open_round
 from app.loop.detect import detect_capture, with_lead_in
@@ -29,8 +27,8 @@ from core.relabel import finger_mask, reprojected_labels, supported_joints
 from core.skeleton import FINGER_NAMES, HANDS
 from core.train import ImageReadError, Sample, TrainConfig, image_problem, split_indices, train, train_config_for
 from core.visibility import elbows_from_body, self_occlusion
-from db.models import RoundStatus
-from db.store import Store
+from db.store import RoundStatus, Store
+from db.store.locks import LockHeld, store_lock
 
 log = logging.getLogger("mvboot.loop")
 
@@ -307,8 +305,7 @@ def checkpoint_path(store: Store, folder: Path, model_index: int) -> Path:
     file, or the fine-tuned file beside it) is never reused: `.2`, `.3`, ... are tried in turn. The temporary
     files a kill left while this checkpoint was written go (only this store's finish of this round writes it)."""
     folder.mkdir(parents=True, exist_ok=True)
-    tag = store.path.stem if store.path is not None else (make_url(store.url).database or "store")
-    base = f"{Path(tag).stem}-{models_home.store_id(store)}-d{model_index}"
+    base = f"{store.name}-{models_home.store_id(store)}-d{model_index}"
     registered = {Path(m.path).resolve() for m in store.models() if m.path}
     for k in range(1, 10_000):
         out = folder / (f"{base}.pt" if k == 1 else f"{base}.{k}.pt")

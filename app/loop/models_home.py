@@ -20,11 +20,7 @@ import secrets
 import tempfile
 from pathlib import Path
 
-from sqlalchemy.engine import make_url
-from sqlalchemy.exc import IntegrityError
-
 from app.loop.common import PipelineError
-from db.models import Meta
 from db.store import Store
 
 MODELS_DIR_KEY = "models_dir"
@@ -34,19 +30,7 @@ STORE_ID_KEY = "store_id"
 def store_id(store: Store) -> str:
     """The store's own identity: 8 random hex digits kept in `meta` from its first use (a copy of the file keeps
     it; its name tells the copies apart in a folder)."""
-    with store.session() as s:
-        row = s.get(Meta, STORE_ID_KEY)
-        if row is not None:
-            return row.value
-    try:
-        with store.session(write=True) as s:
-            row = s.get(Meta, STORE_ID_KEY)  # another process may have made it meanwhile (SQLite serialises)
-            if row is None:
-                row = Meta(key=STORE_ID_KEY, value=secrets.token_hex(4))
-                s.add(row)
-            return row.value
-    except IntegrityError:  # PostgreSQL: another process inserted it first
-        return store_id(store)
+    return store.setting_or_make(STORE_ID_KEY, lambda: secrets.token_hex(4))
 
 
 def check_writable(folder: Path, what: str) -> Path:
@@ -72,21 +56,15 @@ def check_writable(folder: Path, what: str) -> Path:
 
 def stored_models_dir(store: Store) -> Path | None:
     """The store's `models_dir` setting, or None when it has none."""
-    with store.session() as s:
-        row = s.get(Meta, MODELS_DIR_KEY)
-        return Path(row.value) if row is not None and row.value else None
+    value = store.setting(MODELS_DIR_KEY)
+    return Path(value) if value else None
 
 
 def set_models_dir(store: Store, directory: str | os.PathLike) -> Path:
     """Record `directory` (made absolute against the current folder) as the store's models folder, once it is
     known to be writable."""
     folder = check_writable(_absolute_folder(directory), "--models-dir")
-    with store.session(write=True) as s:
-        row = s.get(Meta, MODELS_DIR_KEY)
-        if row is None:
-            s.add(Meta(key=MODELS_DIR_KEY, value=str(folder)))
-        else:
-            row.value = str(folder)
+    store.set_setting(MODELS_DIR_KEY, str(folder))
     return folder
 
 
@@ -110,7 +88,7 @@ def models_dir(store: Store, requested: str | os.PathLike | None = None) -> Path
         return stored
     default = default_models_dir(store)
     if default is None:
-        raise PipelineError(f"{_shown(store.url)}: this store has no models folder: run `mvboot init --models-dir "
+        raise PipelineError(f"{store.display_url}: this store has no models folder: run `mvboot init --models-dir "
                             "DIR` once, with a folder every machine that opens the store can reach")
     return default
 
@@ -128,11 +106,6 @@ def checkpoint_file(store: Store, spec: str) -> Path:
         return path
     home = known_models_dir(store)
     return home / path if home is not None and (home / path).is_file() else path
-
-
-def _shown(url: str) -> str:
-    """The store's URL as it may be printed (no password)."""
-    return make_url(url).render_as_string(hide_password=True)
 
 
 def _absolute_folder(directory: str | os.PathLike) -> Path:

@@ -17,8 +17,7 @@ from core.bootstrap import triangulate_and_rank
 from core.params import BootstrapParams, param_flag
 from core.progress import Progress
 from core.skeleton import HANDS
-from db.models import RoundStatus
-from db.store import Store
+from db.store import RoundStatus, Store
 
 log = logging.getLogger("mvboot.loop")
 

@@ -30,7 +30,7 @@ from app.ui.dashboard import dashboard_html
 from app.ui.retrain import JobState, markdown_text, pck_of
 from app.ui.state import App
 from app.ui.verify import READ_ONLY_NOTE, VerifyView
-from db.models import RoundStatus
+from db.store import RoundStatus
 
 STORAGE_KEY = "mvboot_reviewer"
 LOGIN_KEY = "mvboot_reviewer_name"

@@ -143,56 +143,19 @@ class App:
             pass
 
     def _next_open(self, round_id: int, current_id: int | None, n: int) -> list[tuple[int, int]]:
-        """(candidate id, triangulation id) of the next `n` unreviewed candidates nobody holds, in rank order (one
-        small query: listing the whole queue would compete with the keypress for the cores)."""
-        from sqlalchemy import select
-
-        from db.models import Candidate, utcnow
-
-        now = utcnow()
-        free = (Candidate.lease_reviewer.is_(None) | Candidate.lease_expires_at.is_(None)
-                | (Candidate.lease_expires_at <= now))
-        q = (select(Candidate.id, Candidate.triangulation_id)
-             .where(Candidate.round_id == round_id, Candidate.active.is_(True), Candidate.decision.is_(None),
-                    Candidate.triangulation_id.is_not(None), Candidate.id != (current_id or -1), free)
-             .order_by(Candidate.rank, Candidate.id).limit(int(n)))
-        with self.store.session() as s:
-            return [(int(a), int(b)) for a, b in s.execute(q).all()]
+        """(candidate id, triangulation id) of the next `n` unreviewed candidates nobody holds, in rank order."""
+        return self.store.open_candidates(round_id, n, exclude=current_id)
 
     def queue_counts(self, round_id: int) -> dict[str, int]:
-        """Active candidates of the round by decision (one grouped query)."""
-        from sqlalchemy import func, select
-
-        from db.models import Candidate
-
-        with self.store.session() as s:
-            rows = s.execute(select(Candidate.decision, func.count()).where(Candidate.round_id == round_id,
-                                                                            Candidate.active.is_(True))
-                             .group_by(Candidate.decision)).all()
-        out = {"accept": 0, "reject": 0, "skip": 0, "open": 0}
-        for d, n in rows:
-            out[d or "open"] = out.get(d or "open", 0) + int(n)
-        out["total"] = sum(out.values())
-        out["done"] = out["total"] - out["open"]
-        return out
+        """Active candidates of the round by decision."""
+        return self.store.queue_counts(round_id)
 
     def find_images(self, capture_id: int, frame: int | None = None, camera: str = "", limit: int = 500
                     ) -> tuple[list, int, set[int]]:
         """Images of a capture ('ok') matching a frame number and a camera name (substring), unlabelled first (frame
         then view order), then labelled ones: (the first `limit` rows, how many match, ids with a manual label)."""
-        from sqlalchemy import select
-
-        from db.models import Label
-
-        with self.store.session() as s:
-            labelled = set(s.scalars(select(Label.image_id).where(Label.source == "manual",
-                                                                  Label.superseded.is_(False))))
+        labelled = self.store.manually_labelled_image_ids()
         rows = [r for r in self.store.images(capture_id) if r.status in ("ok", "unchecked")
                 and (frame is None or r.frame_number == frame) and camera.lower() in (r.camera_name or "").lower()]
         rows = [r for r in rows if r.id not in labelled] + [r for r in rows if r.id in labelled]
         return rows[:limit], len(rows), labelled
-
-    def unlabelled_images(self, capture_id: int, limit: int = 500) -> list:
-        """Images of a capture ('ok') without a standing manual label, in frame then view order."""
-        rows, _, labelled = self.find_images(capture_id, limit=10**9)
-        return [r for r in rows if r.id not in labelled][:limit]

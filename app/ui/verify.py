@@ -29,8 +29,7 @@ from core.skeleton import (
     bone_colors,
     keypoint_colors,
 )
-from db.models import RoundStatus
-from db.store import LeaseError, StaleVerdictError, StoreError
+from db.store import LeaseError, RoundStatus, StaleVerdictError, StoreError
 
 ROOT = "/verify"
 READ_ONLY_NOTE = ("this process may not write the store, so it is served read-only: verdicts, corrections, labels "

@@ -23,6 +23,8 @@ Store is safe to share between threads (the viser UI) and processes. Areas, one 
     db/store/records.py     the plain results (ImageGrid, DetectionArrays, StoredTriangulations, CandidateInfo, ...)
 """
 
+from sqlalchemy.exc import DBAPIError as DatabaseError  # a database fault the store did not foresee
+
 from db.engine import (
     DEFAULT_DB,
     ENV_VAR,
@@ -35,7 +37,7 @@ from db.engine import (
     not_writable,
     resolve_url,
 )
-from db.models import ROUND_SOURCES
+from db.models import ROUND_SOURCES, RoundStatus
 from db.store.captures import CapturesArea
 from db.store.detections import DetectionsArea
 from db.store.labels import LabelsArea
@@ -60,8 +62,8 @@ class Store(TruthArea, DetectionsArea, CapturesArea, RoundsArea, ReviewArea, Lab
 
 
 __all__ = [
-    "DEFAULT_DB", "ENV_VAR", "LEASE_SECONDS", "ROUND_SOURCES", "CandidateInfo", "DetectionArrays", "EffectiveVerdict",
-    "ImageGrid", "ImageRow", "LabelArrays", "LeaseError", "ReadOnlyStoreError", "SchemaVersionError",
-    "StaleVerdictError", "Store", "StoreError", "StoredCorrection", "StoredTriangulations", "database_url",
-    "not_writable", "resolve_url",
+    "DEFAULT_DB", "DatabaseError", "ENV_VAR", "LEASE_SECONDS", "ROUND_SOURCES", "RoundStatus", "CandidateInfo",
+    "DetectionArrays", "EffectiveVerdict", "ImageGrid", "ImageRow", "LabelArrays", "LeaseError", "ReadOnlyStoreError",
+    "SchemaVersionError", "StaleVerdictError", "Store", "StoreError", "StoredCorrection", "StoredTriangulations",
+    "database_url", "not_writable", "resolve_url",
 ]

@@ -11,12 +11,13 @@ import os
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Self
 
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import inspect
-from sqlalchemy.engine import URL
-from sqlalchemy.exc import DBAPIError
+from sqlalchemy.engine import URL, make_url
+from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from db.engine import SchemaVersionError, StoreError, database_url, make_engine, refuse_damaged_wal, resolve_url
@@ -138,6 +139,49 @@ class StoreCore:
                 return int(row.value)
             except ValueError:
                 raise SchemaVersionError(f"{self.url}: unreadable schema version {row.value!r}") from None
+
+    # -- settings: rows of `meta` ----------------------------------------------------------------------------------
+    def setting(self, key: str) -> str | None:
+        """The store's setting `key` (a row of `meta`), or None."""
+        with self.session() as s:
+            row = s.get(Meta, key)
+            return None if row is None else row.value
+
+    def set_setting(self, key: str, value: str) -> None:
+        """Record setting `key` (replacing its value)."""
+        with self.session(write=True) as s:
+            row = s.get(Meta, key)
+            if row is None:
+                s.add(Meta(key=key, value=str(value)))
+            else:
+                row.value = str(value)
+
+    def setting_or_make(self, key: str, make) -> str:
+        """Setting `key`, recorded as `make()` on its first use; two processes making it at once agree on one."""
+        got = self.setting(key)
+        if got is not None:
+            return got
+        try:
+            with self.session(write=True) as s:
+                row = s.get(Meta, key)  # another process may have made it meanwhile (SQLite serialises)
+                if row is None:
+                    row = Meta(key=key, value=str(make()))
+                    s.add(row)
+                return row.value
+        except IntegrityError:  # PostgreSQL: another process inserted it first
+            return self.setting_or_make(key, make)
+
+    @property
+    def display_url(self) -> str:
+        """The store's URL as it may be printed (no password)."""
+        return make_url(self.url).render_as_string(hide_password=True)
+
+    @property
+    def name(self) -> str:
+        """A short name of the store: its file's stem, else its database's name."""
+        if self.path is not None:
+            return self.path.stem
+        return Path(make_url(self.url).database or "store").stem
 
     def schema_revision(self) -> str | None:
         """The Alembic revision the store is at (db/migrations/versions)."""

@@ -146,6 +146,11 @@ class LabelsArea(StoreCore):
                                .values(superseded=True, superseded_reason=reason)).rowcount
             return n
 
+    def manually_labelled_image_ids(self) -> set[int]:
+        """Ids of the images with a standing manual (T0) label."""
+        with self.session() as s:
+            return set(s.scalars(select(Label.image_id).where(Label.source == "manual", Label.superseded.is_(False))))
+
     def labels_for_image(self, image_id: int, include_superseded: bool = False) -> list[Label]:
         with self.session() as s:
             q = select(Label).where(Label.image_id == image_id)

@@ -59,7 +59,7 @@ def _check_texts(reviewer: str, reason: str | None, fingers: dict[str, Any] | No
 
 # Verdicts after `round finish` has built a round's labels would be stored and never become labels.
 CLOSED = (RoundStatus.TRAINING.value, RoundStatus.FINISHED.value)
-FINISH_LOCK = "lock:round_finish:{index}"  # app.locks' row while `round finish` runs (taken before it builds labels)
+FINISH_LOCK = "lock:round_finish:{index}"  # db.store.locks' row while `round finish` runs (before its labels)
 
 
 def _correction_row(verdict_id: int, triangulation_id: int, V: int, hand: CorrectedHand, now) -> Correction:
@@ -75,6 +75,12 @@ def _correction_row(verdict_id: int, triangulation_id: int, V: int, hand: Correc
                       residuals=np.asarray(hand.residuals, np.float32),
                       reproj_error=np.asarray(hand.reproj_error, np.float32),
                       clicks=np.asarray(hand.clicks, np.float32), created_at=now)
+
+
+def lease_free(now):
+    """The condition on candidates that nobody holds at `now` (no lease, or an expired one)."""
+    return (Candidate.lease_reviewer.is_(None) | Candidate.lease_expires_at.is_(None)
+            | (Candidate.lease_expires_at <= now))
 
 
 def _refuse_closed_rounds(s, round_ids, n: int) -> None:
@@ -124,8 +130,7 @@ class ReviewArea(StoreCore):
                     mine.lease_expires_at = expires
                     s.flush()
                     return candidate_info(s, mine)
-                free = ((Candidate.lease_reviewer.is_(None)) | (Candidate.lease_expires_at.is_(None))
-                        | (Candidate.lease_expires_at <= now))
+                free = lease_free(now)
                 q = open_q.where(free).order_by(*order).limit(1)
                 if s.get_bind().dialect.name == "postgresql":
                     q = q.with_for_update(skip_locked=True)
@@ -301,6 +306,29 @@ class ReviewArea(StoreCore):
             cand.lease_reviewer, cand.lease_expires_at = reviewer, now + timedelta(seconds=lease_seconds)
             s.flush()
             return undo
+
+    def open_candidates(self, round_id: int, limit: int, exclude: int | None = None) -> list[tuple[int, int]]:
+        """(candidate id, triangulation id) of the round's next `limit` unreviewed candidates nobody holds, in rank
+        order, `exclude` left out (one small query: what a reviewer will likely be given next)."""
+        q = (select(Candidate.id, Candidate.triangulation_id)
+             .where(Candidate.round_id == round_id, Candidate.active.is_(True), Candidate.decision.is_(None),
+                    Candidate.triangulation_id.is_not(None), Candidate.id != (exclude or -1), lease_free(utcnow()))
+             .order_by(Candidate.rank, Candidate.id).limit(int(limit)))
+        with self.session() as s:
+            return [(int(a), int(b)) for a, b in s.execute(q).all()]
+
+    def queue_counts(self, round_id: int) -> dict[str, int]:
+        """The round's active candidates by decision ('open': none yet), with 'total' and 'done' (one query)."""
+        with self.session() as s:
+            rows = s.execute(select(Candidate.decision, func.count()).where(Candidate.round_id == round_id,
+                                                                            Candidate.active.is_(True))
+                             .group_by(Candidate.decision)).all()
+        out = {"accept": 0, "reject": 0, "skip": 0, "open": 0}
+        for d, n in rows:
+            out[d or "open"] = out.get(d or "open", 0) + int(n)
+        out["total"] = sum(out.values())
+        out["done"] = out["total"] - out["open"]
+        return out
 
     def effective_verdicts(self, round_id: int, decisions: Sequence[str] | None = None) -> list[EffectiveVerdict]:
         """The standing verdict of each reviewed candidate of the round (the latest row of its chain, when that

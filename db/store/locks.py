@@ -26,7 +26,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from db.models import Meta, utcnow
-from db.store import Store
+from db.store.base import StoreCore as Store
 
 log = logging.getLogger("mvboot.locks")
 

@@ -210,7 +210,7 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 80) -> bytes:
 
 
 @dataclass
-class CaptureInfo:
+class LoadedCapture:
     """What the UI needs of a capture, loaded once: rig, image paths on the (F, V) grid, sizes."""
 
     capture_id: int
@@ -223,11 +223,11 @@ class CaptureInfo:
     unit_m: float
 
 
-def load_capture(store, capture_id: int) -> CaptureInfo:
+def load_capture(store, capture_id: int) -> LoadedCapture:
     rig = store.rig(capture_id)
     grid = store.image_grid(capture_id)
     cap = store.get_capture(capture_id)
-    return CaptureInfo(capture_id, rig, list(rig.names), {int(f): i for i, f in enumerate(grid.frame_ids)},
+    return LoadedCapture(capture_id, rig, list(rig.names), {int(f): i for i, f in enumerate(grid.frame_ids)},
                        grid.paths, grid.image_ids, np.array([[c.width, c.height] for c in rig]),
                        cap.metres_per_unit)
 
@@ -304,7 +304,7 @@ class FrameData:
         return float(self.inliers[:, valid].sum(0).mean()) if valid.any() else 0.0
 
 
-def load_frame(store, cand: CandidateInfo, cap: CaptureInfo, sigma: float = 4.0) -> FrameData:
+def load_frame(store, cand: CandidateInfo, cap: LoadedCapture, sigma: float = 4.0) -> FrameData:
     """FrameData for a claimed candidate; `sigma` the round's inlier threshold."""
     rec = store.get_triangulations(cand.round_id, ids=[int(cand.triangulation_id)])
     if len(rec) != 1:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.ui.frames import CaptureInfo, FrameData, FrameRenderer, ImageCache, load_capture, load_frame
+from app.ui.frames import FrameData, FrameRenderer, ImageCache, LoadedCapture, load_capture, load_frame
 from app.ui.retrain import JobRunner
 from db.store import LEASE_SECONDS
 
@@ -49,7 +49,7 @@ class App:
         self.images = ImageCache(image_cache_bytes)
         self.renderer = FrameRenderer(self.images)
         self.jobs = JobRunner(store, finish_kwargs=finish_kwargs, start_kwargs=start_kwargs)
-        self._caps: dict[int, CaptureInfo] = {}
+        self._caps: dict[int, LoadedCapture] = {}
         self._dets: dict[tuple[int, int, int], tuple[dict[int, int], np.ndarray, np.ndarray]] = {}
         self._sessions: dict[str, ReviewerSession] = {}
         self._sigma: dict[int, float] = {}  # round id -> its inlier threshold
@@ -57,7 +57,7 @@ class App:
         self.timings: list[dict[str, float]] = []  # server-side frame preparation, for the benchmark and tests
 
     # -- shared caches ----------------------------------------------------------------------------------------------
-    def capture(self, capture_id: int) -> CaptureInfo:
+    def capture(self, capture_id: int) -> LoadedCapture:
         with self._lock:
             cap = self._caps.get(int(capture_id))
         if cap is None:

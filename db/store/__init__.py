@@ -43,11 +43,14 @@ from db.store.detections import DetectionsArea
 from db.store.labels import LabelsArea
 from db.store.records import (
     CandidateInfo,
+    CaptureInfo,
     DetectionArrays,
     EffectiveVerdict,
     ImageGrid,
     ImageRow,
     LabelArrays,
+    ModelInfo,
+    RoundInfo,
     StoredCorrection,
     StoredTriangulations,
 )
@@ -63,7 +66,7 @@ class Store(TruthArea, DetectionsArea, CapturesArea, RoundsArea, ReviewArea, Lab
 
 __all__ = [
     "DEFAULT_DB", "DatabaseError", "ENV_VAR", "LEASE_SECONDS", "ROUND_SOURCES", "RoundStatus", "CandidateInfo",
-    "DetectionArrays", "EffectiveVerdict", "ImageGrid", "ImageRow", "LabelArrays", "LeaseError", "ReadOnlyStoreError",
-    "SchemaVersionError", "StaleVerdictError", "Store", "StoreError", "StoredCorrection", "StoredTriangulations",
-    "database_url", "not_writable", "resolve_url",
+    "CaptureInfo", "ModelInfo", "RoundInfo", "DetectionArrays", "EffectiveVerdict", "ImageGrid", "ImageRow",
+    "LabelArrays", "LeaseError", "ReadOnlyStoreError", "SchemaVersionError", "StaleVerdictError", "Store",
+    "StoreError", "StoredCorrection", "StoredTriangulations", "database_url", "not_writable", "resolve_url",
 ]

@@ -15,7 +15,7 @@ from core.camera import Rig
 from db.engine import StoreError, upsert
 from db.models import IMAGE_STATUSES, Camera, Capture, Frame, Image, utcnow
 from db.store.base import StoreCore
-from db.store.records import ImageGrid, ImageRow
+from db.store.records import CaptureInfo, ImageGrid, ImageRow, record_of
 from db.store.values import jsonable
 
 
@@ -24,7 +24,7 @@ class CapturesArea(StoreCore):
 
     def add_capture(self, name: str, root: str | os.PathLike, kind: str = "panoptic", *, unit: str = "cm",
                     unit_m: float = 0.01, calibration_file: str | None = None,
-                    meta: dict[str, Any] | None = None) -> Capture:
+                    meta: dict[str, Any] | None = None) -> CaptureInfo:
         """Get or create the capture keyed by its absolute `root`; updates name/kind/unit/meta."""
         root = str(Path(root).resolve())
         with self.session(write=True) as s:
@@ -39,20 +39,21 @@ class CapturesArea(StoreCore):
                 if meta is not None:
                     cap.meta = jsonable(meta)
             s.flush()
-            return cap
+            return record_of(CaptureInfo, cap)
 
-    def get_capture(self, key: int | str) -> Capture | None:
+    def get_capture(self, key: int | str) -> CaptureInfo | None:
         """By id, by absolute root path, or by name (the first one with that name)."""
         with self.session() as s:
             if isinstance(key, int):
-                return s.get(Capture, key)
+                return record_of(CaptureInfo, s.get(Capture, key))
             root = str(Path(key).resolve()) if os.sep in key or Path(key).exists() else None
             cap = s.scalar(select(Capture).where(Capture.root == root)) if root else None
-            return cap or s.scalar(select(Capture).where(Capture.name == key).order_by(Capture.id))
+            return record_of(CaptureInfo, cap or s.scalar(select(Capture).where(Capture.name == key)
+                                                          .order_by(Capture.id)))
 
-    def captures(self) -> list[Capture]:
+    def captures(self) -> list[CaptureInfo]:
         with self.session() as s:
-            return list(s.scalars(select(Capture).order_by(Capture.id)))
+            return [record_of(CaptureInfo, c) for c in s.scalars(select(Capture).order_by(Capture.id))]
 
     def set_cameras(self, capture_id: int, rig: Rig, types: Sequence[str] | None = None) -> list[int]:
         """Store the rig of a capture (first time), or check it is unchanged (later): ids in view order."""

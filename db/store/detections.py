@@ -14,7 +14,7 @@ from db.arrays import decode_many, encode_many, raw
 from db.engine import StoreError, upsert
 from db.models import Detection, Image, Model, P, utcnow
 from db.store.captures import CapturesArea
-from db.store.records import DetectionArrays
+from db.store.records import DetectionArrays, ModelInfo, record_of
 from db.store.values import check_shape, jsonable, per_row, set_fields
 
 SHA256_KEY = "sha256"  # in model.training_set: the checkpoint file's digest when it was registered
@@ -42,7 +42,7 @@ class DetectionsArea(CapturesArea):
 
     def add_model(self, name: str, *, path: str | None = None, architecture: str | None = None,
                   parent_id: int | None = None, training_set: dict[str, Any] | None = None,
-                  metrics: dict[str, Any] | None = None, exist_ok: bool = True) -> Model:
+                  metrics: dict[str, Any] | None = None, exist_ok: bool = True) -> ModelInfo:
         """Register a detector checkpoint (its file's sha256 goes into `training_set["sha256"]`). With exist_ok,
         an existing model of that name is returned unchanged."""
         digest = _with_digest(training_set, path)  # read before the write transaction
@@ -51,26 +51,26 @@ class DetectionsArea(CapturesArea):
             if m is not None:
                 if not exist_ok:
                     raise StoreError(f"a model named {name!r} exists (id {m.id})")
-                return m
+                return record_of(ModelInfo, m)
             m = Model(name=name, path=path, architecture=architecture, parent_id=parent_id,
                       training_set=jsonable(digest), metrics=jsonable(metrics or {}))
             s.add(m)
             s.flush()
-            return m
+            return record_of(ModelInfo, m)
 
-    def get_model(self, key: int | str) -> Model | None:
+    def get_model(self, key: int | str) -> ModelInfo | None:
         with self.session() as s:
             if isinstance(key, int):
-                return s.get(Model, key)
-            return s.scalar(select(Model).where(Model.name == key))
+                return record_of(ModelInfo, s.get(Model, key))
+            return record_of(ModelInfo, s.scalar(select(Model).where(Model.name == key)))
 
-    def models(self) -> list[Model]:
+    def models(self) -> list[ModelInfo]:
         with self.session() as s:
-            return list(s.scalars(select(Model).order_by(Model.id)))
+            return [record_of(ModelInfo, m) for m in s.scalars(select(Model).order_by(Model.id))]
 
     def update_model(self, model_id: int, *, path: str | None = None, architecture: str | None = None,
                      training_set: dict[str, Any] | None = None, metrics: dict[str, Any] | None = None,
-                     merge: bool = True) -> Model:
+                     merge: bool = True) -> ModelInfo:
         """Set the given fields; dicts are merged into the stored ones unless merge=False. A new `path` records its
         file's sha256 anew."""
         if path is not None:
@@ -84,7 +84,7 @@ class DetectionsArea(CapturesArea):
             set_fields(m, {"path": path, "architecture": architecture},
                         {"training_set": training_set, "metrics": metrics}, merge)
             s.flush()
-            return m
+            return record_of(ModelInfo, m)
 
     def bulk_add_detections(self, model_id: int, image_ids: Sequence[int] | np.ndarray, keypoints: np.ndarray,
                             confidence: np.ndarray, boxes: np.ndarray | None = None, *,

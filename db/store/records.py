@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from datetime import datetime
 from typing import Any
 
@@ -26,6 +26,64 @@ class ImageGrid:
     ok: np.ndarray  # (F, V) bool: status 'ok'
     paths: list[list[str | None]]  # [F][V] absolute paths
     status: list[list[str | None]]  # [F][V]
+
+
+def record_of(cls, row):
+    """The storage-free record `cls` of an ORM row (None stays None): its fields copied by name."""
+    return None if row is None else cls(**{f.name: getattr(row, f.name) for f in fields(cls)})
+
+
+@dataclass
+class CaptureInfo:
+    """A capture as stored: its images live under `root`; `unit_m` metres per world unit."""
+
+    id: int
+    name: str
+    root: str
+    kind: str  # 'panoptic' | 'synthetic' | 'singles' | 'images'
+    unit: str
+    unit_m: float
+    calibration_file: str | None
+    meta: dict[str, Any]
+    created_at: datetime
+    updated_at: datetime
+
+    @property
+    def metres_per_unit(self) -> float:
+        """Metres per world unit; a capture stored without a unit is taken to be in centimetres."""
+        return float(self.unit_m or 0.01)
+
+
+@dataclass
+class ModelInfo:
+    """A registered detector: its checkpoint `path`, what it was trained on (with the file's sha256) and its
+    metrics."""
+
+    id: int
+    name: str
+    path: str | None
+    architecture: str | None
+    parent_id: int | None
+    training_set: dict[str, Any]
+    metrics: dict[str, Any]
+    created_at: datetime
+
+
+@dataclass
+class RoundInfo:
+    """One round of the loop: the model it detects with, the model it made, its status, parameters, counts and
+    metrics."""
+
+    id: int
+    index: int
+    model_in_id: int | None
+    model_out_id: int | None
+    status: str
+    params: dict[str, Any]
+    counts: dict[str, Any]
+    metrics: dict[str, Any]
+    created_at: datetime
+    updated_at: datetime
 
 
 @dataclass

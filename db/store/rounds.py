@@ -14,7 +14,7 @@ from db.arrays import decode_many, encode_many, raw
 from db.engine import StoreError, upsert
 from db.models import ROUND_STATUSES, Candidate, Frame, P, Round, Triangulation, Verdict, utcnow
 from db.store.base import StoreCore
-from db.store.records import CandidateInfo, StoredTriangulations
+from db.store.records import CandidateInfo, RoundInfo, StoredTriangulations, record_of
 from db.store.values import check_shape, chunks, jsonable, optional_ids, per_row, set_fields
 
 
@@ -54,36 +54,36 @@ class RoundsArea(StoreCore):
     """Rounds, triangulations and candidates."""
 
     def add_round(self, index: int, *, model_in_id: int | None = None, params: dict[str, Any] | None = None,
-                  exist_ok: bool = True) -> Round:
+                  exist_ok: bool = True) -> RoundInfo:
         """Create round `index` (or return the existing one, unchanged, with exist_ok)."""
         with self.session(write=True) as s:
             r = s.scalar(select(Round).where(Round.index == index))
             if r is not None:
                 if not exist_ok:
                     raise StoreError(f"round {index} exists (id {r.id}, status {r.status})")
-                return r
+                return record_of(RoundInfo, r)
             r = Round(index=index, model_in_id=model_in_id, params=jsonable(params or {}))
             s.add(r)
             s.flush()
-            return r
+            return record_of(RoundInfo, r)
 
-    def get_round(self, index: int | None = None, *, id: int | None = None) -> Round | None:
+    def get_round(self, index: int | None = None, *, id: int | None = None) -> RoundInfo | None:
         """By index, by id, or (neither) the latest round."""
         with self.session() as s:
             if id is not None:
-                return s.get(Round, id)
+                return record_of(RoundInfo, s.get(Round, id))
             if index is not None:
-                return s.scalar(select(Round).where(Round.index == index))
-            return s.scalar(select(Round).order_by(Round.index.desc()).limit(1))
+                return record_of(RoundInfo, s.scalar(select(Round).where(Round.index == index)))
+            return record_of(RoundInfo, s.scalar(select(Round).order_by(Round.index.desc()).limit(1)))
 
-    def rounds(self) -> list[Round]:
+    def rounds(self) -> list[RoundInfo]:
         with self.session() as s:
-            return list(s.scalars(select(Round).order_by(Round.index)))
+            return [record_of(RoundInfo, r) for r in s.scalars(select(Round).order_by(Round.index))]
 
     def update_round(self, round_id: int, *, status: str | None = None, model_in_id: int | None = None,
                      model_out_id: int | None = None, params: dict[str, Any] | None = None,
                      counts: dict[str, Any] | None = None, metrics: dict[str, Any] | None = None,
-                     merge: bool = True) -> Round:
+                     merge: bool = True) -> RoundInfo:
         """Set the given fields; dicts are merged into the stored ones unless merge=False."""
         if status is not None and status not in ROUND_STATUSES:
             raise StoreError(f"round status {status!r}: expected one of {', '.join(ROUND_STATUSES)}")
@@ -95,7 +95,7 @@ class RoundsArea(StoreCore):
             set_fields(r, {"status": status, "model_in_id": model_in_id, "model_out_id": model_out_id},
                         {"params": params, "counts": counts, "metrics": metrics}, merge)
             s.flush()
-            return r
+            return record_of(RoundInfo, r)
 
     def add_triangulations(self, round_id: int, frame_ids: Sequence[int] | np.ndarray, tri: CoreTriangulation,
                            scores: Sequence[float] | np.ndarray, passed: Sequence[bool] | np.ndarray,

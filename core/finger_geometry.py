@@ -7,8 +7,8 @@ import warnings
 
 import numpy as np
 
+from core.anatomy import BONE_FRACTION_RANGE  # anthropometric bone lengths, × hand length
 from core.skeleton import FINGERS
-from core.synth.hand import BONE_FRACTION_RANGE  # anthropometric bone lengths, × hand length
 
 KNUCKLES = (5, 9, 13, 17)  # index..little MCPs: with the wrist, the palm
 _CHAINS = np.array(FINGERS)  # (5, 4) keypoints of each finger, base to tip

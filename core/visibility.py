@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from core.anatomy import FINGER_RADII  # surface radii × L at (base, j2, j3, tip) of each finger
 from core.body import COCO19
 from core.camera import Rig
 from core.segments import segment_closest
 from core.skeleton import FINGERS, HANDS, NUM_KEYPOINTS
-from core.synth.hand import FINGER_RADII  # surface radii × L at (base, j2, j3, tip) of each finger
 
 PALM_HALF_THICKNESS = 0.062  # × L
 WRIST_HALF_WIDTH = 0.12  # × L: the palm's width where it meets the forearm, each side of the wrist joint

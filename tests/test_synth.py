@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from core.anatomy import BONE_FRACTION_RANGE
 from core.calibration import read_panoptic
 from core.camera import Camera, Rig, intrinsics, look_at
 from core.skeleton import bone_lengths, bones_over_limit
@@ -27,7 +28,6 @@ from core.synth.capture import (
 from core.synth.hand import (
     ANGLE_HI,
     ANGLE_LO,
-    BONE_FRACTION_RANGE,
     HAND_LENGTH_RANGE_CM,
     POSE_NAMES,
     HandShape,

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from core.body import occlusion_by_body
 from core.camera import Rig
 from core.skeleton import FINGERS, NUM_KEYPOINTS
+from core.visibility import self_occlusion
 
 
 def finger_mask(rejected_fingers: np.ndarray) -> np.ndarray:
@@ -21,6 +23,26 @@ def finger_mask(rejected_fingers: np.ndarray) -> np.ndarray:
 def supported_joints(inliers: np.ndarray, min_views: int) -> np.ndarray:
     """(N, 21) bool: joints whose triangulation has at least `min_views` inlier views (inliers (N, V, 21))."""
     return np.asarray(inliers, bool).sum(axis=-2) >= int(min_views)
+
+
+def relabel(rig: Rig, points3d: np.ndarray, inliers: np.ndarray, rejected_fingers: np.ndarray, params, *,
+            clicked: np.ndarray | None = None, torso: np.ndarray | None = None, elbows: np.ndarray | None = None,
+            unit_m: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step e of the paper's Algorithm 1 for N accepted hands (N, 21, 3) with their inliers (N, V, 21): labels in
+    every view, as reprojected_labels gives them (keypoints (N, V, 21, 2), weights, visibility), where
+
+    - the body's torso and head (`torso`, coco19 bodies (N, 19, 4), None: none that can hide the hand) occlude,
+    - rejected fingers (N, 5) and joints with fewer than `params.min_label_inliers` inlier views are left out,
+      except a joint a reviewer clicked in two views (`clicked` (N, 21): the number of views),
+    - the hand hides its own joints (core.visibility.self_occlusion, with the forearm from `elbows` (N, 3)).
+    `params` a core.params.BootstrapParams; `unit_m` metres per world unit."""
+    X = np.asarray(points3d, np.float64)
+    occ = occlusion_by_body(rig, X, torso, unit_m, params)
+    support = supported_joints(inliers, params.min_label_inliers)
+    if clicked is not None:
+        support |= np.asarray(clicked) >= 2
+    keep = finger_mask(rejected_fingers) & support
+    return reprojected_labels(rig, X, occ, keep, self_occlusion(rig, X, elbows))
 
 
 def reprojected_labels(rig: Rig, points3d: np.ndarray, occluded: np.ndarray | None = None,

@@ -18,15 +18,14 @@ from app.loop.common import PipelineError, bodies_on_grid, grid_rows, open_round
 from app.loop.detect import detect_capture, with_lead_in
 from app.loop.shadow import EVAL_VIEWS, eval_rows, stored_pck
 from app.loop.validate import FRAME_SHARE, held_out_labels, validate
-from core.body import occlusion_by_body
 from core.detector.blend import blend_checkpoints
 from core.detector.checkpoint import load_raw
 from core.params import BootstrapParams
 from core.progress import Progress
-from core.relabel import finger_mask, reprojected_labels, supported_joints
+from core.relabel import relabel
 from core.skeleton import FINGER_NAMES, HANDS
 from core.train import ImageReadError, Sample, TrainConfig, image_problem, split_indices, train, train_config_for
-from core.visibility import elbows_from_body, self_occlusion
+from core.visibility import elbows_from_body
 from db.store import RoundStatus, Store
 from db.store.locks import LockHeld, store_lock
 
@@ -65,13 +64,8 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
         rej = np.array([[name in (v.rejected_fingers or {}) for name in FINGER_NAMES] for v, _ in sel])
         X, inliers, clicked = corrected_geometry(sub, [fixes.get(v.verdict_id) for v, _ in sel])
         body = bodies_on_grid(store, int(cid), sub.frame_ids)
-        # The synthetic renderer draws the forearm but no torso or head: only its elbows take part there.
-        torso = None if cap.kind == "synthetic" else body
-        occ = occlusion_by_body(rig, X, torso, cap.metres_per_unit, params)
-        # a joint a reviewer clicked in two views is supported by them, whatever the detections said
-        keep = finger_mask(rej) & (supported_joints(inliers, params.min_label_inliers) | (clicked >= 2))
-        hidden = self_occlusion(rig, X, elbows_from_body(body, sub.hands))
-        kp, w, vis = reprojected_labels(rig, X, occ, keep, hidden)
+        kp, w, vis = relabel(rig, X, inliers, rej, params, clicked=clicked, torso=body if cap.has_torso else None,
+                             elbows=elbows_from_body(body, sub.hands), unit_m=cap.metres_per_unit)
         rows = grid_rows(grid, sub.frame_ids)
         img = grid.image_ids[rows]  # (n, V)
         use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)

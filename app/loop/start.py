@@ -175,8 +175,7 @@ def triangulate_capture(store: Store, model_row, capture_id: int, p: BootstrapPa
     rig = store.rig(capture_id)
     cap = store.get_capture(capture_id)
     det = store.get_detections(capture_id, model_row.id, hand=HANDS.index(hand))
-    # The synthetic renderer draws no torso or head, so its body joints cannot occlude anything.
-    body = None if cap.kind == "synthetic" else bodies_on_grid(store, capture_id, det.frame_ids)
+    body = bodies_on_grid(store, capture_id, det.frame_ids) if cap.has_torso else None
     res = triangulate_and_rank(det.keypoints.astype(np.float64), det.confidence.astype(np.float64), rig,
                                det.frame_numbers, p, cap.metres_per_unit, body=body)
     return res, det

@@ -53,6 +53,13 @@ class CaptureInfo:
         """Metres per world unit; a capture stored without a unit is taken to be in centimetres."""
         return float(self.unit_m or 0.01)
 
+    @property
+    def has_torso(self) -> bool:
+        """Whether the people in it have a torso and head that can hide a hand (`meta["has_torso"]`, else every
+        kind but 'synthetic': the synthetic renderer draws the forearm and no body)."""
+        value = (self.meta or {}).get("has_torso")
+        return bool(value) if isinstance(value, bool) else self.kind != "synthetic"
+
 
 @dataclass
 class ModelInfo:

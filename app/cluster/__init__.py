@@ -2,7 +2,7 @@
 
 - `work`: what a worker gets (image paths, boxes, hands: `WorkItems`) and gives back (`Detections` arrays), the
   detector it loads once (`DetectorSpec`), and `DetectWorker`;
-- `backends`: the backend interface, the in-process `LocalBackend`, and the grid adapter the loop's detection calls;
+- `backends`: the backend interface and the grid adapter the loop's detection calls;
 - `ray_pool`: `RayBackend`, a pool of actors with retries of a lost worker's chunk, and `connect`;
 - `options`: the `--ray` flags and the per-model pools the commands hand the loop.
 

@@ -13,7 +13,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from app.cluster.work import BATCH, Detections, DetectorSpec, DetectWorker, WorkItems, split
+from app.cluster.work import Detections, WorkItems
 from core.skeleton import HANDS, NUM_KEYPOINTS
 from db.store import Store
 
@@ -65,31 +65,6 @@ class DetectionBackend:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-class LocalBackend(DetectionBackend):
-    """The chunks in this process, one after another, on one `DetectWorker` (the reference the Ray backend equals)."""
-
-    workers = 1
-
-    def __init__(self, spec: DetectorSpec, chunk: int = BATCH):
-        self.spec, self.chunk = spec, chunk
-        self.worker = DetectWorker(spec)
-        _, error = self.worker.ready()
-        if error is not None:
-            raise error
-
-    def run(self, items: WorkItems) -> Iterator[tuple[np.ndarray, Detections]]:
-        for idx in split(len(items), 1, self.chunk):
-            yield idx, self.worker.run(items.take(idx))
-
-
-def detect_all(backend: DetectionBackend, items: WorkItems) -> Detections:
-    """Every item's detections, in item order."""
-    out = Detections.empty(len(items))
-    for idx, part in backend.run(items):
-        out.put(idx, part)
-    return out
 
 
 def grid_items(grid, rows: np.ndarray, boxes: np.ndarray, hand: str, angles: np.ndarray | None = None

@@ -151,7 +151,7 @@ def import_coco(store: Store, path: str | Path, *, images_dir: str | Path | None
                                statuses=[c[0] for c in checks], messages=[c[3] for c in checks])
         img = [ids[per_image[it.file_name]] for it in items]
         labels = store.add_labels(img, kp, weight, vis, source="manual", created_by=created_by,
-                                  hands=[HANDS.index(it.hand) for it in items], persons=0)
+                                  hands=[it.hand for it in items], persons=0)
         cap_id = cap.id
     return (f"capture {cap_id} {path.stem!r} (singles, from COCO): {len(ids)} images ({len(bad)} not usable), "
             f"{len(set(labels))} standing manual labels")

@@ -564,3 +564,22 @@ def test_a_round_status_outside_the_vocabulary_is_refused(loaded):
     assert store.get_round(0).status == "started"
     store.update_round(rid, status=RoundStatus.REVIEW)
     assert store.get_round(0).status == "review"
+
+
+def test_the_store_takes_a_hand_by_name_or_slot(tmp_path):
+    import numpy as np
+
+    from db.store import Store, StoreError
+
+    with Store(tmp_path / "h.db") as store:
+        cap = store.add_capture("c", tmp_path / "c", kind="images")
+        (tmp_path / "c").mkdir()
+        ids = store.add_images(cap.id, ["a.png", "b.png"], widths=[8, 8], heights=[8, 8], statuses=["ok", "ok"])
+        kp, w = np.zeros((2, 21, 2)), np.ones((2, 21))
+        by_name = store.add_labels(ids, kp, w, source="manual", hands=["left", "right"])
+        assert [store.labels_for_image(i)[0].hand for i in ids] == [1, 0]
+        assert store.add_labels(ids, kp, w, source="manual", hands=[1, 0]) == by_name  # the same labels, reused
+        with pytest.raises(StoreError, match="hand 'middle'"):
+            store.add_labels(ids, kp, w, source="manual", hands="middle")
+        with pytest.raises(StoreError, match="hand 2"):
+            store.add_labels(ids, kp, w, source="manual", hands=2)

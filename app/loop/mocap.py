@@ -113,7 +113,7 @@ def _triangulate_hands(store: Store, model_id: int, capture_id: int, options: Mo
                 np.zeros((F, H, NUM_KEYPOINTS), np.int16), np.zeros((F, H, V, NUM_KEYPOINTS), bool),
                 np.zeros((F, H, NUM_KEYPOINTS)))
     for h, hand in enumerate(options.hands):
-        det = store.get_detections(capture_id, model_id, hand=HANDS.index(hand))
+        det = store.get_detections(capture_id, model_id, hand=hand)
         conf = det.confidence.astype(np.float64)
         tri = triangulate(det.keypoints.astype(np.float64), conf, rig, conf_threshold=options.conf_threshold,
                           sigma=options.sigma, min_inliers=options.min_inliers, groups="fingers")

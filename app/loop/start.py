@@ -123,7 +123,7 @@ def _detect_and_queue(store: Store, rnd, model_row, caps: Sequence[int], p: Boot
             if progress:
                 progress("triangulate", 1, 1)
             tri_ids = store.add_triangulations(rnd.id, det.frame_ids, res.tri, res.scores, res.filters.passed,
-                                               res.filters.as_records(), hands=HANDS.index(hand))
+                                               res.filters.as_records(), hands=hand)
             _count(counts, res, det)
             note = short_capture_note(p, len(det.frame_ids), f"capture {cid}")
             if note and note not in counts.setdefault("notes", []):
@@ -174,7 +174,7 @@ def triangulate_capture(store: Store, model_row, capture_id: int, p: BootstrapPa
     """Steps b–c for one capture and hand from the stored detections: (core.bootstrap's ranking, the detections)."""
     rig = store.rig(capture_id)
     cap = store.get_capture(capture_id)
-    det = store.get_detections(capture_id, model_row.id, hand=HANDS.index(hand))
+    det = store.get_detections(capture_id, model_row.id, hand=hand)
     body = bodies_on_grid(store, capture_id, det.frame_ids) if cap.has_torso else None
     res = triangulate_and_rank(det.keypoints.astype(np.float64), det.confidence.astype(np.float64), rig,
                                det.frame_numbers, p, cap.metres_per_unit, body=body)

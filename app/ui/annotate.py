@@ -335,7 +335,7 @@ class AnnotateView(JointEdits, MarkerDrawing, FrameAnnotation):
             vis = (self.visible & placed)[None]
             hand = HANDS.index(self.hand_dd.value)
             ids = self.app.store.add_labels([self.image_id], kp[None], w[None], vis, source="manual",
-                                            created_by=self.reviewer, hands=hand)
+                                            created_by=self.reviewer, hands=self.hand_dd.value)
             # a single holds one hand: a label saved with the other hand replaces that one, never stands beside it
             other = [lb.id for lb in self.app.store.labels_for_image(self.image_id)
                      if lb.source == "manual" and lb.person == 0 and lb.hand != hand and lb.id != ids[0]]

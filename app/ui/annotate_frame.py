@@ -15,7 +15,7 @@ import numpy as np
 from app.ui.reference_hand import ABSENT, PLACED, UNSET
 from core.camera import Rig
 from core.frame_labels import FrameLabels, frame_labels
-from core.skeleton import HANDS, KEYPOINT_NAMES, NUM_KEYPOINTS
+from core.skeleton import KEYPOINT_NAMES, NUM_KEYPOINTS
 
 
 @dataclass
@@ -149,6 +149,6 @@ class FrameAnnotation:
                          f"**{unset[0]}**; click them in another view, or press X where one is hidden).")
             return None
         ids = self.app.store.add_frame_labels(ctx.frame_id, ctx.image_ids, lab, ctx.clicks, ctx.dropped,
-                                              hand=HANDS.index(self.hand_dd.value), created_by=self.reviewer)
+                                              hand=self.hand_dd.value, created_by=self.reviewer)
         self.note = f"Saved {len(ids)} labels (every view of frame {ctx.frame_number})."
         return ids[0] if ids else None

@@ -15,7 +15,7 @@ from db.engine import StoreError, upsert
 from db.models import Detection, Image, Model, P, utcnow
 from db.store.captures import CapturesArea
 from db.store.records import DetectionArrays, ModelInfo, record_of
-from db.store.values import check_shape, jsonable, per_row, set_fields
+from db.store.values import check_shape, hand_slot, hand_slots, jsonable, per_row, set_fields
 
 SHA256_KEY = "sha256"  # in model.training_set: the checkpoint file's digest when it was registered
 
@@ -104,7 +104,7 @@ class DetectionsArea(CapturesArea):
             check_shape("boxes", bx, (n, 4))
         if n == 0:
             return 0
-        hands_a, persons_a = per_row(hands, n), per_row(persons, n)
+        hands_a, persons_a = hand_slots(hands, n), per_row(persons, n)
         kb, cb = encode_many(kp, "<f4"), encode_many(cf, "<f4")
         bb = encode_many(bx, "<f4") if bx is not None else [None] * n
         now = utcnow()
@@ -116,22 +116,24 @@ class DetectionsArea(CapturesArea):
                     ["keypoints", "confidence", "box", "created_at"] if replace else [])
         return n
 
-    def detected_image_ids(self, model_id: int, capture_id: int | None = None, *, hand: int | None = None,
+    def detected_image_ids(self, model_id: int, capture_id: int | None = None, *, hand: int | str | None = None,
                            person: int | None = None) -> set[int]:
         """Images that already have a detection by this model (to resume an interrupted detection pass)."""
         q = select(Detection.image_id).where(Detection.model_id == model_id)
         if capture_id is not None:
             q = q.join(Image, Image.id == Detection.image_id).where(Image.capture_id == capture_id)
         if hand is not None:
-            q = q.where(Detection.hand == hand)
+            q = q.where(Detection.hand == hand_slot(hand))
         if person is not None:
             q = q.where(Detection.person == person)
         with self.session() as s:
             return set(s.scalars(q.distinct()))
 
-    def get_detections(self, capture_id: int, model_id: int, *, hand: int = 0, person: int = 0,
+    def get_detections(self, capture_id: int, model_id: int, *, hand: int | str = 0, person: int = 0,
                        frame_ids: Sequence[int] | None = None) -> DetectionArrays:
-        """Detections on the capture's (F, V) grid (F in frame-number order, or `frame_ids` order)."""
+        """Detections of one hand (a slot or its name) on the capture's (F, V) grid (F in frame-number order, or
+        `frame_ids` order)."""
+        hand = hand_slot(hand)
         fids, numbers, ids = self._id_grid(capture_id)
         if frame_ids is not None:
             row_of = {int(f): i for i, f in enumerate(fids)}

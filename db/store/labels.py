@@ -14,7 +14,7 @@ from db.engine import StoreError
 from db.models import LABEL_SOURCES, ROUND_SOURCES, Camera, Capture, FrameLabel, Image, Label, P, utcnow
 from db.store.base import StoreCore
 from db.store.records import LabelArrays, empty_labels
-from db.store.values import check_shape, chunks, optional_ids, per_row
+from db.store.values import check_shape, chunks, hand_slot, hand_slots, optional_ids, per_row
 
 
 def _standing_labels(s: Session, image_ids: Iterable[int], source: str, round_index: int | None
@@ -56,7 +56,7 @@ class LabelsArea(StoreCore):
         check_shape("weights", w, (n, P))
         vis = w > 0 if visible is None else np.asarray(visible, dtype=bool)
         check_shape("visible", vis, (n, P))
-        hands_a, persons_a = per_row(hands, n), per_row(persons, n)
+        hands_a, persons_a = hand_slots(hands, n), per_row(persons, n)
         tri, ver = optional_ids(triangulation_ids, n), optional_ids(verdict_ids, n)
         keys = [(int(image_ids[i]), int(persons_a[i]), int(hands_a[i])) for i in range(n)]
         if len(set(keys)) != n:
@@ -89,7 +89,7 @@ class LabelsArea(StoreCore):
             return [lb.id for lb in out]
 
     def add_frame_labels(self, frame_id: int, image_ids: Sequence[int], labels, clicks: np.ndarray,
-                         dropped: np.ndarray, *, hand: int = 0, person: int = 0, created_by: str | None = None
+                         dropped: np.ndarray, *, hand: int | str = 0, person: int = 0, created_by: str | None = None
                          ) -> list[int]:
         """T0 labels of one hand on every view of a frame (core.frame_labels.FrameLabels `labels`, views in the
         rig's order, `image_ids` (V,) -1 where a view has no image) and the frame_label row that keeps the clicks
@@ -104,16 +104,17 @@ class LabelsArea(StoreCore):
         with self.transaction() as s:
             out = self.add_labels(ids[use], labels.keypoints[use], labels.weight[use], labels.visible[use],
                                   source="manual", created_by=created_by, hands=hand, persons=person)
-            s.add(FrameLabel(frame_id=int(frame_id), person=int(person), hand=int(hand),
+            s.add(FrameLabel(frame_id=int(frame_id), person=int(person), hand=hand_slot(hand),
                              points=np.asarray(labels.points3d, np.float64),
                              clicks=np.asarray(clicks, np.float32), dropped=np.asarray(dropped, bool),
                              label_ids=[int(i) for i in out], created_by=created_by, created_at=utcnow()))
         return out
 
-    def frame_label(self, frame_id: int, hand: int = 0, person: int = 0) -> FrameLabel | None:
+    def frame_label(self, frame_id: int, hand: int | str = 0, person: int = 0) -> FrameLabel | None:
         """The latest frame_label row of a frame's hand (None: never labelled in several views)."""
         with self.session() as s:
-            return s.scalar(select(FrameLabel).where(FrameLabel.frame_id == int(frame_id), FrameLabel.hand == hand,
+            return s.scalar(select(FrameLabel).where(FrameLabel.frame_id == int(frame_id),
+                                                     FrameLabel.hand == hand_slot(hand),
                                                      FrameLabel.person == person).order_by(FrameLabel.id.desc())
                             .limit(1))
 

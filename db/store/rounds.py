@@ -15,7 +15,7 @@ from db.engine import StoreError, upsert
 from db.models import ROUND_STATUSES, Candidate, Frame, P, Round, Triangulation, Verdict, utcnow
 from db.store.base import StoreCore
 from db.store.records import CandidateInfo, RoundInfo, StoredTriangulations, record_of
-from db.store.values import check_shape, chunks, jsonable, optional_ids, per_row, set_fields
+from db.store.values import check_shape, chunks, hand_slots, jsonable, optional_ids, per_row, set_fields
 
 
 def verdict_head(s: Session, candidate_id: int) -> int | None:
@@ -125,7 +125,7 @@ class RoundsArea(StoreCore):
         filters = list(filters) if filters is not None else [{} for _ in range(n)]
         if len(filters) != n:
             raise StoreError(f"filters needs {n} entries")
-        hands_a, persons_a = per_row(hands, n), per_row(persons, n)
+        hands_a, persons_a = hand_slots(hands, n), per_row(persons, n)
         pb, ib, eb = encode_many(pts, "<f8"), encode_many(inl, "|b1"), encode_many(err, "<f4")
         rb = encode_many(res, "<f4")
         now = utcnow()
@@ -196,7 +196,7 @@ class RoundsArea(StoreCore):
         ranks_a = np.arange(n) if ranks is None else np.asarray(ranks, dtype=np.int64).ravel()
         if ranks_a.shape != (n,):
             raise StoreError(f"ranks needs {n} values")
-        hands_a, persons_a = per_row(hands, n), per_row(persons, n)
+        hands_a, persons_a = hand_slots(hands, n), per_row(persons, n)
         tri = optional_ids(triangulation_ids, n)
         keys = [(int(frame_ids[i]), int(persons_a[i]), int(hands_a[i])) for i in range(n)]
         if len(set(keys)) != n:

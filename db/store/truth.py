@@ -13,7 +13,7 @@ from db.arrays import decode_many, encode_many, raw
 from db.engine import StoreError, upsert
 from db.models import Body3D, Frame, Hand2DGT, Hand3D, Image, P
 from db.store.captures import CapturesArea
-from db.store.values import check_shape, jsonable, per_row
+from db.store.values import check_shape, hand_slots, jsonable, per_row
 
 
 def _optional_rows(name: str, values: Sequence[Any] | None, n: int, shape: tuple[int, ...]) -> list[Any]:
@@ -66,7 +66,7 @@ class TruthArea(CapturesArea):
             raise StoreError(f"extras needs {n} entries, got {len(ex)}")
         if n == 0:
             return 0
-        hands_a, persons_a = per_row(hands, n), per_row(persons, n)
+        hands_a, persons_a = hand_slots(hands, n), per_row(persons, n)
         pb = encode_many(pts, "<f8")
         rows = [{"frame_id": int(frame_ids[i]), "person": int(persons_a[i]), "hand": int(hands_a[i]),
                  "source": src[i], "points": pb[i], "score": sc[i], "reproj_error": err[i],
@@ -101,7 +101,7 @@ class TruthArea(CapturesArea):
         azimuth_deg, elevation_deg, hand_size_px (N,) with NaN or None where unknown. Returns N."""
         image_ids = np.asarray(image_ids, dtype=np.int64).ravel()
         n = len(image_ids)
-        hands_a = per_row(hands, n)
+        hands_a = hand_slots(hands, n)
         pts = np.asarray(points, dtype=np.float32)
         vis = np.asarray(visible, dtype=bool)
         inim = np.asarray(in_image, dtype=bool)

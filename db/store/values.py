@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from core.formats.jsonable import jsonable
+from core.skeleton import HANDS
 from db.engine import StoreError
 
 CHUNK = 500  # ids per IN (...) list
@@ -21,6 +22,24 @@ def set_fields(row, scalars: dict[str, Any], dicts: dict[str, dict[str, Any] | N
     for attr, value in dicts.items():
         if value is not None:
             setattr(row, attr, {**(getattr(row, attr) if merge else {}), **jsonable(value)})
+
+
+def hand_slot(hand: int | str) -> int:
+    """A hand as the store keeps it: 0 right, 1 left (core.skeleton.HANDS), given as that slot or as its name."""
+    if isinstance(hand, str):
+        if hand not in HANDS:
+            raise StoreError(f"hand {hand!r}: expected one of {', '.join(HANDS)}")
+        return HANDS.index(hand)
+    if isinstance(hand, bool) or int(hand) not in range(len(HANDS)):
+        raise StoreError(f"hand {hand!r}: expected one of {', '.join(HANDS)} or its slot 0..{len(HANDS) - 1}")
+    return int(hand)
+
+
+def hand_slots(value: int | str | Sequence[int | str] | np.ndarray | None, n: int) -> np.ndarray:
+    """(n,) hand slots from one hand or one per row, each a slot or a name (hand_slot)."""
+    if value is None or isinstance(value, int | str | np.integer):
+        return np.full(n, hand_slot(0 if value is None else value), dtype=np.int64)
+    return per_row([hand_slot(h) for h in (value.tolist() if isinstance(value, np.ndarray) else value)], n)
 
 
 def per_row(value: int | Sequence[int] | np.ndarray | None, n: int, default: int = 0) -> np.ndarray:

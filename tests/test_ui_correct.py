@@ -105,6 +105,9 @@ def test_a_wrong_finger_corrected_in_two_views_becomes_a_label_on_the_truth(brow
         assert shown.correction is not None and shown.correction.changed[INDEX].all()
         after = np.linalg.norm(shown.proj[:, INDEX] - truth[:, INDEX], axis=-1)
         assert np.nanmedian(after) < 1.5, after  # every view, not only the two clicked, now shows the true finger
+        print(f"{len(redraws)} corrections: click → redrawn view {statistics.median(redraws):.2f} s median, "
+              f"{max(redraws):.2f} s max; the finger's median error {np.nanmedian(before):.1f} px → "
+              f"{np.nanmedian(after):.2f} px in every view")
         assert statistics.median(redraws) < 1.0, redraws  # click → redrawn enlarged view (about 0.5 s asked)
         page.wait_for_timeout(200)
         press_and_wait(page, "y")

@@ -25,8 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app.loop.detect import detect_capture  # noqa: E402
 from app.loop.detectors import resolve_model  # noqa: E402
 from core.bootstrap import triangulate_and_rank  # noqa: E402
-from core.finger_checks import FINGER_CHECKS, check_fingers  # noqa: E402
-from core.finger_rules import FingerCheckParams  # noqa: E402
+from core.fingers.checks import FINGER_CHECKS, check_fingers  # noqa: E402
+from core.fingers.rules import FingerCheckParams  # noqa: E402
 from core.params import BootstrapParams  # noqa: E402
 from core.relabel import finger_mask, reprojected_labels, supported_joints  # noqa: E402
 from core.skeleton import FINGER_NAMES, FINGERS  # noqa: E402
@@ -140,7 +140,7 @@ def main() -> None:
     ap.add_argument("--rig", default=None, help="rig preset (core.synth.rigs; default: the preset's)")
     ap.add_argument("--model", default="mediapipe", help="d0: mediapipe (default), or a checkpoint (static/d0.pt)")
     ap.add_argument("--verifier", action=argparse.BooleanOptionalAction, default=FingerCheckParams().verifier,
-                    help="run the learned verifier (core.finger_verifier) as one more check")
+                    help="run the learned verifier (core.fingers.verifier) as one more check")
     ap.add_argument("--work", default=None, help="folder for the capture and the store (default runs/ff-PRESET)")
     args = ap.parse_args()
     work = Path(args.work or f"runs/ff-{args.preset}")

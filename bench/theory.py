@@ -1,4 +1,4 @@
-"""Benchmark and validation of core/theory.py (paper §5).
+"""Benchmark and validation of core/theory/results.py (paper §5).
 
     .venv/bin/python bench/theory.py [--scale 1.0] [--skip-mc]
 
@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from core import binomial  # noqa: E402
 from core import theory as th  # noqa: E402
-from core import theory_montecarlo as tmc  # noqa: E402
+from core.theory import montecarlo as tmc  # noqa: E402
 
 
 def bench_speed() -> None:

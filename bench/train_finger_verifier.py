@@ -1,4 +1,4 @@
-"""Trains the per-finger verifier (core.finger_verifier) on synthetic captures rendered for training only, and
+"""Trains the per-finger verifier (core.fingers.verifier) on synthetic captures rendered for training only, and
 measures it against the rule checks on captures it never saw.
 
 Every capture is rendered, detected with d0 and triangulated as bench/finger_filters.py does (reused from --work
@@ -9,8 +9,8 @@ leave-one-capture-out probabilities, as the highest recall (rules or verifier) w
 flagged stays within --max-right. The evaluation captures are the demo, the bench (60 and 150 frames) and seeds 7,
 23 and 5; each is reported on its own.
 
-    .venv/bin/python bench/train_finger_verifier.py --write core/finger_verifier.json
-    .venv/bin/python bench/train_finger_verifier.py --model static/d0.pt --evaluate core/finger_verifier.json
+    .venv/bin/python bench/train_finger_verifier.py --write core/fingers/verifier.json
+    .venv/bin/python bench/train_finger_verifier.py --model static/d0.pt --evaluate core/fingers/verifier.json
 """
 
 from __future__ import annotations
@@ -27,10 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from finger_filters import PRESETS, WRONG_HAND, finger_truth, log, prepare  # noqa: E402
 
 from core.bootstrap import triangulate_and_rank  # noqa: E402
-from core.finger_checks import RULE_CHECKS, check_fingers  # noqa: E402
-from core.finger_features import finger_features  # noqa: E402
-from core.finger_rules import FingerCheckParams  # noqa: E402
-from core.finger_verifier import (  # noqa: E402
+from core.fingers.checks import RULE_CHECKS, check_fingers  # noqa: E402
+from core.fingers.features import finger_features  # noqa: E402
+from core.fingers.rules import FingerCheckParams  # noqa: E402
+from core.fingers.verifier import (  # noqa: E402
     FEATURE_NAMES,
     FEATURE_SIGNS,
     FingerVerifier,
@@ -149,7 +149,7 @@ def main() -> None:
                     help="most right fingers flagged (share, training captures) when choosing the threshold")
     ap.add_argument("--write", default=None, help="write the trained verifier to this JSON file")
     ap.add_argument("--evaluate", default=None, metavar="JSON",
-                    help="measure this trained verifier (e.g. core/finger_verifier.json) instead of training one")
+                    help="measure this trained verifier (e.g. core/fingers/verifier.json) instead of training one")
     args = ap.parse_args()
     work = Path(args.work)
     test_work = Path(args.test_work) if args.test_work else work

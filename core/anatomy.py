@@ -19,7 +19,7 @@ FINGER_RADII = np.array([
 
 # Anthropometric ranges of each bone as a fraction of hand length, in core.skeleton.BONES order
 # (per finger: wrist->base, base->j2, j2->j3, j3->tip). The per-finger bone checks
-# (core.finger_geometry) use them; so do tests, as a sanity check of sampled hands.
+# (core.fingers.geometry) use them; so do tests, as a sanity check of sampled hands.
 BONE_FRACTION_RANGE = np.array([
     [0.12, 0.18], [0.16, 0.25], [0.12, 0.18], [0.10, 0.15],      # thumb
     [0.41, 0.50], [0.19, 0.27], [0.11, 0.16], [0.10, 0.14],      # index

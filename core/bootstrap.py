@@ -5,7 +5,7 @@
        core.tracking for boxes from 3D);
     b. robust triangulation per finger: core.triangulate;
     c. filters, each with its outcome and reason: core.filters (body occlusion: core.body; per finger:
-       core.finger_checks);
+       core.fingers.checks);
     d. Eq. 7 scores, the best frame per window of W frames, sorted, the N best as the review queue: core.selection;
     review: the UI (app/ui/) and the store;
     e. labels, the accepted 3D points reprojected into every view where they were triangulated and not occluded:

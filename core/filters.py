@@ -1,6 +1,6 @@
 """Step c of Algorithm 1: the per-frame filters, each with its outcome, value and reason — average inliers,
 average reprojection error, velocity against the median velocity, bone lengths against the paper's limits, joints
-behind the wrist, occlusion by the body (core.body) — and the per-finger checks (core.finger_checks).
+behind the wrist, occlusion by the body (core.body) — and the per-finger checks (core.fingers.checks).
 Shapes: F frames, V views, P = 21 keypoints; world units are the capture's (`unit_m` metres per unit).
 """
 
@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from core.finger_checks import FingerFlags, check_fingers
+from core.fingers.checks import FingerFlags, check_fingers
 from core.params import BootstrapParams
 from core.reprojection import mean_error
 from core.skeleton import BONES, bones_over_limit
@@ -28,7 +28,7 @@ class FrameFilters:
     ok: dict[str, np.ndarray]
     value: dict[str, np.ndarray]
     reason: dict[str, list[str]] = field(default_factory=dict)
-    # Per finger (core.finger_checks): flagged fingers are pre-marked rejected, they do not fail the frame.
+    # Per finger (core.fingers.checks): flagged fingers are pre-marked rejected, they do not fail the frame.
     fingers: FingerFlags | None = None
 
     def as_records(self) -> list[dict[str, dict[str, Any]]]:
@@ -90,7 +90,7 @@ def joints_behind_wrist(points3d: np.ndarray) -> np.ndarray:
 def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: BootstrapParams, unit_m: float,
                   occluded: np.ndarray | None = None) -> FrameFilters:
     """The paper's heuristics (§3.2, §6.1) per frame, each with its value and a readable reason, and the
-    per-finger checks (core.finger_checks), which flag fingers without failing the frame."""
+    per-finger checks (core.fingers.checks), which flag fingers without failing the frame."""
     F = tri.points3d.shape[0]
     valid = tri.valid
     n_valid = valid.sum(axis=1)

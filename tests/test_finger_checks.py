@@ -1,4 +1,4 @@
-"""Per-finger checks (core.finger_checks): wrong fingers that pass the frame filters are flagged with a reason,
+"""Per-finger checks (core.fingers.checks): wrong fingers that pass the frame filters are flagged with a reason,
 natural hands are not, and `review --auto` rejects the flagged fingers so their labels are left out."""
 
 import warnings
@@ -10,8 +10,8 @@ from app.loop.finish import build_labels
 from app.loop.review import auto_review
 from app.loop.start import start_round
 from core.filters import filter_frames
-from core.finger_checks import FINGER_CHECKS, RULE_CHECKS, check_fingers
-from core.finger_rules import FingerCheckParams, collapsed_fingers, long_phalanges, through_palm_fingers
+from core.fingers.checks import FINGER_CHECKS, RULE_CHECKS, check_fingers
+from core.fingers.rules import FingerCheckParams, collapsed_fingers, long_phalanges, through_palm_fingers
 from core.params import BootstrapParams
 from core.skeleton import FINGER_NAMES, FINGERS
 from core.synth.capture import write_capture

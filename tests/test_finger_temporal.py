@@ -1,13 +1,13 @@
-"""The `unsteady` finger check (core.finger_temporal): a finger that jumps away from its shape in the frames around
+"""The `unsteady` finger check (core.fingers.temporal): a finger that jumps away from its shape in the frames around
 it is flagged with a reason; smoothly moving hands, whole-hand motion, other units, frame steps and orders are not
 mistaken for it; without neighbours or frame numbers nothing is flagged."""
 
 import numpy as np
 import pytest
 
-from core.finger_checks import check_fingers
-from core.finger_rules import FingerCheckParams
-from core.finger_temporal import neighbour_rows, palm_coordinates, temporal_deviation, unsteady_fingers
+from core.fingers.checks import check_fingers
+from core.fingers.rules import FingerCheckParams
+from core.fingers.temporal import neighbour_rows, palm_coordinates, temporal_deviation, unsteady_fingers
 from core.skeleton import FINGERS
 from core.synth.motion import make_sequence
 from tests.test_finger_checks import hands

@@ -1,4 +1,4 @@
-"""The learned per-finger verifier (core.finger_verifier): its features measure what they say, its fit recovers a
+"""The learned per-finger verifier (core.fingers.verifier): its features measure what they say, its fit recovers a
 known model, the shipped parameters load and record what they were trained on, and as a finger check it leaves
 natural hands seen by agreeing views alone and flags a finger the views draw on another, with its evidence."""
 
@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from core.finger_checks import RULE_CHECKS, check_fingers
-from core.finger_features import finger_features
-from core.finger_rules import FingerCheckParams
-from core.finger_verifier import (
+from core.fingers.checks import RULE_CHECKS, check_fingers
+from core.fingers.features import finger_features
+from core.fingers.rules import FingerCheckParams
+from core.fingers.verifier import (
     DEFAULT_PATH,
     FEATURE_NAMES,
     FingerVerifier,

@@ -158,7 +158,7 @@ def test_per_view_medians_agree_with_the_ui_formulas():
 
 
 def test_theory_reference_counter_inliers_as_before():
-    import core.theory_montecarlo as tmc
+    import core.theory.montecarlo as tmc
 
     rig = tmc.dome_rig(6, 368)
     x = tmc.random_detections(rig, 400, np.random.default_rng(0))  # (m, V, 2)

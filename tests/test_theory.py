@@ -1,4 +1,4 @@
-"""Tests for core/theory.py (paper §5) and `mvboot theory`."""
+"""Tests for core/theory/results.py (paper §5) and `mvboot theory`."""
 
 from __future__ import annotations
 
@@ -11,9 +11,10 @@ import pytest
 from scipy.stats import binom
 
 from app.cli import main
-from core import binomial, theory_inverse
 from core import theory as th
-from core import theory_montecarlo as tmc
+from core.theory import binomial
+from core.theory import inverse as theory_inverse
+from core.theory import montecarlo as tmc
 
 mpmath = pytest.importorskip("mpmath")
 

@@ -14,7 +14,8 @@ import math
 
 import numpy as np
 
-from core import theory, theory_inverse
+from core import theory
+from core.theory import inverse as theory_inverse
 
 DEFAULT_VIEWS = 31
 DEFAULT_PCK = 0.5

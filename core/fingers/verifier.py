@@ -1,9 +1,9 @@
 """A learned per-finger verifier: the chance that a triangulated finger is wrong, from its 3D shape, the views'
-agreement on it and the rule checks of core.finger_checks, with the evidence that weighs most.
+agreement on it and the rule checks of core.fingers.checks, with the evidence that weighs most.
 
 A logistic regression over standardised per-finger features (FEATURES, computed by
-core.finger_checks.finger_features). Its parameters ship in
-core/finger_verifier.json, written by bench/train_finger_verifier.py from synthetic captures rendered for training
+core.fingers.checks.finger_features). Its parameters ship in
+core/fingers/verifier.json, written by bench/train_finger_verifier.py from synthetic captures rendered for training
 only (the file records their seeds, looks, rigs and settings); the decision threshold is chosen on those captures.
 Every feature is relative — to the hand's palm length, to its own bones, to its own median residual and inlier
 count — so other rigs, world units and image sizes need no retraining to be read the same way.
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-DEFAULT_PATH = Path(__file__).with_name("finger_verifier.json")
+DEFAULT_PATH = Path(__file__).with_name("verifier.json")
 
 # name → (direction, what it says when it is the strongest evidence for "wrong"). Direction +1: only a higher
 # value may count towards "wrong", -1 only a lower one (the fit keeps those weights' signs, so a quirk of the

@@ -1,4 +1,4 @@
-"""Palm and finger geometry of triangulated hands (F, 21, 3) for the per-finger checks (core.finger_checks): the
+"""Palm and finger geometry of triangulated hands (F, 21, 3) for the per-finger checks (core.fingers.checks): the
 hand's scale (palm length), the palm's frame, distances to finger chains and the bends at each joint."""
 
 from __future__ import annotations

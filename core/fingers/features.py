@@ -1,4 +1,4 @@
-"""The learned verifier's features (core.finger_verifier): per finger (F, 5), the hand's 3D shape, the views'
+"""The learned verifier's features (core.fingers.verifier): per finger (F, 5), the hand's 3D shape, the views'
 agreement on the finger, its change from the neighbouring frames and the rule checks' flags, in FEATURE_NAMES
 order."""
 
@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 
-from core.finger_geometry import (
+from core.fingers.geometry import (
     _BONE_RANGE,
     _CHAINS,
     _chain_samples,
@@ -19,9 +19,9 @@ from core.finger_geometry import (
     sideways_at_base,
     thumb_bends,
 )
-from core.finger_rules import FingerCheckParams, long_phalanges, through_palm_fingers, thumb_through_fingers
-from core.finger_temporal import temporal_change
-from core.finger_verifier import FEATURE_NAMES
+from core.fingers.rules import FingerCheckParams, long_phalanges, through_palm_fingers, thumb_through_fingers
+from core.fingers.temporal import temporal_change
+from core.fingers.verifier import FEATURE_NAMES
 from core.skeleton import FINGER_NAMES
 
 _NEAR = 0.1  # palm lengths: "on" another finger's chain (half a finger's width, as the collapsed check)
@@ -133,7 +133,7 @@ def _nanmin(a: np.ndarray) -> np.ndarray:
 
 def temporal_features(points3d: np.ndarray, frame_numbers: np.ndarray | None,
                       params: FingerCheckParams = FingerCheckParams()) -> dict[str, np.ndarray]:  # noqa: B008
-    """The finger's change from the neighbouring frames (core.finger_temporal): in palm lengths and against the
+    """The finger's change from the neighbouring frames (core.fingers.temporal): in palm lengths and against the
     hand's typical change (F, 5); NaN without frame numbers or neighbours."""
     if frame_numbers is None:
         nan = np.full((len(points3d), 5), np.nan)

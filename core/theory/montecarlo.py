@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.binomial import _as_int_array
 from core.camera import Camera, Rig, intrinsics, look_at
 from core.reprojection import reprojection_error
-from core.theory import _check_geometry, _check_views_inliers, false_triangulation
+from core.theory.binomial import _as_int_array
+from core.theory.results import _check_geometry, _check_views_inliers, false_triangulation
 
 
 def dome_rig(views: int, width: int = 368, *, radius: float = 250.0, field: float = 40.0,

@@ -1,6 +1,6 @@
 """The rule checks on triangulated hands (F, 21, 3), each flagging fingers (F, 5): collapsed, through_palm,
-bent_backwards, thumb_through_finger and bone_too_long (core.finger_checks describes them; the frames-aware
-unsteady lives in core.finger_temporal), with their thresholds."""
+bent_backwards, thumb_through_finger and bone_too_long (core.fingers.checks describes them; the frames-aware
+unsteady lives in core.fingers.temporal), with their thresholds."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.finger_geometry import (
+from core.fingers.geometry import (
     _BONE_RANGE,
     _CHAINS,
     KNUCKLES,
@@ -59,11 +59,11 @@ class FingerCheckParams:
     max_phalanx_ratio: float = 1.5
     # A finger whose joints lie this many times the capture's typical distance from their median over the
     # neighbouring frames (±unsteady_reach), and at least unsteady_floor palm lengths, jumped there: a real hand
-    # changes shape smoothly at a camera's frame rate (core.finger_temporal). Needs the frames' numbers.
+    # changes shape smoothly at a camera's frame rate (core.fingers.temporal). Needs the frames' numbers.
     unsteady_ratio: float = 3.0
     unsteady_floor: float = 0.3
     unsteady_reach: int = 2
-    # The learned verifier (core.finger_verifier) as one more check, where the views' evidence is given; off by
+    # The learned verifier (core.fingers.verifier) as one more check, where the views' evidence is given; off by
     # default (on the held-out captures it does not beat the rules within 5 % of right fingers flagged).
     verifier: bool = False
     # Its parameters (a JSON written by bench/train_finger_verifier.py); None: the one shipped in the package.

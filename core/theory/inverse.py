@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from core.binomial import _as_int_array, _as_prob_array
-from core.theory import _check_views_inliers, predict
+from core.theory.binomial import _as_int_array, _as_prob_array
+from core.theory.results import _check_views_inliers, predict
 
 
 def _check_targets(tp, fdr) -> None:

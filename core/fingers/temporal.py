@@ -18,7 +18,7 @@ import warnings
 
 import numpy as np
 
-from core.finger_geometry import _CHAINS, KNUCKLES, palm_lengths
+from core.fingers.geometry import _CHAINS, KNUCKLES, palm_lengths
 
 MIN_NEIGHBOURS = 2  # a median of fewer frames says nothing about which frame is off
 MIN_FINGERS_FOR_SCALE = 25  # deviations needed before the capture's typical one is trusted

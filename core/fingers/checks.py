@@ -21,18 +21,18 @@ limits. What such a chain looks like in 3D, and what these checks catch:
   tables, the size taken from the palm and from the hand's own phalanges (a tucked thumb whose tip is drawn out on
   the index finger).
 
-- unsteady: a finger that jumps away from its own shape in the neighbouring frames (core.finger_temporal): its
+- unsteady: a finger that jumps away from its own shape in the neighbouring frames (core.fingers.temporal): its
   joints, in the palm's frame, lie far from their median over the frames around it — farther than the capture's
   typical finger by `unsteady_ratio` × and by at least `unsteady_floor` palm lengths. A wrong finger comes and goes
   with the pose and the views; a real one moves smoothly. It needs the frames' numbers (`frame_numbers`).
 
-- verifier (off by default): the learned per-finger verifier of core.finger_verifier, which weighs the hand's
+- verifier (off by default): the learned per-finger verifier of core.fingers.verifier, which weighs the hand's
   shape, the views' agreement on the finger and the checks above; it needs the triangulation (`tri`).
 
 Every threshold is relative to the hand's own palm length (the median wrist → knuckle distance), so other rigs,
 world units and hand sizes need no tuning. Shapes: F frames, P = 21 keypoints in core.skeleton order. The palm and
-finger geometry lives in core.finger_geometry, the rule checks and their thresholds in core.finger_rules, the
-verifier's features in core.finger_features.
+finger geometry lives in core.fingers.geometry, the rule checks and their thresholds in core.fingers.rules, the
+verifier's features in core.fingers.features.
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from core.finger_features import finger_features
-from core.finger_rules import (
+from core.fingers.features import finger_features
+from core.fingers.rules import (
     FingerCheckParams,
     bent_backwards_fingers,
     collapsed_fingers,
@@ -51,8 +51,8 @@ from core.finger_rules import (
     through_palm_fingers,
     thumb_through_fingers,
 )
-from core.finger_temporal import unsteady_fingers
-from core.finger_verifier import FingerVerifier, explain, load_verifier, shipped_verifier
+from core.fingers.temporal import unsteady_fingers
+from core.fingers.verifier import FingerVerifier, explain, load_verifier, shipped_verifier
 from core.skeleton import FINGER_NAMES
 
 if TYPE_CHECKING:

@@ -17,10 +17,11 @@ Every tail is an exact binomial sum (no normal approximation) evaluated in log s
 V up to several hundred and probabilities far below 1e-300. Functions broadcast over arrays of parameters.
 `log_*` functions return natural logarithms; the plain ones return `exp` of them.
 
-Exact binomial tails live in core.binomial, the inverse questions (`min_views`, `min_pck`) in core.theory_inverse.
-The Monte Carlo check (core.theory_montecarlo.monte_carlo_false_triangulation) throws uniform random detections
-into every view of a real rig (`dome_rig`) and counts how often the project's triangulator accepts a point with
-≥ n inliers: the empirical counterpart of Result 1. docs/theory.md reports how close the two are.
+Exact binomial tails live in core.theory.binomial, the inverse questions (`min_views`, `min_pck`) in
+core.theory.inverse. The Monte Carlo check (core.theory.montecarlo.monte_carlo_false_triangulation) throws uniform
+random detections into every view of a real rig (`dome_rig`) and counts how often the project's triangulator
+accepts a point with ≥ n inliers: the empirical counterpart of Result 1. docs/theory.md reports how close the two
+are.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.binomial import _as_int_array, _as_prob_array, log1mexp, log_binom_cdf_below, log_binom_sf
+from core.theory.binomial import _as_int_array, _as_prob_array, log1mexp, log_binom_cdf_below, log_binom_sf
 
 
 def _check_geometry(sigma, width) -> tuple[np.ndarray, np.ndarray]:

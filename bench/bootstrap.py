@@ -44,7 +44,7 @@ from bench.bootstrap_ceiling import truth_samples  # noqa: E402
 from core.detector.blend import blend_checkpoints  # noqa: E402
 from core.synth.capture import write_capture, write_singles  # noqa: E402
 from core.synth.looks import DEFAULT, training_looks  # noqa: E402
-from core.train import TrainConfig, load_singles, train  # noqa: E402
+from core.training import TrainConfig, load_singles, train  # noqa: E402
 from db.panoptic import import_panoptic  # noqa: E402
 from db.singles import import_singles  # noqa: E402
 from db.store import Store  # noqa: E402

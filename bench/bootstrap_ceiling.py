@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app.loop.detectors import resolve_model  # noqa: E402
 from app.loop.finish import default_train_config, samples_from_labels  # noqa: E402
 from app.loop.shadow import evaluate_on_captures, gt_samples  # noqa: E402
-from core.train import Sample, TrainConfig, load_singles, train  # noqa: E402
+from core.training import Sample, TrainConfig, load_singles, train  # noqa: E402
 from db.store import Store  # noqa: E402
 
 

@@ -32,8 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from core.detector import Detector, count_macs, make_config  # noqa: E402
 from core.detector.toydata import make_stick_singles  # noqa: E402
-from core.train import Augment, CropSet, load_singles  # noqa: E402
-from core.train_tasks import CPMTask  # noqa: E402
+from core.training import Augment, CropSet, load_singles  # noqa: E402
+from core.training.tasks import CPMTask  # noqa: E402
 
 TARGET_INFER = 250.0
 TARGET_TRAIN = 60.0
@@ -99,8 +99,8 @@ def time_mediapipe(seconds: float, threads: int, batch: int, data: Path) -> list
 
     from app.models import checkpoint_path, fetch_mediapipe, tflite_path
     from core.detector.graph_model import GraphModel, LiteRTRunner, TorchRunner
-    from core.train import train_config_for
-    from core.train_tasks import LandmarkTask
+    from core.training import train_config_for
+    from core.training.tasks import LandmarkTask
 
     fetch_mediapipe(["mediapipe"])
     torch.set_num_threads(threads)

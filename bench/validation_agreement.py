@@ -39,7 +39,7 @@ from app.loop.shadow import gt_samples  # noqa: E402
 from app.loop.start import start_round  # noqa: E402
 from core.params import BootstrapParams  # noqa: E402
 from core.synth.capture import write_capture, write_singles  # noqa: E402
-from core.train import TrainConfig, train_config_for  # noqa: E402
+from core.training import TrainConfig, train_config_for  # noqa: E402
 from core.validation import HeldOut, compare  # noqa: E402
 from db.panoptic import import_panoptic  # noqa: E402
 from db.singles import import_singles  # noqa: E402

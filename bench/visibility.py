@@ -177,7 +177,7 @@ def compare_occluded_weights(store, cid: int, rnd, labels, args) -> str:
     from app.loop.finish import default_train_config, samples_from_labels
     from app.loop.shadow import gt_samples
     from core.evaluate import evaluate_detector
-    from core.train import train
+    from core.training import train
 
     labelled = {int(f) for f in np.asarray(store.image_grid(cid).frame_numbers)[
         np.isin(store.image_grid(cid).image_ids, labels.image_ids).any(axis=1)]}

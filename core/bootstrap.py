@@ -10,7 +10,7 @@
     review: the UI (app/ui/) and the store;
     e. labels, the accepted 3D points reprojected into every view where they were triangulated and not occluded:
        core.relabel;
-    training: core.train. Shadow mode's measures against ground truth: core.shadow_metrics.
+    training: core.training. Shadow mode's measures against ground truth: core.shadow_metrics.
 
 This module composes steps b–d for one capture and hand. The loop over the store (app/loop/) and the UI call these
 steps; nothing here touches files or the store.

@@ -1,7 +1,7 @@
 """Training and evaluation samples: one hand in one image (`Sample`), the synthetic singles layout
 (`load_singles`), image decoding with errors that name the file, and the batches detection runs on.
 
-Shared by core.train and core.evaluate (neither imports the other for these).
+Shared by core.training and core.evaluate (neither imports the other for these).
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ from core.calibration import write_panoptic
 from core.formats import atomic
 from core.formats.tracks import load_tracks_npz, save_tracks_npz
 from core.synth.capture import write_singles
-from core.train import TrainConfig, load_singles, train
+from core.training import TrainConfig, load_singles, train
 from db.panoptic import CaptureImportError, import_panoptic
 from db.singles import import_singles
 from db.store import Store

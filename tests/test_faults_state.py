@@ -26,7 +26,7 @@ from app.loop.finish import checkpoint_path, finish_round
 from app.loop.models_home import stored_models_dir
 from app.loop.start import start_round
 from core.synth.capture import write_capture, write_singles
-from core.train import TrainConfig, load_singles, train
+from core.training import TrainConfig, load_singles, train
 from db.models import Detection, Meta, utcnow
 from db.panoptic import import_panoptic
 from db.singles import import_singles

@@ -138,7 +138,7 @@ def test_detector_runtimes_agree(mediapipe_models, hand_views):
 
 def test_fine_tuning_lowers_the_error_and_exports_tflite(mediapipe_models, hand_views, tmp_path):
     from core.detector.loading import open_detector
-    from core.train import Sample, train, train_config_for
+    from core.training import Sample, train, train_config_for
 
     images, boxes, kps, norm, _ = hand_views
     samples = [Sample(images[i], kps[i], hand="right", norm=float(norm[i]), test_box=boxes[i])
@@ -166,7 +166,7 @@ def test_fine_tuning_lowers_the_error_and_exports_tflite(mediapipe_models, hand_
 
 
 def test_a_diverging_fine_tune_stops_and_says_so(mediapipe_models, hand_views, tmp_path):
-    from core.train import Sample, TrainingDiverged, train, train_config_for
+    from core.training import Sample, TrainingDiverged, train, train_config_for
 
     images, boxes, kps, norm, _ = hand_views
     samples = [Sample(images[i], kps[i] * (1e30 if i == 3 else 1), norm=float(norm[i]), test_box=boxes[i])

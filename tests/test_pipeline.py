@@ -18,7 +18,7 @@ from app.loop.shadow import shadow_report
 from app.loop.start import start_round
 from core.params import BootstrapParams
 from core.synth.capture import write_capture, write_singles
-from core.train import TrainConfig, load_singles, train
+from core.training import TrainConfig, load_singles, train
 from db.panoptic import import_panoptic
 from db.singles import import_singles
 from db.store import Store
@@ -284,7 +284,7 @@ def test_a_mediapipe_round_detects_fine_tunes_and_survives_a_diverged_fine_tune(
     converted weights (a graph checkpoint). A fine-tune whose loss diverges leaves the round in review, says so,
     and keeps d0 the model in use."""
     from core.detector.landmark import LandmarkDetector
-    from core.train import train_config_for
+    from core.training import train_config_for
 
     root, cap, singles, _ = world
     with Store(tmp_path / "mp.db") as store:
@@ -302,7 +302,7 @@ def test_a_mediapipe_round_detects_fine_tunes_and_survives_a_diverged_fine_tune(
         auto_review(store)
         import torch
 
-        from core.train_tasks import LandmarkTask
+        from core.training.tasks import LandmarkTask
 
         cfg = train_config_for("mediapipe", epochs=1, batch_size=4, augment=None, val_fraction=0.0)
         with monkeypatch.context() as m:  # a fine-tune that diverges (the trigger itself: tests/test_mediapipe.py)

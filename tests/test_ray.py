@@ -19,7 +19,7 @@ from app.loop.detect import detect_capture
 from app.loop.detectors import resolve_model
 from core.params import BootstrapParams
 from core.synth.capture import write_capture, write_singles
-from core.train import TrainConfig, load_singles, train
+from core.training import TrainConfig, load_singles, train
 from db.models import Detection
 from db.panoptic import import_panoptic
 from db.store import Store

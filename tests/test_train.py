@@ -4,7 +4,7 @@ import torch
 
 from core.detector import Detector, load_checkpoint
 from core.detector.toydata import make_stick_singles
-from core.train import Augment, CropSet, Sample, TrainConfig, load_singles, split_indices, train
+from core.training import Augment, CropSet, Sample, TrainConfig, load_singles, split_indices, train
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +104,7 @@ def test_early_stopping_fine_tuning_and_validation_split(tmp_path, singles):
 
 
 def test_time_limit_anneals_the_learning_rate_by_the_clock():
-    from core.train import _lr_at
+    from core.training.fit import _lr_at
 
     cfg = TrainConfig(lr=1.0, min_lr_ratio=0.0, warmup_steps=0, time_limit_s=100.0)
     # halfway through the steps but 90 % through the time: the clock wins

@@ -359,7 +359,7 @@ def test_annotate_21_clicks_are_stored_within_2px(browser, server, review):
 def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
     from app.loop.shadow import gt_samples
     from core.detector.toydata import make_stick_singles
-    from core.train import TrainConfig, load_singles, train
+    from core.training import TrainConfig, load_singles, train
 
     store = review["store"]
     cfg = TrainConfig(epochs=1, batch_size=8, threads=1, warmup_steps=2,

@@ -9,7 +9,7 @@ from app.loop.finish import finish_round
 from app.loop.review import auto_review
 from app.loop.start import start_round
 from core.params import BootstrapParams
-from core.train import TrainConfig
+from core.training import TrainConfig
 from core.validation import HeldOut, compare, holdout, leave_one_view_out
 from db.panoptic import import_panoptic
 from db.singles import import_singles

@@ -92,7 +92,7 @@ def register(subparsers) -> None:
 
 
 def _load_samples(dirs: list[str], limit: int | None):
-    from core.train import load_singles
+    from core.training import load_singles
 
     samples = []
     for d in dirs:
@@ -101,7 +101,7 @@ def _load_samples(dirs: list[str], limit: int | None):
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from core.train import train
+    from core.training import train
 
     samples = _load_samples(args.data, args.limit)
     val = _load_samples(args.val_data, None) if args.val_data else None
@@ -139,7 +139,7 @@ def _init_checkpoint(args: argparse.Namespace) -> str | None:
 def _train_config(args: argparse.Namespace, init: str | None):
     """The training settings of the flags, on the defaults of the network being trained (that of --init if any)."""
     from core.detector.loading import checkpoint_summary
-    from core.train import NO_AUGMENT, train_config_for
+    from core.training import NO_AUGMENT, train_config_for
 
     model = {"input_size": args.input_size} if args.input_size else {}
     if args.out_stride == 8:
@@ -240,7 +240,7 @@ def run_detect(args: argparse.Namespace) -> int:
     from core.crop import square_box_of_image
     from core.detector.palm_boxes import palm_boxes
     from core.draw import draw_hand
-    from core.train import load_image
+    from core.training import load_image
 
     det = open_model(args.model, threads=args.threads)
     box = None

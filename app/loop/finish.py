@@ -24,7 +24,7 @@ from core.params import BootstrapParams
 from core.progress import Progress
 from core.relabel import relabel
 from core.skeleton import FINGER_NAMES, HANDS
-from core.train import ImageReadError, Sample, TrainConfig, image_problem, split_indices, train, train_config_for
+from core.training import ImageReadError, Sample, TrainConfig, image_problem, split_indices, train, train_config_for
 from core.visibility import elbows_from_body
 from db.store import RoundStatus, Store
 from db.store.locks import LockHeld, store_lock
@@ -95,10 +95,10 @@ def corrected_geometry(tris, fixes: list) -> tuple[np.ndarray, np.ndarray, np.nd
 
 
 def samples_from_labels(labels, occluded_weight: float = 1.0) -> list[Sample]:
-    """core.train samples from the store's LabelArrays. The loss mask is the label's weight (0 = missing: not
+    """core.training samples from the store's LabelArrays. The loss mask is the label's weight (0 = missing: not
     triangulated, rejected, outside the image, behind the body), × `occluded_weight` on labelled joints stored as
     not visible — 1 by default: the detector learns to place hidden joints too, as T0's singles teach it
-    (core.train.load_singles). The visibility travels in `meta["visible"]`."""
+    (core.training.load_singles). The visibility travels in `meta["visible"]`."""
     if not occluded_weight >= 0:
         raise ValueError(f"occluded_weight {occluded_weight}: must be a number >= 0")
     out = []
@@ -116,7 +116,7 @@ def samples_from_labels(labels, occluded_weight: float = 1.0) -> list[Sample]:
 
 
 def default_train_config(epochs: int = 4, arch: str | None = None, **kw) -> TrainConfig:
-    """Fine-tuning settings for d_{i+1} from a d_i of architecture `arch` (see `core.train_tasks`)."""
+    """Fine-tuning settings for d_{i+1} from a d_i of architecture `arch` (see `core.training.tasks`)."""
     return train_config_for(arch, epochs=epochs, **kw)
 
 
@@ -321,7 +321,7 @@ def _subsample(samples: list[Sample], max_samples: int | None, seed: int) -> lis
 
 
 def _train_progress(progress: Progress | None):
-    """core.train's per-step reports as progress("train", done, total)."""
+    """core.training's per-step reports as progress("train", done, total)."""
 
     def on_train(info: dict) -> None:
         if progress and info.get("kind") == "step":

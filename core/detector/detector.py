@@ -52,7 +52,7 @@ class Detector:
     @classmethod
     def load(cls, path: str | Path, *, threads: int | None = None, batch_size: int = 32,
              arch: str | None = None, num_keypoints: int | None = 21) -> Detector:
-        """Load a checkpoint written by `core.train` (full or exported); ValueError naming the file if it is not
+        """Load a checkpoint written by `core.training` (full or exported); ValueError naming the file if it is not
         a detector checkpoint or does not match `arch` / `num_keypoints`."""
         ckpt = load_checkpoint(path)
         check_compatible(ckpt, path, arch=arch, num_keypoints=num_keypoints)

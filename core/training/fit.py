@@ -27,7 +27,7 @@ from core.detector.landmark import upright_angles
 from core.evaluate import keypoint_mask, normalized_errors, pck
 from core.formats.atomic import atomic_path
 from core.samples import TRAIN_SCALE, ImageReadError, Sample, image_problem, iter_eval_batches, load_image, load_singles
-from core.train_tasks import MEDIAPIPE_ARCHS, CPMTask, task_from_checkpoint
+from core.training.tasks import MEDIAPIPE_ARCHS, CPMTask, task_from_checkpoint
 
 # Samples live in core.samples; these names stay importable from here, where training uses them.
 __all__ = ["TRAIN_SCALE", "ImageReadError", "Sample", "image_problem", "iter_eval_batches", "load_image",
@@ -218,7 +218,7 @@ class TrainConfig:
     time_limit_s: float | None = None
     augment: Augment | None = field(default_factory=Augment)
     # CPM: DetectorConfig overrides, e.g. {"input_size": 96}, "vgg19": path; landmark network: "negatives",
-    # "presence_weight" (core.train_tasks.LandmarkTask)
+    # "presence_weight" (core.training.tasks.LandmarkTask)
     model: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:

@@ -237,7 +237,7 @@ Store.bulk_add_detections = _dying
 
 KILL_AFTER_FIRST_EPOCH = """
 import os, signal
-import core.training as T
+import core.training.fit as T
 _orig = T._write_checkpoint
 def _dying(*a, **k):
     _orig(*a, **k)
@@ -284,7 +284,7 @@ def test_round_finish_killed_during_training_resumes_and_finishes_cleanly(world,
     assert round_status(db).status == "training" and lock_rows(db) == 1  # the dead process's lock is left
     ckpt = next((tmp_path / "t" / "models").glob("m-*-d1.pt"))  # named after the store and its id
     assert ckpt.is_file() and not [p for p in ckpt.parent.iterdir() if ".tmp" in p.name]
-    import core.training as T
+    import core.training.fit as T
 
     epochs_written = []
     real_write = T._write_checkpoint

@@ -280,7 +280,7 @@ def _screen_xy(cam, X, box):
 
 
 def test_annotate_21_clicks_are_stored_within_2px(browser, server, review):
-    from app.ui.annotate_geometry import pixel_to_world
+    from app.ui.annotate.geometry import pixel_to_world
     from core.skeleton import KEYPOINT_NAMES
 
     ctx, page = open_page(browser, server.url)
@@ -452,7 +452,7 @@ def test_failed_job_reports_error_and_keeps_state(review):
 def test_ray_to_pixel_round_trip():
     import viser.transforms as tf
 
-    from app.ui.annotate_geometry import ray_to_pixel
+    from app.ui.annotate.geometry import ray_to_pixel
 
     rw, W, H = (160.0, 100.0), 480, 300
     wxyz = tf.SO3.from_x_radians(0.3).wxyz

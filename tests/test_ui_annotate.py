@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from app.ui.annotate_geometry import pixel_to_world
+from app.ui.annotate.geometry import pixel_to_world
 from app.ui.server import UIServer
 from core.skeleton import KEYPOINT_NAMES, NUM_KEYPOINTS
 from tests.test_ui import _screen_xy, browser, capture_dir, free_port, open_page, review  # noqa: F401

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.ui.annotate_geometry import MARKER_SIZE, OUT_OF_VIEW, ROOT, pixel_to_world
+from app.ui.annotate.geometry import MARKER_SIZE, OUT_OF_VIEW, ROOT, pixel_to_world
 from app.ui.reference_hand import PLACED
 from core.skeleton import BONES, NUM_KEYPOINTS, bone_colors, keypoint_colors
 

@@ -19,11 +19,11 @@ import numpy as np
 import viser
 from viser._messages import RunJavascriptMessage
 
-from app.ui.annotate_edits import JointEdits
-from app.ui.annotate_frame import FrameAnnotation
-from app.ui.annotate_geometry import IMAGE_HEIGHT, ROOT, fit_distance, ray_to_pixel
-from app.ui.annotate_markers import MarkerDrawing
-from app.ui.annotate_pointer_js import POINTER_SPACER_JS
+from app.ui.annotate.edits import JointEdits
+from app.ui.annotate.frame import FrameAnnotation
+from app.ui.annotate.geometry import IMAGE_HEIGHT, ROOT, fit_distance, ray_to_pixel
+from app.ui.annotate.markers import MarkerDrawing
+from app.ui.annotate.pointer_js import POINTER_SPACER_JS
 from app.ui.ordered_worker import OrderedWorker
 from app.ui.reference_hand import ABSENT, PLACED, UNSET, reference_hand_svg
 from core.skeleton import HANDS, KEYPOINT_NAMES, NUM_KEYPOINTS
@@ -52,7 +52,7 @@ class AnnotateView(JointEdits, MarkerDrawing, FrameAnnotation):
         self.pointer: int | None = 0  # the joint the next click sets (None: every joint decided)
         self.history: list[tuple[int, np.ndarray, bool, int]] = []
         self.occluded_next = False
-        self.frame_ctx = None  # a multiview frame being labelled in several views (app/ui/annotate_frame.py)
+        self.frame_ctx = None  # a multiview frame being labelled in several views (app/ui/annotate/frame.py)
         self.proposed = np.zeros(NUM_KEYPOINTS, bool)  # joints of the shown view proposed from other views' clicks
         self.note = ""  # the outcome of the last save or load, shown under the status until the next change
         self._markers: dict[str, object] = {}  # the marker nodes of the shown image

@@ -138,5 +138,5 @@ def filter_frames(tri: Triangulation, frame_numbers: np.ndarray, params: Bootstr
     for name in ok:
         reason[name] = ["" if good else text for good, text in zip(ok[name], reason[name], strict=True)]
     passed = np.logical_and.reduce([ok[k] for k in ok])
-    fingers = check_fingers(tri.points3d, frame_numbers=frame_numbers)
+    fingers = check_fingers(tri.points3d, params.finger_checks, tri=tri, frame_numbers=frame_numbers)
     return FrameFilters(passed=passed, ok=ok, value=value, reason=reason, fingers=fingers)

@@ -7,11 +7,12 @@ field one allowed range, used by the command-line flags and by `BootstrapParams`
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
+from core.fingers.rules import FingerCheckParams
 from core.skeleton import NUM_KEYPOINTS
 
 
@@ -90,6 +91,46 @@ PARAM_BOUNDS: dict[str, Bound] = {
 }
 GROUPS = ("fingers", "points")
 
+# The per-finger checks' thresholds (core.fingers.rules.FingerCheckParams), stored with the round as its
+# `finger_checks`; on the command line --finger-<name> (in palm lengths, degrees or frames as each says).
+FINGER_BOUNDS: dict[str, Bound] = {
+    "collapse_distance": Bound(float, 0.0, 2.0, lo_open=True, unit="palm lengths"),
+    "collapse_share": Bound(float, 0.0, 1.0, lo_open=True),
+    "collapse_base_margin": Bound(float, 0.0, 2.0, unit="palm lengths"),
+    "palm_half_thickness": Bound(float, 0.0, 1.0, lo_open=True, unit="palm lengths"),
+    "palm_from": Bound(float, -1.0, 1.0),
+    "palm_to": Bound(float, 0.0, 2.0),
+    "opposite_bend_deg": Bound(float, 0.0, 180.0, unit="degrees"),
+    "through_finger_distance": Bound(float, 0.0, 2.0, lo_open=True, unit="palm lengths"),
+    "max_phalanx_ratio": Bound(float, 1.0, 10.0, lo_open=True),
+    "unsteady_ratio": Bound(float, 0.0, 1000.0, lo_open=True),
+    "unsteady_floor": Bound(float, 0.0, 10.0, unit="palm lengths"),
+    "unsteady_reach": Bound(int, 1, 100, unit="frames"),
+}
+
+
+def finger_flag(name: str) -> str:
+    """The command-line spelling of a finger-check threshold: collapse_distance -> --finger-collapse-distance."""
+    return "--finger-" + name.replace("_", "-")
+
+
+def finger_checks_of(value: FingerCheckParams | dict[str, Any] | None) -> FingerCheckParams:
+    """The finger checks' thresholds from a stored dict (unknown keys ignored, None: the default; lists back to the
+    tuples they were), each checked against FINGER_BOUNDS (ValueError naming the flag)."""
+    if isinstance(value, FingerCheckParams):
+        value = asdict(value)
+    known = FingerCheckParams.__dataclass_fields__
+    d = {k: (tuple(v) if isinstance(v, list) else v) for k, v in (value or {}).items() if k in known and v is not None}
+    for name, bound in FINGER_BOUNDS.items():
+        if name in d:
+            why = bound.problem(d[name])
+            if why:
+                raise ValueError(f"{finger_flag(name)} {d[name]!r}: {why}")
+            d[name] = bound.kind(d[name])
+    if "verifier" in d and not isinstance(d["verifier"], bool | np.bool_):
+        raise ValueError(f"--finger-verifier {d['verifier']!r}: must be true or false")
+    return FingerCheckParams(**d)
+
 
 def param_flag(name: str) -> str:
     """The command-line spelling of a round parameter: n_best -> --n-best."""
@@ -128,6 +169,8 @@ class BootstrapParams:
     window: int = 15  # W
     n_best: int | None = None  # N; default 100 per 3 minutes of video
     fps: float = 30.0
+    # The per-finger checks' thresholds (and whether the learned verifier runs), stored with the round.
+    finger_checks: FingerCheckParams = field(default_factory=FingerCheckParams)
 
     def __post_init__(self) -> None:
         for name, bound in PARAM_BOUNDS.items():
@@ -143,6 +186,7 @@ class BootstrapParams:
         if not isinstance(self.body_occlusion, bool | np.bool_):
             raise ValueError(f"--body-occlusion {self.body_occlusion!r}: must be true or false")
         self.body_occlusion = bool(self.body_occlusion)
+        self.finger_checks = finger_checks_of(self.finger_checks)
 
     def check_views(self, n_views: int, capture: str = "the capture") -> None:
         """ValueError when a count of inlier views exceeds the views `capture` has (no frame could ever pass)."""

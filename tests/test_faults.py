@@ -404,3 +404,34 @@ def test_store_api_refuses_a_missing_store_without_creating_it(tmp_path):
     with pytest.raises(StoreError, match="mvboot init"):
         Store.open(tmp_path / "none.db", create=False)
     assert not (tmp_path / "none.db").exists()
+
+
+def test_finger_checks_are_round_parameters_stored_and_checked(db, capsys):
+    """--finger-* flags reach the per-finger checks and are stored with the round; a rerun without them keeps them;
+    a value out of range is one line naming the flag, before anything is stored."""
+    rc, err = run_cli(["round", "start", "--db", str(db), *GOOD, "--finger-collapse-distance", "1.5",
+                       "--finger-max-phalanx-ratio", "1.01"], capsys)
+    assert rc == 0, err
+    with Store(db) as store:
+        rnd = store.get_round(0)
+        fc = rnd.params["finger_checks"]
+        assert fc["collapse_distance"] == 1.5 and fc["max_phalanx_ratio"] == 1.01 and fc["verifier"] is False
+        flagged = sum(len((f or {}).get("fingers", {}).get("flagged") or {})
+                      for f in store.get_triangulations(rnd.id).filters)
+    # the same detections with the default thresholds flag fewer fingers: the stored thresholds were used
+    rc, err = run_cli(["round", "start", "--db", str(db), *GOOD, "--finger-collapse-distance", "0.1",
+                       "--finger-max-phalanx-ratio", "1.5"], capsys)
+    assert rc == 0, err
+    with Store(db) as store:
+        rnd = store.get_round(0)
+        default = sum(len((f or {}).get("fingers", {}).get("flagged") or {})
+                      for f in store.get_triangulations(rnd.id).filters)
+        assert flagged > default
+    rc, err = run_cli(["round", "start", "--db", str(db), *GOOD], capsys)  # a rerun keeps the stored thresholds
+    assert rc == 0, err
+    with Store(db) as store:
+        assert store.get_round(0).params["finger_checks"]["collapse_distance"] == 0.1
+    before = table_counts(db)
+    rc, err = run_cli(["round", "start", "--db", str(db), *GOOD, "--finger-collapse-distance", "-1"], capsys)
+    assert rc == 2 and len(err) == 1 and "--finger-collapse-distance" in err[0] and "(0, 2]" in err[0], err
+    assert table_counts(db) == before

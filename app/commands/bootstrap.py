@@ -21,7 +21,7 @@ from app.commands.common import (
     open_store,
     parse_hands,
 )
-from core.params import PARAM_BOUNDS, param_flag
+from core.params import FINGER_BOUNDS, PARAM_BOUNDS, finger_flag, param_flag
 
 _BLEND_NUMBER = number(float, 0.0, 1.0, lo_open=True)
 
@@ -56,7 +56,12 @@ def REVIEWER(text: str) -> str:  # noqa: N802 - an argparse type, named like the
 
 
 def _params(args) -> dict:
-    return {k: getattr(args, k) for k in _PARAM_FLAGS if getattr(args, k, None) is not None}
+    out = {k: getattr(args, k) for k in _PARAM_FLAGS if getattr(args, k, None) is not None}
+    fingers = {k: getattr(args, f"finger_{k}") for k in (*FINGER_BOUNDS, "verifier")
+               if getattr(args, f"finger_{k}", None) is not None}
+    if fingers:
+        out["finger_checks"] = fingers
+    return out
 
 
 def _add_params(p: argparse.ArgumentParser) -> None:
@@ -65,6 +70,12 @@ def _add_params(p: argparse.ArgumentParser) -> None:
         bound = PARAM_BOUNDS[name]
         g.add_argument(param_flag(name), dest=name, type=bound_type(bound), default=None,
                        metavar=bound.kind.__name__.upper(), help=bound.describe())
+    f = p.add_argument_group("per-finger checks (core.fingers.rules.FingerCheckParams; stored with the round)")
+    for name, bound in FINGER_BOUNDS.items():
+        f.add_argument(finger_flag(name), dest=f"finger_{name}", type=bound_type(bound), default=None,
+                       metavar=bound.kind.__name__.upper(), help=bound.describe())
+    f.add_argument("--finger-verifier", dest="finger_verifier", action=argparse.BooleanOptionalAction, default=None,
+                   help="also run the learned per-finger verifier (off by default)")
     p.add_argument("--hands", default="right", help="comma-separated: right,left")
     p.add_argument("--capture", type=ID, action="append", default=None, help="capture id (repeat; default all)")
     p.add_argument("--no-progress", action="store_true")

@@ -4,6 +4,7 @@ exists; a round with verdicts keeps the parameters and model its queue was made 
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Sequence
 from typing import Any
@@ -14,7 +15,7 @@ from app.loop.common import PipelineError, bodies_on_grid, multiview_capture_ids
 from app.loop.detect import detect_capture
 from app.loop.detectors import known_model_id, resolve_model
 from core.bootstrap import triangulate_and_rank
-from core.params import BootstrapParams, param_flag
+from core.params import BootstrapParams, finger_flag, param_flag
 from core.progress import Progress
 from core.skeleton import HANDS
 from db.store import RoundStatus, Store
@@ -75,18 +76,30 @@ def round_params(existing, params: BootstrapParams | dict | None) -> BootstrapPa
     if isinstance(params, BootstrapParams):
         return params
     base = dict(existing.params or {}) if existing is not None else {}
-    return BootstrapParams.from_dict({**base, **(params or {})})
+    given = dict(params or {})
+    if isinstance(given.get("finger_checks"), dict):  # a threshold given: the stored others are kept
+        given["finger_checks"] = {**(base.get("finger_checks") or {}), **given["finger_checks"]}
+    return BootstrapParams.from_dict({**base, **given})
 
 
 def _changed_params(existing, p: BootstrapParams, hands: Sequence[str]) -> list[str]:
     """'--flag old -> new' for each stored parameter of `existing` that `p` / `hands` would change."""
-    known = BootstrapParams().to_dict()  # the stored values as they are (an old round may hold a bad one)
+    known = as_stored(BootstrapParams().to_dict())  # the stored values as they are (an old round may hold a bad one)
     stored = {**known, **{k: v for k, v in (existing.params or {}).items() if k in known and v is not None}}
     stored_hands = list((existing.params or {}).get("hands") or ["right"])
-    out = [f"{param_flag(k)} {stored[k]} -> {v}" for k, v in p.to_dict().items() if stored.get(k) != v]
+    now = as_stored(p.to_dict())
+    fingers = now.pop("finger_checks")
+    was = {**known["finger_checks"], **(stored.pop("finger_checks", None) or {})}
+    out = [f"{param_flag(k)} {stored[k]} -> {v}" for k, v in now.items() if stored.get(k) != v]
+    out += [f"{finger_flag(k)} {was.get(k)} -> {v}" for k, v in fingers.items() if was.get(k) != v]
     if stored_hands != list(hands):
         out.append(f"--hands {','.join(stored_hands)} -> {','.join(hands)}")
     return out
+
+
+def as_stored(params: dict) -> dict:
+    """Parameters as the store gives them back (JSON: tuples are lists), so stored and new ones compare."""
+    return json.loads(json.dumps(params))
 
 
 def _refuse_changes_after_verdicts(store: Store, existing, p: BootstrapParams, hands: Sequence[str],

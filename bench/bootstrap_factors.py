@@ -13,6 +13,15 @@ out — changing ONE setting of the defaults per row (3 epochs, blend A = 0.5 wi
   3D hand: palm-plane normal against the camera ray, |elevation| < 45° is hard, as core.evaluate classes views);
 - training crops: the crop jitter (rotation, centre shift, scale) none / default / wide; and the label's crop size
   2.2 × the projected hand length (as evaluation crops are) instead of 2.2 × the labels' tight box;
+- more (unreviewed) frames as targets, the multiview-consistency idea: S, pseudo-labels of the round's OTHER
+  triangulated frames of the training capture (not queued for review, so neither accepted nor among the held-out
+  frames; no test capture), built as `round finish` builds labels (core.relabel: every view where triangulated, in
+  the image, joints with ≥ `min_label_inliers` inlier views, no finger rejected), added to T0 ∪ T1 in training
+  (validation stays the default's split of T0 ∪ T1): (a) `boot+S` the frames that passed the filters, weight 1;
+  (b) `boot+S-w05` the same at joint weight 0.5 (core.training.tasks.LandmarkTask's coordinate loss is a weighted
+  mean, so 0.5 is a soft target, not a mask); (c) `boot+S-all` every triangulated frame, filters ignored;
+  (d) `truth+S` the ceiling of (a): T1 and S with the renderer's true joints on the same views and joints;
+  (e) `boot+S-seed1` (a) with training seed 1 (noise);
 - presence head / rotation search: every model is also run with the true upright angle as a crop prior and no
   rotation search (`LandmarkDetector(prior_min_presence=-1)`), and the share of views whose predicted wrist →
   middle-MCP direction is more than 45° off the truth (a wrong rotation won) is reported.
@@ -27,6 +36,8 @@ in `--out` and reused on a rerun (delete them to redo).
 
     .venv/bin/python bench/bootstrap_factors.py --work runs/bench-mesh --out runs/factors  # ≈ 60 min, 2 shared cores
     .venv/bin/python bench/bootstrap_factors.py --only boot truth --no-held                  # the first rows only
+    .venv/bin/python bench/bootstrap_factors.py --work runs/bench-mesh --out runs/factors \
+        --only boot truth boot+S truth+S boot+S-w05 boot+S-all boot+S-seed1  # the S rows, ≈ 8-16 min each
 """
 
 from __future__ import annotations
@@ -43,6 +54,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from app.loop.common import bodies_on_grid, grid_rows  # noqa: E402
 from app.loop.finish import default_train_config, samples_from_labels  # noqa: E402
 from app.loop.shadow import gt_samples  # noqa: E402
 from app.loop.validate import FRAME_SHARE, held_out_labels  # noqa: E402
@@ -51,10 +63,16 @@ from core.detector.checkpoint import load_raw  # noqa: E402
 from core.detector.landmark import LandmarkDetector, upright_angles  # noqa: E402
 from core.detector.loading import open_detector  # noqa: E402
 from core.evaluate import easy_views, keypoint_mask, normalized_errors, summarize  # noqa: E402
-from core.finger_geometry import palm_frames  # noqa: E402
+from core.fingers.geometry import palm_frames  # noqa: E402
+from core.params import BootstrapParams  # noqa: E402
+from core.relabel import relabel  # noqa: E402
 from core.samples import Sample, load_image  # noqa: E402
-from core.skeleton import FINGERS  # noqa: E402
-from core.train import Augment, split_indices, train  # noqa: E402
+from core.skeleton import (
+    FINGERS,  # noqa: E402
+    HANDS,  # noqa: E402
+)
+from core.training import Augment, split_indices, train  # noqa: E402
+from core.visibility import elbows_from_body  # noqa: E402
 from db.store import Store  # noqa: E402
 
 INLIER_MIN = 11  # label views with fewer inlier joints than this are dropped by the agreement filter
@@ -76,6 +94,11 @@ VARIANTS = {
     "boot-bal2": ("bootstrapped", "hard label views ×2"),
     "boot-oracle": ("bootstrapped", "label joints > σ from the truth weight 0 (oracle)"),
     "truth-e6": ("true joints", "6 epochs"),
+    "boot+S": ("bootstrapped + S", "(a) + S: the other passed frames' pseudo-labels, weight 1"),
+    "truth+S": ("true joints + S", "(d) as (a) with the true joints (its ceiling)"),
+    "boot+S-w05": ("bootstrapped + S", "(b) as (a), S joint weight 0.5"),
+    "boot+S-all": ("bootstrapped + S", "(c) + S of every triangulated frame (no filter), weight 1"),
+    "boot+S-seed1": ("bootstrapped + S", "(e) as (a), training seed 1"),
 }
 BLENDS = {"boot": (0.25, 0.5, 1.0), "truth": (0.25, 0.5, 1.0)}
 DEFAULT_ROW = "boot A=0.5"
@@ -157,6 +180,84 @@ def label_stats(samples: list[Sample], ctx: dict[int, dict], sigma: float) -> di
     return out
 
 
+def pseudo_samples(store: Store, rnd, labels, exclude_captures: set[int], passed_only: bool) -> list[Sample]:
+    """S: pseudo-labels of the round's triangulated frames that were not queued for review (so neither accepted
+    nor held out) and are not in `exclude_captures`, built as app.loop.finish.build_labels builds labels (no
+    finger rejected) and turned into samples as samples_from_labels does; `passed_only`: frames that passed the
+    filters. meta: source 'pseudo', frame, view, visible, the true joints (`truth`, NaN outside the image) and
+    the renderer's view class (`hard_gt`)."""
+    params = BootstrapParams.from_dict(rnd.params)
+    tris = store.get_triangulations(rnd.id)
+    queued = {(int(c.frame_id), int(c.person), int(c.hand)) for c in store.candidates(rnd.id, active_only=False)}
+    by_id = {int(t): k for k, t in enumerate(tris.ids)}
+    labelled = {int(tris.frame_ids[by_id[int(t)]]) for t, s in zip(labels.triangulation_ids, labels.sources,
+                                                                    strict=True)
+                if s in ("bootstrap", "corrected") and int(t) in by_id}
+    out: list[Sample] = []
+    for cid in np.unique(tris.capture_ids):
+        cid = int(cid)
+        if cid in exclude_captures:
+            continue
+        sel = [k for k in range(len(tris.ids)) if int(tris.capture_ids[k]) == cid
+               and (int(tris.frame_ids[k]), int(tris.persons[k]), int(tris.hands[k])) not in queued
+               and int(tris.frame_ids[k]) not in labelled and (tris.passed[k] or not passed_only)]
+        if not sel:
+            continue
+        sub = tris.rows(sel)
+        rig, cap, grid, gt = store.rig(cid), store.get_capture(cid), store.image_grid(cid), store.get_gt_hands2d(cid)
+        body = bodies_on_grid(store, cid, sub.frame_ids)
+        kp, w, vis = relabel(rig, sub.tri.points3d, sub.tri.inliers, np.zeros((len(sel), 5), bool), params,
+                             torso=body if cap.has_torso else None, elbows=elbows_from_body(body, sub.hands),
+                             unit_m=cap.metres_per_unit)
+        rows = grid_rows(grid, sub.frame_ids)
+        img = grid.image_ids[rows]
+        use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)
+        for fi, vi in zip(*np.nonzero(use), strict=True):
+            f, h = int(rows[fi]), int(sub.hands[fi])
+            truth = np.where(gt["in_image"][f, vi, h][:, None], gt["points"][f, vi, h].astype(np.float64), np.nan)
+            out.append(Sample(grid.paths[f][vi], np.where(w[fi, vi][:, None] > 0, kp[fi, vi], np.nan), w[fi, vi],
+                              hand=HANDS[h], meta={
+                                  "source": "pseudo", "frame": int(sub.frame_ids[fi]), "view": int(vi),
+                                  "visible": vis[fi, vi], "truth": truth, "passed": bool(sub.passed[fi]),
+                                  "hard_gt": bool(not easy_views(np.array([gt["elevation_deg"][f, vi, h]]))[0])}))
+    return out
+
+
+def pseudo_stats(samples: list[Sample], sigma: float) -> dict:
+    """How many S samples (frames × views, joints) and how far their joints are from the truth, by the renderer's
+    view class."""
+    out: dict = {"frames": len({s.meta["frame"] for s in samples}), "samples": len(samples),
+                 "joints": int(sum((s.weights > 0).sum() for s in samples))}
+    for name, hard in (("hard", True), ("easy", False)):
+        sel = [s for s in samples if s.meta["hard_gt"] == hard]
+        e = np.concatenate([np.linalg.norm(s.keypoints - s.meta["truth"], axis=-1)[s.weights > 0] for s in sel]) \
+            if sel else np.zeros(0)
+        e = e[np.isfinite(e)]
+        out[name] = {"views": len(sel), "median_err_px": float(np.median(e)) if e.size else None,
+                     "share_over_sigma": float(np.mean(e > sigma)) if e.size else None}
+    return out
+
+
+def with_pseudo(name: str, base: list[Sample], ctx: dict, sigma: float, pseudo: dict[str, list[Sample]],
+                seed: int, val_fraction: float) -> tuple[list[Sample], list[Sample], int]:
+    """Training and validation samples of an S variant: the default's (or the truth variant's) split of T0 ∪ T1,
+    S added to training only (as `name` changes it). Returns (train, validation, S samples used)."""
+    core = variant_samples("truth" if name.startswith("truth") else "boot", base, ctx, sigma)
+    tr, va = split_indices(len(core), val_fraction, seed)
+    extra = []
+    for s in pseudo["all" if name == "boot+S-all" else "passed"]:
+        if name.startswith("truth"):
+            w = s.weights * np.isfinite(s.meta["truth"]).all(-1)
+            if (w > 0).any():
+                extra.append(Sample(s.image, s.meta["truth"], w, hand=s.hand, meta=s.meta))
+        elif name == "boot+S-w05":
+            extra.append(Sample(s.image, s.keypoints, 0.5 * s.weights, hand=s.hand, box=s.box, norm=s.norm,
+                                test_box=s.test_box, meta=s.meta))
+        else:
+            extra.append(s)
+    return [core[i] for i in tr] + extra, [core[i] for i in va], len(extra)
+
+
 def variant_samples(name: str, base: list[Sample], ctx: dict[int, dict], sigma: float) -> list[Sample]:
     """T0 ∪ T1 as `name` changes it (order kept, so the validation split is the default's)."""
     out = []
@@ -186,7 +287,7 @@ def variant_samples(name: str, base: list[Sample], ctx: dict[int, dict], sigma: 
 
 
 def train_variant(name: str, base: list[Sample], ctx: dict, d0_path: str, out_dir: Path, epochs: int,
-                  sigma: float) -> Path:
+                  sigma: float, pseudo=None) -> Path:
     """The fine-tuned (un-blended) checkpoint of a variant; reused when a finished one is there."""
     out = out_dir / f"{name}-tuned.pt"
     cfg = default_train_config(epochs, arch="mediapipe")
@@ -205,7 +306,10 @@ def train_variant(name: str, base: list[Sample], ctx: dict, d0_path: str, out_di
             return out
     samples = variant_samples(name, base, ctx, sigma)
     val = None
-    if name.startswith("boot-bal"):  # the default's validation split, then hard label views repeated in training
+    n_extra = 0
+    if "+S" in name:
+        samples, val, n_extra = with_pseudo(name, base, ctx, sigma, pseudo(), cfg.seed, cfg.val_fraction)
+    elif name.startswith("boot-bal"):  # the default's validation split, then hard label views repeated in training
         k = int(name[-1])
         tr, va = split_indices(len(samples), cfg.val_fraction, cfg.seed)
         val = [samples[i] for i in va]
@@ -220,6 +324,9 @@ def train_variant(name: str, base: list[Sample], ctx: dict, d0_path: str, out_di
     t0 = time.time()
     train(samples, out, cfg, val_samples=val, init=d0_path, overwrite=True)
     log(f"trained {name} in {time.time() - t0:.0f} s")
+    out.with_suffix(".json").write_text(json.dumps({
+        "train_samples": len(samples), "val_samples": None if val is None else len(val), "pseudo_samples": n_extra,
+        "epochs": cfg.epochs, "seed": cfg.seed, "train_seconds": time.time() - t0}))
     return out
 
 
@@ -351,6 +458,17 @@ def main() -> None:
         f"labels {json.dumps(stats, default=float)}")
 
     names = [n for n in VARIANTS if args.only is None or n in args.only]
+    s_cache: dict[str, list[Sample]] = {}
+    s_stats: dict[str, dict] = {}
+
+    def pseudo() -> dict[str, list[Sample]]:  # built on first use (the S rows only)
+        if not s_cache:
+            for mode in ("passed", "all"):
+                s_cache[mode] = pseudo_samples(store, rnd, labels, set(tests.values()), mode == "passed")
+                s_stats[mode] = pseudo_stats(s_cache[mode], args.sigma)
+            log(f"S: {json.dumps(s_stats)}")
+        return s_cache
+
     rows = [("d0", None, 0.0)]
     for n in names:
         rows += [(f"{n} A={a:g}", n, a) for a in BLENDS.get(n, (0.5,))]
@@ -360,7 +478,7 @@ def main() -> None:
     tuned: dict[str, Path] = {}
     for row, var, alpha in rows:
         if var is not None and var not in tuned:
-            tuned[var] = train_variant(var, base, ctx, d0_path, out, args.epochs, args.sigma)
+            tuned[var] = train_variant(var, base, ctx, d0_path, out, args.epochs, args.sigma, pseudo)
         path = d0_path if var is None else str(blended(tuned[var], d0_path, alpha))
         results[row] = {}
         for test, smp in test_samples.items():
@@ -395,11 +513,22 @@ def main() -> None:
     if "mesh_all/search" in results["d0"]:
         print_pooled(results, rows, "mesh_all/search")
     print("\nlabels: " + json.dumps(stats, default=float))
+    if any("+S" in n for n in names):
+        pseudo()
+        print("S (pseudo-labels of the unreviewed frames): " + json.dumps(s_stats, default=float))
+    training = {}
+    for var, p in tuned.items():
+        f = p.with_suffix(".json")
+        training[var] = json.loads(f.read_text()) if f.exists() else None
+        if "+S" in var and training[var]:
+            t = training[var]
+            print(f"{var}: {t['train_samples']} training samples ({t['pseudo_samples']} of S) + "
+                  f"{t['val_samples']} validation, trained in {t['train_seconds']:.0f} s")
     doc = {"rows": [{"row": r, "variant": v, "labels": VARIANTS.get(v, ("–",))[0] if v else "d0",
                      "change": VARIANTS[v][1] if v else "d0", "blend": a, "eval": {
                          k: {c: val for c, val in e.items() if c not in ("per_view",)}
                          for k, e in results[r].items()}} for r, v, a in rows],
-           "label_stats": stats, "seconds": time.time() - t_start}
+           "label_stats": stats, "pseudo_stats": s_stats, "training": training, "seconds": time.time() - t_start}
     (out / "factors.json").write_text(json.dumps(doc, indent=1, default=float))
     store.close()
 

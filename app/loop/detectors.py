@@ -112,14 +112,11 @@ def resolve_model(store: Store, model: int | str | None, round_index: int | None
     default (`default_model`)."""
     if model is None:
         return default_model(store, round_index)
-    if isinstance(model, int) or (isinstance(model, str) and model.isdigit()):
-        m = store.get_model(int(model))
-        if m is None:
-            raise PipelineError(f"no model with id {model}")
-        return m
-    m = store.get_model(str(model))
+    m = registered_model(store, model)
     if m is not None:
         return m
+    if isinstance(model, int) or str(model).isdigit():
+        raise PipelineError(f"no model with id {model}")
     try:
         pretrained = resolve_pretrained(str(model))  # 'mediapipe', 'mediapipe-lite': fetched on first use
     except FetchError as exc:
@@ -147,14 +144,14 @@ def _register_checkpoint(store: Store, path: Path, source: str):
                            metrics=info["metrics"] if isinstance(info["metrics"], dict) else {})
 
 
-def known_model_id(store: Store, model: int | str) -> int | None:
-    """The id of an already registered model named by id, name or checkpoint path (registers nothing)."""
+def registered_model(store: Store, model: int | str):
+    """The registered model named by an id, a name or a checkpoint path (the latest registered for that file), or
+    None; registers nothing (resolve_model does, for a new checkpoint)."""
     if isinstance(model, int) or str(model).isdigit():
-        m = store.get_model(int(model))
-        return None if m is None else m.id
+        return store.get_model(int(model))
     m = store.get_model(str(model))
     if m is not None:
-        return m.id
+        return m
     path = checkpoint_file(store, str(model))
     same = [m for m in store.models() if m.path and path.exists() and Path(m.path) == path.resolve()]
-    return same[-1].id if same else None
+    return same[-1] if same else None

@@ -13,7 +13,7 @@ import numpy as np
 
 from app.loop.common import PipelineError, bodies_on_grid, multiview_capture_ids
 from app.loop.detect import detect_capture
-from app.loop.detectors import known_model_id, resolve_model
+from app.loop.detectors import registered_model, resolve_model
 from core.bootstrap import triangulate_and_rank
 from core.params import BootstrapParams, finger_flag, param_flag
 from core.progress import Progress
@@ -107,7 +107,8 @@ def _refuse_changes_after_verdicts(store: Store, existing, p: BootstrapParams, h
     """A round with verdicts keeps the parameters and model its queue was made with: the record must match what
     the reviewers judged."""
     changes = _changed_params(existing, p, hands)
-    if model is not None and known_model_id(store, model) != existing.model_in_id:
+    known = registered_model(store, model) if model is not None else None
+    if model is not None and (known.id if known is not None else None) != existing.model_in_id:
         changes.append(f"--model {model}")
     if changes:
         raise PipelineError(f"round {existing.index} already has verdicts, so its parameters stay as they are "

@@ -15,6 +15,7 @@ import numpy as np
 
 from core.camera import Camera, Rig, matrix_to_rodrigues, rodrigues_to_matrix
 from core.formats.atomic import atomic_path, write_json, write_text
+from core.formats.json_file import read_json
 
 
 class CalibrationError(ValueError):
@@ -312,14 +313,7 @@ def _node_to_python(node) -> Any:
 
 
 def _load_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{path}: not valid JSON: {exc}") from None
-    except RecursionError:
-        raise CalibrationError(f"{path}: JSON nested too deeply to read") from None
+    return read_json(path, CalibrationError)
 
 
 # -- dispatch ---------------------------------------------------------------------------------------------

@@ -14,7 +14,6 @@ nothing is duplicated, image status is re-checked, a changed calibration is refu
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from collections.abc import Callable
@@ -27,6 +26,7 @@ import numpy as np
 from core.calibration import CalibrationError, read_panoptic
 from core.camera import Rig
 from core.formats.images import ImageFileError, probe_image_bytes, read_image_file
+from core.formats.json_file import read_json
 from db.models import P
 from db.store import Store
 
@@ -90,14 +90,7 @@ def image_inside(source: Path, where: str, name: Any, *, absolute_ok: bool = Fal
 
 # -- reading ----------------------------------------------------------------------------------------------
 def _load_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CaptureImportError(f"{path}: not valid JSON: {exc}") from None
-    except RecursionError:
-        raise CaptureImportError(f"{path}: JSON nested too deeply to read") from None
-    except OSError as exc:
-        raise CaptureImportError(f"{path}: cannot read: {exc}") from None
+    return read_json(path, CaptureImportError)
 
 
 def _whole_number(path: Path, where: str, value: Any) -> int:

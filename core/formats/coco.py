@@ -13,13 +13,13 @@ the labelled keypoints (x0, y0, width, height), area its w × h.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from core.formats.atomic import write_json
+from core.formats.json_file import read_json
 from core.skeleton import BONES, HANDS, KEYPOINT_NAMES
 
 CATEGORY = {"id": 1, "name": "hand", "supercategory": "hand", "keypoints": list(KEYPOINT_NAMES),
@@ -113,12 +113,7 @@ def read_coco(path: str | Path) -> list[CocoItem]:
     if size > MAX_COCO_BYTES:
         raise ValueError(f"{path}: {size / 2**20:.0f} MB, over the {MAX_COCO_BYTES // 2**20} MB a COCO file may have "
                          "here; split it (one file per few hundred thousand annotations) and import each")
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not readable JSON: {exc}") from None
-    except RecursionError:
-        raise ValueError(f"{path}: JSON nested too deeply to read") from None
+    data = read_json(path, what="readable JSON")
     if not isinstance(data, dict) or not isinstance(data.get("images"), list) \
             or not isinstance(data.get("annotations"), list):
         raise ValueError(f"{path}: a COCO file needs 'images' and 'annotations' lists")

@@ -12,13 +12,13 @@ As in OpenPose, a hand that was not detected (or a keypoint with no value) is wr
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
 import numpy as np
 
 from core.formats.atomic import write_json
+from core.formats.json_file import read_json
 
 VERSION = 1.3
 HAND_KEYS = {"right": "hand_right_keypoints_2d", "left": "hand_left_keypoints_2d"}
@@ -95,12 +95,7 @@ def parse_people(people: list, where: str = "") -> list[dict[str, tuple[np.ndarr
 
 def read_frame_json(path: str | Path) -> list[dict]:
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not readable OpenPose JSON: {exc}") from None
-    except RecursionError:
-        raise ValueError(f"{path}: JSON nested too deeply to read") from None
+    data = read_json(path, what="readable OpenPose JSON")
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
         raise ValueError(f"{path}: no 'people' list")
     return parse_people(data["people"], f"{path}: ")

@@ -572,7 +572,7 @@ def test_a_closed_tab_releases_its_claim(browser, server, review):
 
 
 def test_verify_shows_the_finger_legend_and_names_untriangulated_fingers(browser, server, review):
-    from app.ui.verify import untriangulated_fingers
+    from app.ui.verify_panel import untriangulated_fingers
 
     pts = np.zeros((21, 3))
     pts[[1, 2]] = np.nan  # two thumb joints

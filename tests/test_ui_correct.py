@@ -11,7 +11,8 @@ import time
 import numpy as np
 
 from app.loop.finish import build_labels
-from app.ui.frames import to_tile, zoom_affine
+from app.ui.frames import zoom_affine
+from app.ui.tiles import to_tile
 from core.skeleton import FINGER_NAMES, FINGERS, KEYPOINT_NAMES
 from tests.test_ui import (  # noqa: F401 - fixtures used by name
     browser,

@@ -7,7 +7,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from app.ui.frames import FrameData, from_tile, worst_first, zoom_affine
+from app.ui.frames import FrameData, zoom_affine
+from app.ui.tiles import from_tile, worst_first
 from core.correction import CorrectedHand, correct_hand
 from core.skeleton import KEYPOINT_NAMES, finger_of
 

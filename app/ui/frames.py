@@ -20,11 +20,22 @@ from time import perf_counter
 import cv2
 import numpy as np
 
+from app.ui.images import ImageCache, encode_jpeg, read_rgb, reduce_factor
+from app.ui.tiles import (
+    RESIDUAL_CSS,
+    crop_boxes,
+    draw_detections,
+    draw_skeleton,
+    residual_class,
+    tile_affine,
+    to_tile,
+    worst_first,
+)
 from core.camera import Rig
 from core.correction import CorrectedHand
 from core.draw import draw_hand
 from core.reprojection import median_per_view
-from core.skeleton import FINGER_COLORS, FINGERS, KEYPOINT_NAMES, keypoint_colors
+from core.skeleton import KEYPOINT_NAMES
 from db.store import CandidateInfo, StoredTriangulations
 
 TILE = 144
@@ -32,98 +43,7 @@ INLIER_RGB = (40, 200, 70)
 OUTLIER_RGB = (90, 90, 90)
 BACKGROUND = (32, 32, 32)
 ZOOM_MIN, ZOOM_MAX = 480, 960  # side (px) of an enlarged view: its crop at native resolution, within these bounds
-# A view's residual against the round's inlier threshold σ: within σ, within 2σ, beyond; no residual.
-RESIDUAL_CSS = {"ok": "#28c846", "warn": "#f0a020", "bad": "#ff4d4d", "none": "#555"}
 
-
-_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-            8: cv2.IMREAD_REDUCED_COLOR_8}
-
-
-def read_rgb(path: str | None, reduce: int = 1) -> np.ndarray | None:
-    """RGB uint8 image, optionally decoded at 1/reduce scale (JPEG DCT scaling: much faster for HD images)."""
-    if not path:
-        return None
-    im = cv2.imread(path, _REDUCED[int(reduce)])
-    return None if im is None else cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
-
-
-def reduce_factor(side: float, tile: int) -> int:
-    """The largest decode reduction (1, 2, 4, 8) that keeps a crop of `side` pixels at least `tile` pixels wide."""
-    f = 1
-    while f < 8 and side / (2 * f) >= tile:
-        f *= 2
-    return f
-
-
-class ImageCache:
-    """Decoded RGB images by path, least recently used dropped past `max_bytes`. Thread safe."""
-
-    def __init__(self, max_bytes: int = 512 << 20):
-        self.max_bytes = int(max_bytes)
-        self._d: OrderedDict[str, np.ndarray] = OrderedDict()
-        self._bytes = 0
-        self._lock = threading.Lock()
-        self.hits = self.misses = 0
-
-    def get(self, path: str | None, reduce: int = 1) -> np.ndarray | None:
-        if not path:
-            return None
-        key = path if reduce == 1 else f"{path}|{reduce}"
-        with self._lock:
-            im = self._d.get(key)
-            if im is not None:
-                self._d.move_to_end(key)
-                self.hits += 1
-                return im
-        self.misses += 1
-        im = read_rgb(path, reduce)
-        if im is None:
-            return None
-        with self._lock:
-            if key not in self._d:
-                self._d[key] = im
-                self._bytes += im.nbytes
-                while self._bytes > self.max_bytes and len(self._d) > 1:
-                    _, old = self._d.popitem(last=False)
-                    self._bytes -= old.nbytes
-        return im
-
-
-def crop_boxes(proj: np.ndarray, sizes: np.ndarray, scale: float = 1.5, min_side: float = 32.0) -> np.ndarray:
-    """Square crop boxes (V, 3) cx, cy, side around each view's projected hand (V, 21, 2); NaN where none."""
-    ok = np.all(np.isfinite(proj), axis=-1)
-    out = np.full((len(proj), 3), np.nan)
-    for v in range(len(proj)):
-        p = proj[v][ok[v]]
-        if len(p) == 0:
-            continue
-        lo, hi = p.min(0), p.max(0)
-        side = max(float((hi - lo).max()) * scale, min_side)
-        c = (lo + hi) / 2
-        # a hand projecting far outside the image (behind the camera's edge) is not worth a tile
-        w, h = sizes[v]
-        if c[0] + side / 2 < 0 or c[1] + side / 2 < 0 or c[0] - side / 2 > w or c[1] - side / 2 > h:
-            continue
-        out[v] = (c[0], c[1], side)
-    return out
-
-
-def tile_affine(box: np.ndarray, size: int) -> np.ndarray:
-    """(2, 3) image → tile pixel map (pixel-centre convention) of a square box cx, cy, side."""
-    cx, cy, side = (float(x) for x in box)
-    s = size / side
-    x0, y0 = cx - side / 2, cy - side / 2
-    return np.array([[s, 0.0, (0.5 - x0) * s - 0.5], [0.0, s, (0.5 - y0) * s - 0.5]])
-
-
-def to_tile(points: np.ndarray, M: np.ndarray) -> np.ndarray:
-    return points @ M[:, :2].T + M[:, 2]
-
-
-def from_tile(points: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """The inverse of to_tile for an axis-aligned map (tile_affine's): tile pixels → image pixels."""
-    return (np.asarray(points, np.float64) - M[:, 2]) / np.diag(M[:, :2])
 
 
 def zoom_side(fr: FrameData, v: int) -> int:
@@ -134,9 +54,6 @@ def zoom_side(fr: FrameData, v: int) -> int:
 def zoom_affine(fr: FrameData, v: int) -> np.ndarray:
     """(2, 3) image → enlarged-view pixel map of view v."""
     return tile_affine(fr.boxes[v], zoom_side(fr, v))
-
-
-_KCOLS = [tuple(int(c) for c in col) for col in keypoint_colors()]
 
 
 ZOOM_LABEL = "Enlarged view"  # the Verify text field a click on a tile writes the view's index into
@@ -156,57 +73,6 @@ def _set_field_js(value_js: str, label: str = ZOOM_LABEL) -> str:
 _ZOOM_ONCLICK = ("(function(ev){const t=ev.target.closest('[data-view]');if(!t)return;"
                  + _set_field_js("t.dataset.view") + "})(event)")
 _UNZOOM_ONCLICK = "(function(){" + _set_field_js("''") + "})()"
-
-
-def residual_class(residual: np.ndarray, sigma: float) -> list[str]:
-    """Per view (V,) residuals (px) → 'ok' (≤ σ), 'warn' (≤ 2σ), 'bad' (> 2σ) or 'none' (no residual)."""
-    r = np.asarray(residual, np.float64)
-    with np.errstate(invalid="ignore"):
-        cls = np.where(r <= sigma, "ok", np.where(r <= 2 * sigma, "warn", "bad"))
-    return [str(c) for c in np.where(np.isfinite(r), cls, "none")]
-
-
-def draw_skeleton(image: np.ndarray, points: np.ndarray, thickness: int = 1, radius: int = 2,
-                  outline: bool = False) -> np.ndarray:
-    """A lighter core.draw.draw_hand for small tiles: one anti-aliased polyline per finger, filled joints
-    (≈4× faster, same colours); `outline` rings each joint in black (markers readable on any background).
-    NaN joints are skipped (and break their finger's line)."""
-    pts = np.asarray(points, dtype=np.float64)
-    ok = np.all(np.isfinite(pts), axis=-1) & (np.abs(np.nan_to_num(pts)).max(axis=-1) < 1e5)
-    ip = np.zeros(pts.shape, np.int32)
-    ip[ok] = np.round(pts[ok] * 16).astype(np.int32)
-    for f, chain in enumerate(FINGERS):
-        idx = [0, *chain]
-        run: list[int] = []
-        for k in idx + [-1]:
-            if k >= 0 and ok[k]:
-                run.append(k)
-                continue
-            if len(run) > 1:
-                cv2.polylines(image, [ip[run]], False, FINGER_COLORS[f], thickness, cv2.LINE_AA, 4)
-            run = []
-    for k in np.flatnonzero(ok):
-        c = (int(ip[k, 0]), int(ip[k, 1]))
-        if outline:
-            cv2.circle(image, c, (radius + 1) << 4, (0, 0, 0), -1, cv2.LINE_AA, 4)
-        cv2.circle(image, c, radius << 4, _KCOLS[k], -1, cv2.LINE_AA if outline else cv2.LINE_8, 4)
-    return image
-
-
-def draw_detections(image: np.ndarray, points: np.ndarray, size: int = 5) -> np.ndarray:
-    """Raw detections (21, 2) in image pixels as crosses in the keypoint colours, outlined in black."""
-    for k in np.flatnonzero(np.all(np.isfinite(points), axis=1)):
-        x, y = (int(round(c)) for c in points[k])
-        cv2.drawMarker(image, (x, y), (0, 0, 0), cv2.MARKER_TILTED_CROSS, size + 1, max(2, size // 2))
-        cv2.drawMarker(image, (x, y), _KCOLS[k], cv2.MARKER_TILTED_CROSS, size, max(1, size // 4))
-    return image
-
-
-def encode_jpeg(rgb: np.ndarray, quality: int = 80) -> bytes:
-    ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:  # pragma: no cover
-        raise RuntimeError("JPEG encoding failed")
-    return buf.tobytes()
 
 
 @dataclass
@@ -513,15 +379,6 @@ def _correction_onclick() -> str:
 
 _CORRECTION_ONCLICK = _correction_onclick()
 _SHOW_ONLOAD = "this.scrollIntoView({block:'nearest'})"  # an enlarged view opened from a tile low in the grid
-
-
-def worst_first(residual: np.ndarray, shown: list[bool]) -> list[int]:
-    """View order of the grid: views with a tile by residual, largest first (where the hand is most likely wrong),
-    then views with a tile and no residual, then views without a tile; ties in view order."""
-    r = np.asarray(residual, np.float64)
-    key = [(0 if s and np.isfinite(x) else 1 if s else 2, -x if np.isfinite(x) else 0.0, v)
-           for v, (x, s) in enumerate(zip(r, shown, strict=True))]
-    return [k[2] for k in sorted(key)]
 
 
 def zoom_html(fr: FrameData, v: int, jpeg: bytes | None, joint: int | None = None) -> str:

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.ui.frames import FrameData, FrameRenderer, ImageCache, LoadedCapture, load_capture, load_frame
+from app.ui.frames import FrameData, FrameRenderer, LoadedCapture, load_capture, load_frame
+from app.ui.images import ImageCache
 from app.ui.retrain import JobRunner
 from db.store import LEASE_SECONDS
 

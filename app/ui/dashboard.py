@@ -46,28 +46,37 @@ def camera_residuals(store, round_id: int, capture_id: int) -> dict[str, Any]:
             "flagged": [names[v] for v in calib], "detector": [names[v] for v in high if v not in calib]}
 
 
+def round_residuals(store, model_id: int | None, capture_id: int, rig, tris
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The round model's detections against the triangulated hands `tris` reprojected: signed residuals
+    (n, V, 21, 2) px (NaN where a view has no detection row), their confidences (n, V, 21), and the crop sides (px) of
+    every detection of those hands on the capture. One read of the detections per hand."""
+    V, P = len(rig), tris.tri.points3d.shape[1]
+    parts, confs, widths = [], [], []
+    for hand in (np.unique(tris.hands) if model_id is not None and len(tris) else []):
+        det = store.get_detections(capture_id, int(model_id), hand=int(hand))
+        b = det.boxes[det.found]
+        widths.append((b[:, 2] - b[:, 0])[np.isfinite(b[:, 0])])
+        row = {int(f): i for i, f in enumerate(det.frame_ids)}
+        sel = np.flatnonzero((tris.hands == hand) & np.isin(tris.frame_ids, det.frame_ids))
+        if not len(sel):
+            continue
+        rows = [row[int(f)] for f in tris.frame_ids[sel]]
+        obs = np.where(det.found[rows][..., None, None], det.keypoints[rows].astype(np.float64), np.nan)
+        parts.append(obs - rig.project(tris.tri.points3d[sel]))
+        confs.append(det.confidence[rows])
+    if not parts:
+        return np.zeros((0, V, P, 2)), np.zeros((0, V, P)), np.concatenate(widths) if widths else np.zeros(0)
+    return np.concatenate(parts), np.concatenate(confs), np.concatenate(widths)
+
+
 def signed_consistency(store, round_id: int, capture_id: int, tris) -> tuple[np.ndarray, np.ndarray]:
     """(V,) |mean residual vector| / mean residual length of each camera (detection − reprojection over the
     triangulated joints of the round's frames), and (V,) whether there is enough of it (MIN_EVIDENCE joints in
     MIN_FRAMES frames)."""
-    rig = store.rig(capture_id)
-    V = len(rig)
     rnd = store.get_round(id=round_id)
-    model = rnd.model_in_id if rnd is not None else None
-    d_all = np.zeros((0, V, tris.tri.points3d.shape[1], 2))
-    if model is not None:
-        parts = []
-        for hand in np.unique(tris.hands):
-            det = store.get_detections(capture_id, int(model), hand=int(hand))
-            row = {int(f): i for i, f in enumerate(det.frame_ids)}
-            sel = np.flatnonzero((tris.hands == hand) & np.isin(tris.frame_ids, det.frame_ids))
-            if not len(sel):
-                continue
-            obs = det.keypoints[[row[int(f)] for f in tris.frame_ids[sel]]].astype(np.float64)  # (n, V, 21, 2)
-            obs = np.where(det.found[[row[int(f)] for f in tris.frame_ids[sel]]][..., None, None], obs, np.nan)
-            parts.append(obs - rig.project(tris.tri.points3d[sel]))
-        if parts:
-            d_all = np.concatenate(parts)
+    d_all, _, _ = round_residuals(store, rnd.model_in_id if rnd is not None else None, capture_id,
+                                  store.rig(capture_id), tris)
     ok = np.isfinite(d_all).all(axis=-1)  # (n, V, 21)
     n = ok.sum(axis=(0, 2))
     frames = ok.any(axis=2).sum(axis=0)
@@ -209,23 +218,11 @@ def measured_detector(store, rnd, capture_id: int, rig, sigma: float) -> tuple[f
     if rnd.model_in_id is None:
         return None, None
     tris = store.get_triangulations(rnd.id, capture_id=capture_id)
-    hits = total = 0
-    widths: list[np.ndarray] = []
-    for hand in np.unique(tris.hands) if len(tris) else []:
-        det = store.get_detections(capture_id, int(rnd.model_in_id), hand=int(hand))
-        b = det.boxes[det.found]
-        widths.append((b[:, 2] - b[:, 0])[np.isfinite(b[:, 0])])
-        row = {int(f): i for i, f in enumerate(det.frame_ids)}
-        sel = np.flatnonzero((tris.hands == hand) & np.isin(tris.frame_ids, det.frame_ids))
-        if not len(sel):
-            continue
-        rows = [row[int(f)] for f in tris.frame_ids[sel]]
-        proj = rig.project(tris.tri.points3d[sel])  # (n, V, 21, 2)
-        seen = (det.confidence[rows] > 0) & det.found[rows][..., None] & np.isfinite(proj).all(axis=-1)
-        e = np.linalg.norm(det.keypoints[rows].astype(np.float64) - proj, axis=-1)
-        hits += int((seen & (e <= sigma)).sum())
-        total += int(seen.sum())
-    w = np.concatenate(widths) if widths else np.zeros(0)
+    d, conf, w = round_residuals(store, rnd.model_in_id, capture_id, rig, tris)
+    seen = np.isfinite(d).all(axis=-1) & (conf > 0)
+    with np.errstate(invalid="ignore"):
+        hits = int((seen & (np.linalg.norm(d, axis=-1) <= sigma)).sum())
+    total = int(seen.sum())
     return (hits / total if total else None), (float(np.median(w)) if len(w) else None)
 
 

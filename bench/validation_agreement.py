@@ -9,7 +9,7 @@ setting runs one round on a fresh store — `round start` (demo parameters W 2, 
 
 - `plain`: the loop as it is;
 - `few`: at most 120 training labels (`max_samples`);
-- `shifted`: every bootstrap label moved 12 px (a broken relabelling);
+- `shifted`: every bootstrap label moved 12 px (a broken relabelling); `nudged` (not run unless named): 6 px;
 - `wrecked`: a learning rate of 0.03 (fine-tuning that destroys the network).
 
 The round's own verdict (validation: held-out frames and T0, by view class, bootstrap interval over frames) is set
@@ -47,7 +47,8 @@ from db.store import Store  # noqa: E402
 
 RIGS = {"dome31": {"rig": "dome31", "frames": 60, "n_best": 40},
         "ring12": {"rig": "dome31", "views": 12, "frames": 30, "n_best": 15}}
-SETTINGS = ("plain", "few", "shifted", "wrecked")
+SETTINGS = ("plain", "few", "shifted", "wrecked")  # and "nudged"
+SHIFT_PX = {"shifted": 12.0, "nudged": 6.0}
 
 
 def log(msg: str) -> None:
@@ -111,12 +112,12 @@ def one_round(work: Path, rig: str, seed: int, setting: str, epochs: int) -> dic
         kw["max_samples"] = 120
     elif setting == "wrecked":
         cfg = TrainConfig(**{**cfg.__dict__, "lr": 0.03})
-    elif setting == "shifted":
+    elif setting in SHIFT_PX:
         def shifted(labels, occluded_weight=1.0):
             out = real_samples(labels, occluded_weight)
             for s in out:
                 if s.meta.get("source") == "bootstrap":
-                    s.keypoints = s.keypoints + 12.0
+                    s.keypoints = s.keypoints + SHIFT_PX[setting]
             return out
 
         loop_finish.samples_from_labels = shifted
@@ -139,6 +140,7 @@ def one_round(work: Path, rig: str, seed: int, setting: str, epochs: int) -> dic
             "truth_groups": {g: {"before": v["before"][val["metric"]], "after": v["after"][val["metric"]],
                                  "interval": v["interval_95"], "verdict": v["verdict"]}
                              for g, v in truth["groups"].items()},
+            "validation_offset": val.get("offset"), "truth_offset": truth.get("offset"),
             "truth_worst_difference": min(diffs.values()) if diffs else None,
             "held_out": val["held_out"]}
 
@@ -164,15 +166,18 @@ def main() -> int:
                 log(f"  validation {r['validation']}, truth {r['truth']}")
     metric = rows[0]["metric"].upper() if rows else ""
     print(f"| rig | seed | setting | held-out frames / T0 | validation: easy, side, T0 ({metric} before → after) | "
-          "verdict | truth: easy, side | verdict | truth at PCK@0.1 |")
-    print("|--|--|--|--|--|--|--|--|--|")
+          "offset growth, lower bound | verdict | truth: easy, side | offset growth, lower bound | verdict | "
+          "truth at PCK@0.1 |")
+    print("|--|--|--|--|--|--|--|--|--|--|--|")
     for r in rows:
         def cell(groups):
             return ", ".join(f"{g} {v['before']:.3f} → {v['after']:.3f}" for g, v in groups.items()
                              if g != "all" and v["before"] is not None and v["after"] is not None)
+        def off(o):
+            return "–" if not o or o.get("growth") is None else f"{o['growth']:+.3f}, {o['interval_95'][0]:+.3f}"
         print(f"| {r['rig']} | {r['seed']} | {r['setting']} | {r['held_out']['frames']} / {r['held_out']['t0_images']}"
-              f" | {cell(r['validation_groups'])} | {r['validation']} | {cell(r['truth_groups'])} | {r['truth']} | "
-              f"{r['truth_pck@0.1']} |")
+              f" | {cell(r['validation_groups'])} | {off(r['validation_offset'])} | {r['validation']} | "
+              f"{cell(r['truth_groups'])} | {off(r['truth_offset'])} | {r['truth']} | {r['truth_pck@0.1']} |")
     agree = [r["validation"] == r["truth"] for r in rows]
     agree01 = [r["validation"] == r["truth_pck@0.1"] for r in rows]
     missed = [r for r in rows if r["validation"] in ("better", "same", "too few") and r["truth_worst_difference"]

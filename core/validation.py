@@ -28,6 +28,13 @@ MIN_CLUSTERS = 6  # nor one from fewer frames: the bootstrap over frames needs s
 # Chosen on the 16 rounds of bench/validation_agreement.py seeds 1-2 (agreement with the truth 12 → 15 of 16) and
 # checked on seeds 3-4 (docs/bootstrap.md).
 MARGIN = 0.01
+# A systematic offset: d_{i+1}'s mean residual vector against the references (each view's median over its joints, in
+# hand lengths), |after| - |before|. Labels triangulated from d_i's consensus give no reason to move away from it
+# in one image direction; a broken label path (a shift, a crop or half-pixel convention) does, and under PCK@0.2's
+# tolerance. Called where the growth's whole interval lies above 1 % of the hand's length: on the 32 rounds of
+# bench/validation_agreement.py seeds 1-4 no round without a shift had a lower bound above 0.006.
+OFFSET_MARGIN = 0.01
+OFFSET_GROUPS = ("easy", "side")  # views of multiview frames; T0 images have another normaliser
 BOOTSTRAP = 1000
 
 
@@ -125,13 +132,61 @@ def _summary(pred: np.ndarray, ref: np.ndarray, norm: np.ndarray) -> dict:
             "median_px_error": float(np.nanmedian(px)) if np.isfinite(px).any() else None}
 
 
+def _resample_counts(rng: np.random.Generator, n_clusters: int, n_boot: int) -> np.ndarray:
+    """(B, C): how often each of C clusters is drawn in each of B resamples with replacement."""
+    pick = rng.integers(0, n_clusters, (n_boot, n_clusters))
+    counts = np.zeros((n_boot, n_clusters))
+    np.add.at(counts, (np.arange(n_boot)[:, None], pick), 1.0)
+    return counts
+
+
+def _view_offsets(pred: np.ndarray, ref: np.ndarray, norm: np.ndarray) -> np.ndarray:
+    """(N, 2): each example's median residual vector `pred - ref` over its scored joints, in normaliser units;
+    NaN where nothing is scored or predicted."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        e = (pred - ref) / norm[:, None, None]
+    e = np.where(np.isfinite(e).all(-1, keepdims=True), e, np.nan)
+    out = np.full((len(e), 2), np.nan)
+    ok = np.isfinite(e).all(-1).any(-1)
+    out[ok] = np.nanmedian(e[ok], axis=1)
+    return out
+
+
+def offset_growth(data: HeldOut, rng: np.random.Generator, n_boot: int = BOOTSTRAP,
+                  min_examples: int = MIN_EXAMPLES, min_clusters: int = MIN_CLUSTERS,
+                  margin: float = OFFSET_MARGIN) -> dict:
+    """Each model's systematic offset from the references on the multiview views (`OFFSET_GROUPS`): the length of
+    the mean of the views' median residual vectors, in hand lengths; the growth |after| - |before| with its 95 %
+    bootstrap interval over the frames, and the verdict `worse` where the interval lies wholly above `margin`
+    (else `same`; `too few` as compare)."""
+    m = np.isin(data.group, OFFSET_GROUPS)
+    ob = _view_offsets(data.before[m], data.reference[m], data.norm[m])
+    oa = _view_offsets(data.after[m], data.reference[m], data.norm[m])
+    ok = np.isfinite(ob).all(1) & np.isfinite(oa).all(1)  # views both models predicted
+    ob, oa = ob[ok], oa[ok]
+    cl = np.unique(data.cluster[m][ok], return_inverse=True)[1]
+    C = int(cl.max()) + 1 if len(cl) else 0
+    out = {"examples": int(ok.sum()), "frames": C, "margin": margin}
+    if len(ob) < min_examples or C < min_clusters:
+        return {**out, "before": None, "after": None, "growth": None, "interval_95": [None, None],
+                "verdict": "too few"}
+    w = _resample_counts(rng, C, n_boot)[:, cl]  # (B, N): each view's weight in each resample
+    size = w.sum(1, keepdims=True)
+    grow = np.linalg.norm(w @ oa / size, axis=1) - np.linalg.norm(w @ ob / size, axis=1)
+    lo, hi = np.percentile(grow, [2.5, 97.5])
+    before, after = float(np.linalg.norm(ob.mean(0))), float(np.linalg.norm(oa.mean(0)))
+    return {**out, "before": before, "after": after, "growth": after - before, "interval_95": [float(lo), float(hi)],
+            "verdict": "worse" if lo > margin else "same"}
+
+
 def compare(data: HeldOut, seed: int = 0, n_boot: int = BOOTSTRAP, metric: str = METRIC,
             min_examples: int = MIN_EXAMPLES, min_clusters: int = MIN_CLUSTERS, margin: float = MARGIN) -> dict:
     """d_i against d_{i+1} on held-out examples, by group and in all: PCK@0.1 / @0.2, median px and counts for
     each model; the difference in `metric` with its 95 % bootstrap interval over the clusters; each group's verdict
     (`better` / `worse` where the interval lies wholly above `margin` / below `-margin`, else `same`; `too few` under
-    `min_examples` examples or `min_clusters` clusters), and the round's: `worse` where any judged group is
-    worse, else `better` where any is better, else `same` (`too few` where none could be judged)."""
+    `min_examples` examples or `min_clusters` clusters); the systematic offset (`offset_growth`), and the round's:
+    `worse` where any judged group is worse or the offset grew, else `better` where any group is better, else
+    `same` (`too few` where none could be judged)."""
     k = 1 if metric == "pck@0.1" else 2
     groups: dict[str, dict] = {}
     rng = np.random.default_rng(seed)
@@ -146,9 +201,7 @@ def compare(data: HeldOut, seed: int = 0, n_boot: int = BOOTSTRAP, metric: str =
         tot = np.bincount(cl, sb[0], C)
         hb, ha = np.bincount(cl, sb[k], C), np.bincount(cl, sa[k], C)
         if C and tot.sum():
-            pick = rng.integers(0, C, (n_boot, C))
-            counts = np.zeros((n_boot, C))  # (B, C): how often each cluster is drawn in each resample
-            np.add.at(counts, (np.arange(n_boot)[:, None], pick), 1.0)
+            counts = _resample_counts(rng, C, n_boot)
             denom = counts @ tot
             with np.errstate(invalid="ignore", divide="ignore"):
                 diffs = (counts @ ha - counts @ hb) / denom
@@ -163,7 +216,9 @@ def compare(data: HeldOut, seed: int = 0, n_boot: int = BOOTSTRAP, metric: str =
         out.update({"difference": float(diff), "interval_95": [float(lo), float(hi)], "verdict": verdict,
                     "frames_or_images": int(C)})
         groups[g] = out
+    offset = offset_growth(data, rng, n_boot, min_examples, min_clusters)
     judged = [v["verdict"] for g, v in groups.items() if g != "all" and v["verdict"] != "too few"]
-    verdict = ("too few" if not judged else "worse" if "worse" in judged else "better" if "better" in judged
-               else "same")
-    return {"metric": metric, "bootstrap": n_boot, "margin": margin, "groups": groups, "verdict": verdict}
+    verdict = ("worse" if offset["verdict"] == "worse" else "too few" if not judged else "worse" if "worse" in judged
+               else "better" if "better" in judged else "same")
+    return {"metric": metric, "bootstrap": n_boot, "margin": margin, "groups": groups, "offset": offset,
+            "verdict": verdict}

@@ -46,6 +46,21 @@ def test_compare_calls_worse_better_and_same_with_a_bootstrap_interval():
     assert compare(HeldOut.concat([]))["verdict"] == "too few"
 
 
+def test_a_systematic_offset_under_the_tolerance_is_called_worse():
+    """d_{i+1} more precise but moved 0.07 hand lengths one way: PCK@0.2 calls it better, the offset check worse."""
+    rng = np.random.default_rng(1)
+    moved = compare(_examples(rng, shift_after=0.05, noise_after=0.04))
+    assert moved["groups"]["side"]["verdict"] == "better" and moved["groups"]["easy"]["verdict"] == "better"
+    off = moved["offset"]
+    assert off["verdict"] == "worse" and off["interval_95"][0] > 0.05 and off["after"] > 0.06 > 0.02 > off["before"]
+    assert moved["verdict"] == "worse"
+    unmoved = compare(_examples(rng, noise_after=0.04))  # as precise, no offset: better
+    assert unmoved["offset"]["verdict"] == "same" and unmoved["verdict"] == "better"
+    t0 = _examples(rng, shift_after=0.05, noise_after=0.04)
+    t0 = HeldOut(t0.before, t0.after, t0.reference, t0.norm, np.full(len(t0.norm), "t0"), t0.cluster)
+    assert compare(t0)["offset"]["verdict"] == "too few"  # T0 images are not views: not in the offset
+
+
 def test_holdout_takes_whole_keys_and_leaves_enough_to_train():
     keys = np.repeat(np.arange(20), 5)
     h = holdout(keys, 0.15, seed=1, min_keep=3)

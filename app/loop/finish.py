@@ -282,6 +282,11 @@ def validation_line(report: dict) -> str:
         lo, hi = v["interval_95"]
         parts.append(f"{g} {b:.3f} -> {a:.3f} ({v['before']['examples']} views, difference 95 % in "
                      f"[{lo:+.3f}, {hi:+.3f}]: {v['verdict']})")
+    off = report.get("offset") or {}
+    if off.get("growth") is not None:
+        lo, hi = off["interval_95"]
+        parts.append(f"systematic offset {off['before']:.3f} -> {off['after']:.3f} hand lengths (growth 95 % in "
+                     f"[{lo:+.3f}, {hi:+.3f}]: {off['verdict']})")
     held = report.get("held_out", {})
     what = (f"{report.get('model')} against {report.get('compared_with')} on held-out labels "
             f"({held.get('frames', 0)} frames, {held.get('t0_images', 0)} T0 images), {report['metric']}: "

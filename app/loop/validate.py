@@ -119,5 +119,8 @@ def validation_summary(metrics: dict) -> str | None:
         b, a = (r.get("before") or {}).get(key), (r.get("after") or {}).get(key)
         if g != "all" and b is not None and a is not None:
             parts.append(f"{g} {b:.3f} → {a:.3f}")
+    off = v.get("offset") or {}
+    if off.get("verdict") == "worse":  # what made a round worse that PCK does not show
+        parts.append(f"systematic offset {off['before']:.3f} → {off['after']:.3f} hand lengths")
     kept = " (not taken: the next round starts from the previous model)" if v.get("rejected") else ""
     return f"{v.get('verdict', '?')}{kept}, {key.upper()}: " + (", ".join(parts) or "nothing held out")

@@ -27,8 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from core.calib.charuco import BoardSpec, detect_sources, open_sources  # noqa: E402
 from core.calib.evaluate import noise_floor, rig_errors  # noqa: E402
 from core.calib.pipeline import calibrate  # noqa: E402
-from core.calibration import read_panoptic  # noqa: E402
 from core.camera import Camera, Rig, rodrigues_to_matrix  # noqa: E402
+from core.formats.calibration import read_panoptic  # noqa: E402
 from core.synth.board import read_board_truth, write_board_capture  # noqa: E402
 
 RIGS = {"ring5": ("ring8", 5), "dome10": ("dome10", None), "dome31": ("dome31", None)}

@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 import app.loop.detect as loop_detect  # noqa: E402
 import app.loop.start as loop_start  # noqa: E402
 from app.loop.detectors import load_detector, resolve_model  # noqa: E402
-from app.loop.finish import _labelled_frames, finish_round  # noqa: E402
+from app.loop.finish import finish_round, labelled_frames  # noqa: E402
 from app.loop.review import auto_review  # noqa: E402
 from app.loop.shadow import eval_rows, evaluate_on_captures, stored_pck  # noqa: E402
 from app.loop.start import start_round  # noqa: E402
@@ -149,7 +149,7 @@ def run(work: Path, cap: Path, t0: Path, model: str, path: str, finish: bool, ep
             train_s = time.perf_counter() - t1
             d1 = store.get_model(int(rnd.model_out_id))
             labels = store.training_labels(rounds=[rnd.index], manual=True)
-            used = _labelled_frames(store, labels.image_ids, [cid])
+            used = labelled_frames(store, labels.image_ids, [cid])
             set_path(d1, path)
             t2 = time.perf_counter()
             before = evaluate_on_captures(store, d0, [cid], exclude_frames=used)

@@ -34,8 +34,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.ui.frames import FrameRenderer, ImageCache, naive_render  # noqa: E402
-from app.ui.sample import build_review_store, make_capture  # noqa: E402
 from app.ui.state import App  # noqa: E402
+from tests.sample_store import build_review_store, make_capture  # noqa: E402
 
 
 def med(xs):

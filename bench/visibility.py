@@ -40,7 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.calibration import read_panoptic  # noqa: E402
+from core.formats.calibration import read_panoptic  # noqa: E402
 from core.params import BootstrapParams  # noqa: E402
 from core.synth.capture import write_capture  # noqa: E402
 from core.triangulate import triangulate  # noqa: E402

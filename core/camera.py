@@ -172,13 +172,6 @@ class Camera:
         """Inverse of `undistort_pixels`."""
         return self._via_rig("distort_pixels", pixels, 2)
 
-    def pixel_to_ray(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(origin (3,), unit directions (..., 3)) in world coordinates for distorted pixels (..., 2)."""
-        rig = Rig([self])
-        arr = np.asarray(pixels, dtype=np.float64)
-        dirs = rig.normalized_to_rays(rig.normalized_undistorted(arr.reshape(1, -1, 2)))
-        return self.center, dirs.reshape(arr.shape[:-1] + (3,))
-
     def scaled(self, factor: float) -> Camera:
         """The same camera with images resized by `factor` (pixel-centre convention)."""
         K = self.K.copy()
@@ -296,10 +289,6 @@ class Rig(Sequence[Camera]):
             return pixels.copy()
         xy = distort_normalized(self._pixels_to_normalized(pixels), self.dist[:, None, :])
         return self._normalized_to_pixels(xy)
-
-    def pixel_to_ray(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rays for distorted pixels (..., V, P, 2): origins (V, 3) and unit world directions (..., V, P, 3)."""
-        return self.centers.copy(), self.normalized_to_rays(self.normalized_undistorted(pixels))
 
     def in_image(self, pixels: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """(..., V, P) bool: pixels inside each view's image (finite and within its width and height)."""

@@ -23,10 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from core.calibration import CalibrationError, read_panoptic
 from core.camera import Rig
+from core.formats.calibration import CalibrationError, read_panoptic
 from core.formats.images import ImageFileError, probe_image_bytes, read_image_file
 from core.formats.json_file import read_json
+from core.progress import Progress
 from db.models import P
 from db.store import Store
 
@@ -89,10 +90,6 @@ def image_inside(source: Path, where: str, name: Any, *, absolute_ok: bool = Fal
 
 
 # -- reading ----------------------------------------------------------------------------------------------
-def _load_json(path: Path) -> Any:
-    return read_json(path, CaptureImportError)
-
-
 def _whole_number(path: Path, where: str, value: Any) -> int:
     """An id field as an int (7, 7.0 or "7"), or CaptureImportError naming the file and the field."""
     if isinstance(value, bool) or not isinstance(value, (int, float, str)):
@@ -129,7 +126,7 @@ def _floats(path: Path, where: str, value: Any, n: int) -> np.ndarray:
 
 def read_hand_file(path: Path) -> list[dict[str, Any]]:
     """[{person, hand, points (21, 3), score (21,), reproj_error (21,), extra}] of one handRecon3D file."""
-    data = _load_json(path)
+    data = read_json(path, CaptureImportError)
     people = data.get("people") if isinstance(data, dict) else None
     if not isinstance(people, list):
         raise CaptureImportError(f"{path}: no 'people' list at the top level")
@@ -157,7 +154,7 @@ def read_hand_file(path: Path) -> list[dict[str, Any]]:
 
 def read_body_file(path: Path) -> list[tuple[int, np.ndarray]]:
     """[(body id, joints (19, 4))] of one body3DScene file."""
-    data = _load_json(path)
+    data = read_json(path, CaptureImportError)
     bodies = data.get("bodies") if isinstance(data, dict) else None
     if not isinstance(bodies, list):
         raise CaptureImportError(f"{path}: no 'bodies' list at the top level")
@@ -206,13 +203,13 @@ def _requested_frames(root: Path, found: set[int], frames, warning: Callable[[st
 
 
 def import_panoptic(store: Store, directory: str | Path, *, frames: range | None = None,
-                    progress: Callable[[int, int], None] | None = None,
+                    progress: Progress | None = None,
                     warn: Callable[[str], None] | None = None) -> ImportReport:
     """Import (or re-import) a capture directory into `store`; returns what is now stored for it.
 
-    frames: only these frame numbers (default all found). progress(done, total) is called while images are
-    checked. Raises CaptureImportError / CalibrationError (both ValueError) naming the bad file; nothing is written
-    then."""
+    frames: only these frame numbers (default all found). progress("check images", done, total) is called while
+    images are checked. Raises CaptureImportError / CalibrationError (both ValueError) naming the bad file;
+    nothing is written then."""
     root = Path(directory).expanduser().resolve()
     if not root.is_dir():
         raise CaptureImportError(f"{root}: not a directory")
@@ -253,7 +250,7 @@ def import_panoptic(store: Store, directory: str | Path, *, frames: range | None
     kind = "synthetic" if gt_dir.is_dir() else "panoptic"
     meta: dict[str, Any] = {}
     if (root / "meta.json").is_file():
-        meta = _load_json(root / "meta.json")
+        meta = read_json(root / "meta.json", CaptureImportError)
         if not isinstance(meta, dict):
             raise CaptureImportError(f"{root / 'meta.json'}: not a JSON object")
     gt2d = gt3d = None
@@ -286,7 +283,7 @@ def import_panoptic(store: Store, directory: str | Path, *, frames: range | None
             checked.append((n, v, str(p.relative_to(root)), status, w, h, msg))
             done += 1
             if progress and (done % 200 == 0 or done == total):
-                progress(done, total)
+                progress("check images", done, total)
     bad = [c for c in checked if c[3] != "ok"]
     if bad:
         warning(f"{len(bad)} of {len(checked)} images are not usable (first: {bad[0][2]}: {bad[0][6]})")

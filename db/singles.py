@@ -16,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from core.formats.json_file import read_json
 from core.skeleton import HANDS
 from db.models import P
-from db.panoptic import CaptureImportError, _load_json, image_inside, probe_image
+from db.panoptic import CaptureImportError, image_inside, probe_image
 from db.store import Store
 
 
@@ -28,7 +29,7 @@ def import_singles(store: Store, directory: str | Path, *, created_by: str = "im
     path = root / "labels.json"
     if not path.is_file():
         raise CaptureImportError(f"{path}: file not found")
-    data = _load_json(path)
+    data = read_json(path, CaptureImportError)
     items = data.get("items") if isinstance(data, dict) else None
     if not isinstance(items, list):
         raise CaptureImportError(f"{path}: no 'items' list at the top level")

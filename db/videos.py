@@ -3,7 +3,7 @@
     import_videos(store, "calib.toml", ["cam0.mp4", "cam1.mp4", ...], out_dir="captures/session1",
                   frame_step=2, start=0, end=600, offsets={"cam1": 3})
 
-1. The calibration (Panoptic JSON, anipose TOML, OpenCV JSON/YAML: core.calibration.load_calibration) names the
+1. The calibration (Panoptic JSON, anipose TOML, OpenCV JSON/YAML: core.formats.calibration.load_calibration) names the
    cameras; each input's file stem (a video) or folder name (an image folder) must be one of them. Unknown inputs
    are an error listing both sets; calibration cameras without an input are left out of the capture (a warning).
 2. Every input is checked before anything is written: it opens, its frame size equals the calibration's, all
@@ -34,9 +34,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from core.calibration import load_calibration, write_panoptic
 from core.camera import Rig
+from core.formats.calibration import load_calibration, write_panoptic
 from core.formats.video import count_frames
+from core.progress import Progress
 from db.panoptic import BODY_DIR, IMAGE_DIR, CaptureImportError, ImportReport, import_panoptic
 from db.store import Store
 
@@ -136,7 +137,7 @@ def import_videos(store: Store, calib: str | Path, inputs: Sequence[str | Path],
                   name: str | None = None, frame_step: int = 1, start: int = 0, end: int | None = None,
                   offsets: dict[str, int] | None = None, quality: int = 92, unit: str | None = None,
                   allow_fps_mismatch: bool = False, bodies_dir: str | Path | None = None,
-                  progress: Callable[[int, int], None] | None = None,
+                  progress: Progress | None = None,
                   warn: Callable[[str], None] | None = None) -> ImportReport:
     """Extract, write and register a capture (see the module docstring). Returns import_panoptic's report."""
     calib = Path(calib).expanduser()
@@ -220,7 +221,7 @@ def import_videos(store: Store, calib: str | Path, inputs: Sequence[str | Path],
                     raise VideoImportError(f"camera {s.name}: cannot write {target}")
                 done += 1
                 if progress and (done % 100 == 0 or done == total):
-                    progress(done, total)
+                    progress("extract frames", done, total)
         if bodies_dir:
             bd = Path(bodies_dir)
             (tmp / BODY_DIR).mkdir()

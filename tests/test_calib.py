@@ -15,7 +15,7 @@ from core.calib.bundle import Observations, bundle_adjust, jacobian_sparsity
 from core.calib.charuco import BoardDetections, BoardSpec, detect_sources, open_sources
 from core.calib.evaluate import noise_floor, rig_errors, truth_start
 from core.calib.pipeline import CalibrationOptions, board_world, calibrate
-from core.calibration import load_calibration, read_panoptic
+from core.formats.calibration import load_calibration, read_panoptic
 from core.synth.board import read_board_truth, write_board_capture
 
 FRAMES = 60
@@ -124,11 +124,11 @@ def test_jacobian_structure_matches_finite_differences(detections, footage, trut
         rows = changed.ravel() > 0
         assert not np.any(rows & ~S[:, col].astype(bool))
     assert S.shape == (2 * len(obs), V * N_CAM + F * N_BOARD)
-    from core.calib.bundle import _project_per_observation
+    from core.calib.bundle import project_per_observation
 
     x[10:V * N_CAM:N_CAM] = -0.05  # some distortion, so every term of the model is exercised
     np.testing.assert_allclose(project(x, V, F, obs, spec.object_points()),
-                               _project_per_observation(x, V, F, obs, spec.object_points()), atol=1e-9)
+                               project_per_observation(x, V, F, obs, spec.object_points()), atol=1e-9)
 
 
 def test_cli_writes_calibration_and_report(footage, truth, tmp_path):

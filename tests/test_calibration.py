@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from core.calibration import (
+from core.formats.calibration import (
     CalibrationError,
     load_calibration,
     read_anipose,

@@ -35,7 +35,8 @@ def test_undistort_distort_round_trip(dist):
 def test_rays_pass_through_points_and_centre():
     cam = _camera()
     X = np.random.default_rng(2).normal(size=(50, 3)) * 0.2
-    origin, d = cam.pixel_to_ray(cam.project(X))
+    rig = Rig([cam])  # the rays the triangulation casts: undistorted once, then turned into the world
+    origin, d = cam.center, rig.normalized_to_rays(rig.normalized_undistorted(cam.project(X)[None]))[0]
     np.testing.assert_allclose(origin, cam.center)
     v = X - origin
     dist_to_ray = np.linalg.norm(v - np.sum(v * d, -1, keepdims=True) * d, axis=-1)

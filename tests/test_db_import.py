@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from core.calibration import write_panoptic
 from core.camera import Camera, Rig, intrinsics, look_at
+from core.formats.calibration import write_panoptic
 from db.panoptic import CaptureImportError, import_panoptic, probe_image
 from db.store import Store
 

@@ -234,7 +234,9 @@ def test_fp16_export_loads_and_matches(tmp_path):
     assert (tmp_path / "small.pt").stat().st_size < 0.6 * src.stat().st_size
     a, b = Detector.load(src), Detector.load(tmp_path / "small.pt")
     crops = np.random.default_rng(0).integers(0, 255, (2, 64, 64, 3), dtype=np.uint8)
-    np.testing.assert_allclose(a.predict_maps(crops), b.predict_maps(crops), atol=2e-2)
+    with torch.inference_mode():  # the last stage's score maps, as detect reads them
+        maps = [d.model(d.preprocess(crops))[-1].float().numpy() for d in (a, b)]
+    np.testing.assert_allclose(maps[0], maps[1], atol=2e-2)
 
 
 def test_vgg19_weights_from_a_local_file(tmp_path):

@@ -22,8 +22,8 @@ from app.loop import finish as loop_finish
 from app.loop.common import PipelineError
 from app.loop.detectors import resolve_model
 from app.loop.finish import finish_round
-from core.calibration import write_panoptic
 from core.formats import atomic
+from core.formats.calibration import write_panoptic
 from core.formats.tracks import load_tracks_npz, save_tracks_npz
 from core.synth.capture import write_singles
 from core.training import TrainConfig, load_singles, train

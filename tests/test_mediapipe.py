@@ -101,7 +101,8 @@ def test_written_back_graph_matches_the_torch_network(mediapipe_models, hand_vie
     with torch.no_grad():  # a "fine-tuned" network: every weight moved by up to 2 %
         for p in gm.net.parameters():
             p.mul_(1 + 0.02 * (torch.rand(p.shape, generator=g) - 0.5))
-    gm.round_to_storage()
+        for p in gm.net.params.values():  # rounded to what written_back stores (fp16): network and file agree
+            p.copy_(p.half().float())
     data = gm.written_back()
     assert len(data) == len(gm.template) and data != gm.template
     crops, _ = landmark_crops(hand_views)

@@ -3,7 +3,7 @@
 import numpy as np
 
 from core.segments import line_closest, segment_closest
-from core.triangulate.ransac import _midpoints
+from core.triangulate.ransac import midpoints
 
 
 def test_skew_lines_known_geometry():
@@ -58,7 +58,7 @@ def test_ray_midpoints_as_before():
     s, t = (b * e - c * d) / den, (a * e - b * d) / den
     old = np.where((ok & (s > 0) & (t > 0))[..., None], 0.5 * ((o1 + s[..., None] * d1) + (o2 + t[..., None] * d2)),
                    np.nan)
-    new = _midpoints(o1, d1, o2, d2)
+    new = midpoints(o1, d1, o2, d2)
     np.testing.assert_allclose(new, old, rtol=1e-12, atol=1e-12, equal_nan=True)
     assert np.isnan(new[:8]).all() and np.isfinite(new[8:]).all()
     np.testing.assert_allclose(new[8:], target[8:], atol=0.2)

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from core.anatomy import BONE_FRACTION_RANGE
-from core.calibration import read_panoptic
 from core.camera import Camera, Rig, intrinsics, look_at
+from core.formats.calibration import read_panoptic
 from core.skeleton import bone_lengths, bones_over_limit
 from core.synth import looks as lk
 from core.synth import scene as sc

@@ -68,7 +68,7 @@ def test_tiny_overfit(tmp_path, singles):
 def test_resume_equals_uninterrupted_run(tmp_path, singles):
     s = load_singles(singles)
     events = []
-    full = train(s, tmp_path / "full.pt", _cfg(epochs=2), progress=events.append)
+    full = train(s, tmp_path / "full.pt", _cfg(epochs=2), log=events.append)
     assert [e["kind"] for e in events].count("epoch") == 2 and events[0]["kind"] == "step"
     train(s, tmp_path / "part.pt", _cfg(epochs=1))
     resumed = train(s, tmp_path / "part.pt", _cfg(epochs=2), resume=True)
@@ -104,13 +104,13 @@ def test_early_stopping_fine_tuning_and_validation_split(tmp_path, singles):
 
 
 def test_time_limit_anneals_the_learning_rate_by_the_clock():
-    from core.training.fit import _lr_at
+    from core.training.fit import lr_at
 
     cfg = TrainConfig(lr=1.0, min_lr_ratio=0.0, warmup_steps=0, time_limit_s=100.0)
     # halfway through the steps but 90 % through the time: the clock wins
-    assert _lr_at(50, 100, cfg, time_frac=0.9) == pytest.approx(0.5 * (1 + np.cos(np.pi * 0.9)))
-    assert _lr_at(50, 100, cfg, time_frac=0.1) == pytest.approx(0.5)
-    assert _lr_at(10, 100, cfg, time_frac=1.5) == pytest.approx(0.0)
+    assert lr_at(50, 100, cfg, time_frac=0.9) == pytest.approx(0.5 * (1 + np.cos(np.pi * 0.9)))
+    assert lr_at(50, 100, cfg, time_frac=0.1) == pytest.approx(0.5)
+    assert lr_at(10, 100, cfg, time_frac=1.5) == pytest.approx(0.0)
 
 
 def test_time_limited_run_ends_with_a_small_learning_rate(tmp_path, singles):

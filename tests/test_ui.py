@@ -1,7 +1,7 @@
 """The browser UI in a real browser: Debian chromium driven by Python playwright (headless, software WebGL).
 
 One tiny synthetic capture (dome10, 12 frames, 240×180) is rendered per session; each test gets its own store with
-round 0 queued from noisy ground truth (app/ui/sample.py), so no detector is needed except for the retrain test.
+round 0 queued from noisy ground truth (tests/sample_store.py), so no detector is needed except for the retrain test.
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ if not os.path.exists(CHROMIUM):
 
 from playwright.sync_api import sync_playwright  # noqa: E402
 
-from app.ui.sample import build_review_store, make_capture  # noqa: E402
 from app.ui.server import UIServer  # noqa: E402
 from db.models import RoundStatus  # noqa: E402
+from tests.sample_store import build_review_store, make_capture  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

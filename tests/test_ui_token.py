@@ -106,7 +106,7 @@ def test_serve_cli_refuses_a_bad_tokens_file_in_one_line(tmp_path):
 # -- a real server ---------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def capture_dir(tmp_path_factory):
-    from app.ui.sample import make_capture
+    from tests.sample_store import make_capture
 
     return make_capture(tmp_path_factory.mktemp("ui_token_capture") / "cap", rig="dome10", frames=12, width=240,
                         height=180)
@@ -114,7 +114,7 @@ def capture_dir(tmp_path_factory):
 
 @pytest.fixture
 def review(tmp_path, capture_dir):
-    from app.ui.sample import build_review_store
+    from tests.sample_store import build_review_store
 
     info = build_review_store(tmp_path / "ui.db", capture_dir)
     yield info
@@ -242,7 +242,7 @@ def test_reviewer_names_come_from_the_tokens(browser, server, review):
 
 
 def test_serve_require_token_prints_the_url_to_open(tmp_path, capture_dir):
-    from app.ui.sample import build_review_store
+    from tests.sample_store import build_review_store
 
     build_review_store(tmp_path / "ui.db", capture_dir)["store"].close()
     port = free_port()

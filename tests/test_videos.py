@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from core.calibration import save_calibration
+from core.formats.calibration import save_calibration
 from db.store import Store
 from db.videos import VideoImportError, import_videos
 from tests.conftest import ring_rig

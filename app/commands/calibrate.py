@@ -12,9 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from tqdm import tqdm
-
-from app.commands.common import add_db_argument, open_store
+from app.commands.common import TqdmProgress, add_db_argument, open_store
 
 
 def register(subparsers) -> None:
@@ -69,7 +67,7 @@ def cmd_calibrate(args) -> int:
     from core.calib.charuco import BoardSpec, detect_sources, open_sources, parse_squares
     from core.calib.pipeline import CalibrationOptions, calibrate
     from core.calib.report import write_report
-    from core.calibration import save_calibration
+    from core.formats.calibration import save_calibration
 
     _check_args(args)
     spec = BoardSpec(parse_squares(args.squares), args.square_size, args.marker_size, args.dictionary)
@@ -77,8 +75,9 @@ def cmd_calibrate(args) -> int:
     capture = _find_capture(store, args.capture) if store is not None else None
     t0 = time.perf_counter()
     sources = open_sources(args.inputs)
-    progress = _progress if not args.no_progress else (lambda it, total, desc: it)
+    progress = TqdmProgress(not args.no_progress)
     det = detect_sources(sources, spec, args.max_frames, args.frame_step, progress)
+    progress.close()
     t_detect = time.perf_counter() - t0
     opts = CalibrationOptions(refine_intrinsics=not args.fix_intrinsics, fix_k3=not args.k3, world=args.world,
                               world_frame=args.world_frame, drop_disconnected=args.drop_disconnected)
@@ -97,10 +96,6 @@ def cmd_calibrate(args) -> int:
     print(f"wrote {out} ({len(result.rig)} cameras, RMS {rep['rms_px']:.3f} px over {rep['observations']} corners, "
           f"{rep['outliers']} outliers) and {report_dir}/ in {time.perf_counter() - t0:.1f} s")
     return 0
-
-
-def _progress(it, total, desc):
-    return tqdm(it, total=total, desc=desc, unit="frame", dynamic_ncols=True, leave=False)
 
 
 def _find_capture(store, key: str):

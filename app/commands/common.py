@@ -89,8 +89,7 @@ def loop_errors(progress: TqdmProgress | None = None) -> Iterator[None]:
 
 
 class TqdmProgress:
-    """progress(stage, done, total) drawn as one tqdm bar per stage on stderr (core.progress.Progress); `iterate`
-    wraps an iterable for steps that report by iterating (rendering a capture)."""
+    """progress(stage, done, total) drawn as one tqdm bar per stage on stderr (core.progress.Progress)."""
 
     def __init__(self, enabled: bool = True, leave: bool = False):
         self.enabled = enabled
@@ -110,13 +109,6 @@ class TqdmProgress:
                                           dynamic_ncols=True)
         bar.n = done
         bar.refresh()
-
-    def iterate(self, it, total, desc):
-        if not self.enabled:
-            return it
-        from tqdm import tqdm
-
-        return tqdm(it, total=total, desc=desc, leave=self.leave, file=sys.stderr, dynamic_ncols=True)
 
     def close(self) -> None:
         for bar in self.bars.values():

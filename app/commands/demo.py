@@ -1,4 +1,5 @@
-"""`mvboot demo`: the main job on a fresh machine, idempotent (a rerun reuses what exists).
+"""`mvboot demo`: the main job on a fresh machine, idempotent (a rerun reuses what exists; steps 1-4 are
+app.loop.demo's).
 
 1. render a small synthetic capture (default dome31 — the paper's 31 HD cameras — 60 frames, 320×240, hands about
    100 px across as in Panoptic's 1080p views) into DIR/capture;
@@ -16,11 +17,6 @@ import argparse
 import sys
 import time
 from pathlib import Path
-
-from db.store import RoundStatus
-
-ROOT = Path(__file__).resolve().parents[2]
-STATIC_D0 = ROOT / "static" / "d0.pt"
 
 
 def register(subparsers) -> None:
@@ -56,103 +52,40 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_demo)
 
 
-def step(i: int, text: str, t0: float) -> None:
-    print(f"[{i}/5 {time.time() - t0:5.1f} s] {text}", flush=True)
-
-
-def run_demo(args) -> dict:
+def cmd_demo(args) -> int:
     from app.commands.common import TqdmProgress, loop_errors
-    from app.loop.detectors import resolve_model
-    from app.loop.models_home import models_dir
-    from app.loop.start import start_round
-    from core.synth.capture import write_capture, write_singles
-    from db.panoptic import import_panoptic
-    from db.singles import import_singles
-    from db.store import Store
+    from app.loop.demo import DemoOptions, run_demo
 
     t0 = time.time()
-    work = Path(args.dir).expanduser().resolve()
-    work.mkdir(parents=True, exist_ok=True)
+
+    def step(i: int, text: str) -> None:
+        print(f"[{i}/5 {time.time() - t0:5.1f} s] {text}", flush=True)
+
     w, h = (int(x) for x in str(args.resolution).lower().split("x"))
+    opts = DemoOptions(Path(args.dir), rig=args.rig, views=args.views, frames=args.frames, width=w, height=h,
+                       window=args.window, n_best=args.n_best, sigma=args.sigma,
+                       min_avg_inliers=args.min_avg_inliers, model=args.model, t0=args.t0, seed=args.seed,
+                       simulate=args.simulate, models_dir=args.models_dir)
     bars = TqdmProgress(leave=True)
-
-    cap_dir = work / "capture"
-    if (cap_dir / "meta.json").exists() and (cap_dir / "gt" / "hands2d.npz").exists():
-        step(1, f"capture: reusing {cap_dir}", t0)
-    else:
-        step(1, f"capture: rendering {args.rig} × {args.frames} frames at {w}x{h} into {cap_dir}", t0)
-        write_capture(cap_dir, rig=args.rig, frames=args.frames, seed=args.seed, width=w, height=h, views=args.views,
-                      force=True, progress=bars.iterate)
-    t0_dir = work / "t0_singles"
-    if args.t0 > 0 and not (t0_dir / "labels.json").exists():
-        write_singles(t0_dir, count=args.t0, seed=args.seed + 100, size=128, force=True, progress=bars.iterate)
-
-    step(2, f"store: {work / 'mvboot.db'}", t0)
-    store = Store.open(work / "mvboot.db")
-    if args.models_dir is not None:
-        with loop_errors():
-            models_dir(store, args.models_dir)  # where the UI's Retrain writes d1, recorded in the store
-    rep = import_panoptic(store, cap_dir)
-    print("  " + rep.summary(), flush=True)
-    if args.t0 > 0:
-        import_singles(store, t0_dir, created_by="demo")
-
-    if args.model:
-        d0 = args.model
-        step(3, f"d0: {d0}", t0)
-    else:
-        from app.models import FetchError, resolve_pretrained
-
-        try:
-            d0 = str(resolve_pretrained("mediapipe", log=lambda m: print("  " + m, flush=True)))
-            step(3, "d0: MediaPipe's hand landmark network, converted to torch (fine-tunable)", t0)
-        except FetchError as exc:
-            d0 = str(STATIC_D0)
-            step(3, f"d0: {d0}, the paper's CPM (MediaPipe's network could not be fetched: {exc})", t0)
-
-    latest = store.get_round()
-    if latest is not None and latest.status == RoundStatus.FINISHED:
-        step(4, f"round {latest.index} is finished: the UI offers the next round", t0)
-        rnd = latest
-    else:
-        model = None
-        if latest is None:
-            model = resolve_model(store, d0).id
-            if args.simulate:
-                from app.ui.sample import fake_detections
-
-                model = store.add_model("simulated-d0", path=str(STATIC_D0), architecture="simulated",
-                                        training_set={"note": "--simulate: detections are ground truth + noise"}).id
-                n = fake_detections(store, rep.capture_id, model, seed=args.seed)
-                print(f"  --simulate: {n} detections from ground truth + 1.5 px noise + 5 % outliers", flush=True)
-        step(4, "round 0: detect on every view, triangulate per finger, filter, score, queue", t0)
-        rnd = start_round(store, model=model, params={"window": args.window, "n_best": args.n_best,
-                                                      "sigma": args.sigma, "min_avg_inliers": args.min_avg_inliers},
-                          progress=bars)
-    cands = store.candidates(rnd.id)
-    open_n = sum(c.decision is None for c in cands)
-    print(f"  round {rnd.index}: {len(cands)} frames in the queue ({open_n} to review); "
+    with loop_errors(bars):
+        out = run_demo(opts, step, lambda text: print("  " + text, flush=True), bars)
+    rnd = out.round
+    print(f"  round {rnd.index}: {out.queue} frames in the queue ({out.open} to review); "
           f"counts {dict(rnd.counts or {})}", flush=True)
-    if not cands:
-        print(f"  the queue is empty: d0 ({d0}) does not triangulate within σ = {args.sigma:g} px in enough views "
-              f"(rejected by filter: {dict((rnd.counts or {}).get('rejected_by', {}))}). Try a better d0, or see "
-              "the UI with `mvboot demo --dir demo-sim --simulate` (detections = ground truth + noise)", flush=True)
-    out = {"store": store, "round": rnd, "queue": len(cands), "open": open_n, "seconds": time.time() - t0,
-           "dir": work, "d0": d0}
-    return out
-
-
-def cmd_demo(args) -> int:
-    out = run_demo(args)
-    t0 = time.time() - out["seconds"]
+    if not out.queue:
+        print(f"  the queue is empty: d0 ({out.d0}) does not triangulate within σ = {args.sigma:g} px in enough "
+              f"views (rejected by filter: {dict((rnd.counts or {}).get('rejected_by', {}))}). Try a better d0, "
+              "or see the UI with `mvboot demo --dir demo-sim --simulate` (detections = ground truth + noise)",
+              flush=True)
+    seconds = time.time() - t0
     if args.no_serve:
-        step(5, f"ready in {out['seconds']:.1f} s (--no-serve): `mvboot serve --db {out['dir'] / 'mvboot.db'}`", t0)
-        out["store"].close()
+        step(5, f"ready in {seconds:.1f} s (--no-serve): `mvboot serve --db {Path(args.dir).resolve() / 'mvboot.db'}`")
+        out.store.close()
         return 0
     from app.ui.launch import serve
 
-    step(5, f"serving the UI (queue ready in {out['seconds']:.1f} s)", t0)
-    serve(out["store"], args.host, args.port, epochs=args.epochs)
+    step(5, f"serving the UI (queue ready in {seconds:.1f} s)")
+    serve(out.store, args.host, args.port, epochs=args.epochs)
     return 0
 
 

@@ -107,10 +107,10 @@ def run_train(args: argparse.Namespace) -> int:
     val = _load_samples(args.val_data, None) if args.val_data else None
     init = _init_checkpoint(args)
     cfg = _train_config(args, init)
-    progress, done = _epoch_printer(args.quiet)
+    log, done = _epoch_printer(args.quiet)
     t0 = time.perf_counter()
     try:
-        result = train(samples, args.out, cfg, val_samples=val, progress=progress, resume=args.resume, init=init,
+        result = train(samples, args.out, cfg, val_samples=val, log=log, resume=args.resume, init=init,
                        overwrite=args.force)
     finally:
         done()
@@ -161,14 +161,15 @@ def _train_config(args: argparse.Namespace, init: str | None):
 
 
 def _epoch_printer(quiet: bool):
-    """(progress(info), close()): a tqdm bar over each epoch's batches and one line per epoch (no bar if quiet)."""
+    """(log(info), close()): training's log drawn as a tqdm bar over each epoch's batches and one line per epoch
+    (no bar if quiet)."""
     bar = None
     if not quiet:
         from tqdm import tqdm
 
         bar = tqdm(total=0, unit="batch", dynamic_ncols=True)
 
-    def progress(info: dict) -> None:
+    def log(info: dict) -> None:
         if info["kind"] == "step" and bar is not None:
             if info["step"] == 1:
                 bar.reset(total=info["steps"])
@@ -178,7 +179,7 @@ def _epoch_printer(quiet: bool):
         elif info["kind"] == "epoch":
             (bar.write if bar is not None else print)(_epoch_line(info))
 
-    return progress, (bar.close if bar is not None else lambda: None)
+    return log, (bar.close if bar is not None else lambda: None)
 
 
 def _epoch_line(info: dict) -> str:

@@ -7,7 +7,7 @@ import json
 import sys
 from typing import Any
 
-from app.commands.common import add_db_argument, loop_errors, open_store
+from app.commands.common import TqdmProgress, add_db_argument, loop_errors, open_store
 from app.loop.models_home import set_models_dir, stored_models_dir
 from db.store import resolve_url
 
@@ -74,24 +74,12 @@ def cmd_import_panoptic(args: argparse.Namespace) -> int:
     from db.panoptic import import_panoptic
 
     store = open_store(args, create=True)
-    bar = None
-    if not args.no_progress and sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(total=0, unit="img", desc="checking images", leave=False)
-
-    def progress(done: int, total: int) -> None:
-        if bar is not None:
-            bar.total = total
-            bar.n = done
-            bar.refresh()
-
+    progress = TqdmProgress(not args.no_progress and sys.stderr.isatty())
     try:
         report = import_panoptic(store, args.directory, frames=_parse_frames(args.frames), progress=progress,
                                  warn=lambda m: print(f"warning: {m}", file=sys.stderr))
     finally:
-        if bar is not None:
-            bar.close()
+        progress.close()
     print(report.summary())
     return 0
 

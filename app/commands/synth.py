@@ -5,13 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from tqdm import tqdm
-
-from app.commands.common import COUNT, SEED, THREADS, number
-
-
-def _progress(it, total, desc):
-    return tqdm(it, total=total, desc=desc, unit="frame" if desc == "render" else "it", dynamic_ncols=True)
+from app.commands.common import COUNT, SEED, THREADS, TqdmProgress, number
 
 
 def _rate(text: str) -> float:
@@ -117,7 +111,7 @@ def _capture(args) -> int:
     t0 = time.perf_counter()
     out = write_capture(args.out, rig=args.rig, frames=args.frames, seed=args.seed, width=w, height=h,
                         focal=args.focal, views=args.views, distortion=args.distortion, occluders=args.occluders,
-                        hands=args.hands, distance=args.distance, force=args.force, progress=_progress,
+                        hands=args.hands, distance=args.distance, force=args.force, progress=TqdmProgress(leave=True),
                         workers=args.workers, look=args.look)
     print(f"wrote {out} ({args.frames} frames) in {time.perf_counter() - t0:.1f} s")
     return 0
@@ -129,7 +123,7 @@ def _mesh_capture(args) -> int:
     t0 = time.perf_counter()
     w, h = args.resolution
     out = write_mesh_capture(args.out, views=args.views, frames=args.frames, seed=args.seed, width=w, height=h,
-                             force=args.force, progress=_progress)
+                             force=args.force, progress=TqdmProgress(leave=True))
     print(f"wrote {out} ({args.frames} frames × {args.views} views, mesh renderer) in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -139,7 +133,7 @@ def _singles(args) -> int:
 
     t0 = time.perf_counter()
     out = write_singles(args.out, count=args.count, seed=args.seed, size=args.size, occluders=args.occluders,
-                        force=args.force, progress=_progress, look=args.look)
+                        force=args.force, progress=TqdmProgress(leave=True), look=args.look)
     print(f"wrote {out} ({args.count} crops) in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -185,6 +179,6 @@ def _board(args) -> int:
     out = write_board_capture(args.out, rig=args.rig, frames=args.frames, seed=args.seed, width=w, height=h,
                               views=args.views, focal=args.focal, distance=args.distance,
                               distortion=args.distortion, spec=spec, fmt=args.format, force=args.force,
-                              progress=_progress)
+                              progress=TqdmProgress(leave=True))
     print(f"wrote {out} ({args.frames} frames per camera) in {time.perf_counter() - t0:.1f} s")
     return 0

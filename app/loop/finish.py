@@ -235,7 +235,7 @@ def _finish_training(store: Store, rnd, *, epochs: int, out_dir: Path, config: T
     resume = tuned.exists() and _resumable(tuned, cfg, len(samples))
     t0 = time.time()
     try:
-        summary = train(samples, tuned, cfg, init=model_in.path, resume=resume, progress=_train_progress(progress),
+        summary = train(samples, tuned, cfg, init=model_in.path, resume=resume, log=_train_progress(progress),
                         overwrite=not resume)
         if blend is not None:
             blend_checkpoints(anchor.path, tuned, blend, out)
@@ -326,7 +326,7 @@ def _subsample(samples: list[Sample], max_samples: int | None, seed: int) -> lis
 
 
 def _train_progress(progress: Progress | None):
-    """core.training's per-step reports as progress("train", done, total)."""
+    """core.training's log of the run (its per-step reports) as progress("train", done, total)."""
 
     def on_train(info: dict) -> None:
         if progress and info.get("kind") == "step":
@@ -353,7 +353,7 @@ def _before_after(store: Store, rnd, model_in, model_out, label_image_ids, captu
     sample of `eval_views` views in whole frames (None: all), from each model's detections as a round makes them:
     d_i's are those `round start` stored; d_{i+1}'s are made here (with the frame before each, for its crop
     prior: `with_lead_in`) and stored, so the next round does not repeat them."""
-    used = _labelled_frames(store, label_image_ids, capture_ids)
+    used = labelled_frames(store, label_image_ids, capture_ids)
     rows = eval_rows(store, capture_ids, used, max_views=eval_views, seed=rnd.index)
     params = BootstrapParams.from_dict({k: v for k, v in (rnd.params or {}).items() if k != "hands"})
     n_views = sum(int(store.image_grid(c).ok[r].sum()) for c, r in rows.items())
@@ -417,7 +417,7 @@ def _resumable(out: Path, cfg: TrainConfig, n_samples: int) -> bool:
     return False
 
 
-def _labelled_frames(store: Store, image_ids, capture_ids: Sequence[int]) -> dict[int, set[int]]:
+def labelled_frames(store: Store, image_ids, capture_ids: Sequence[int]) -> dict[int, set[int]]:
     """{capture id: frame numbers} of the frames whose images carry training labels."""
     ids = {int(i) for i in np.asarray(image_ids).ravel()}
     out: dict[int, set[int]] = {}

@@ -107,7 +107,7 @@ def project(x: np.ndarray, V: int, F: int, obs: Observations, obj: np.ndarray) -
     return np.stack([c[:, 6] * xy[:, 0] + c[:, 8], c[:, 7] * xy[:, 1] + c[:, 9]], -1)
 
 
-def _project_per_observation(x: np.ndarray, V: int, F: int, obs: Observations, obj: np.ndarray) -> np.ndarray:
+def project_per_observation(x: np.ndarray, V: int, F: int, obs: Observations, obj: np.ndarray) -> np.ndarray:
     """`project` written per observation (a 3 × 3 product each): the reference the tests check it against."""
     cams = x[:V * N_CAM].reshape(V, N_CAM)
     boards = x[V * N_CAM:].reshape(F, N_BOARD)

@@ -8,7 +8,7 @@ convention), NaN where a corner was not found.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,16 +17,10 @@ import numpy as np
 
 from core.calib import CalibrationInputError
 from core.formats.video import count_frames
+from core.progress import Progress, tracked
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DEFAULT_DICTIONARY = "DICT_4X4_50"
-Progress = Callable[[Iterable, int, str], Iterable]
-
-
-def _no_progress(it: Iterable, total: int, desc: str) -> Iterable:
-    return it
-
-
 def dictionary_names() -> list[str]:
     return sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and isinstance(getattr(cv2.aruco, n), int))
 
@@ -255,7 +249,7 @@ def detect_image(detector, gray: np.ndarray, n_corners: int, n_markers: int) -> 
 
 
 def detect_sources(sources: Sequence[FrameSource], spec: BoardSpec, max_frames: int = 300, step: int = 1,
-                   progress: Progress = _no_progress) -> BoardDetections:
+                   progress: Progress | None = None) -> BoardDetections:
     """Detect the board in the same sampled frames of every source (synchronised from their first frame)."""
     count = min(s.count for s in sources)
     indices = sample_frames(count, max_frames, step)
@@ -266,7 +260,7 @@ def detect_sources(sources: Sequence[FrameSource], spec: BoardSpec, max_frames: 
     detector = make_detector(spec)
     row = {int(i): k for k, i in enumerate(indices)}
     for v, src in enumerate(sources):
-        for i, gray in progress(src.frames(indices), F, f"detect {src.name}"):
+        for i, gray in tracked(src.frames(indices), F, f"detect {src.name}", progress):
             k = row[i]
             corners[k, v], markers[k, v], bad = detect_image(detector, gray, N, spec.n_markers)
             foreign[v] |= bad

@@ -15,7 +15,7 @@ from core.detector.maps import decode_maps
 from core.detector.model import CPM
 
 
-def _as_left(hands, n: int) -> np.ndarray:
+def as_left(hands, n: int) -> np.ndarray:
     """(N,) bool from None (all right), bools, or "left"/"right" strings."""
     if hands is None:
         return np.zeros(n, bool)
@@ -82,25 +82,6 @@ class Detector:
         x = torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).float()
         return ((x - self._mean) * self._scale).contiguous(memory_format=torch.channels_last)
 
-    def predict_maps(self, crops: np.ndarray, all_stages: bool = False) -> np.ndarray | list[np.ndarray]:
-        """Score maps `(N, P[+1], S/m, S/m)` (m = map_stride) of the last output, or a list of every output's.
-
-        `crops` are `(N, S, S, 3)` uint8 RGB.
-        """
-        self._threads()
-        outs = []
-        with torch.inference_mode():
-            for i in range(0, len(crops), self.batch_size):
-                o = self.model(self.preprocess(crops[i:i + self.batch_size]))
-                outs.append([m.float().contiguous().numpy() for m in (o if all_stages else o[-1:])])
-        if not outs:
-            c = self.config
-            empty = [np.zeros((0, c.num_maps, c.input_size // s, c.input_size // s), np.float32)
-                     for s in c.output_strides]
-            return empty if all_stages else empty[-1]
-        stages = [np.concatenate([b[t] for b in outs]) for t in range(len(outs[0]))]
-        return stages if all_stages else stages[0]
-
     def detect_crops(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Keypoints `(N, P, 2)` in crop pixels and confidences `(N, P)` for right-hand crops `(N, S, S, 3)` uint8."""
         crops = np.asarray(crops)
@@ -134,7 +115,7 @@ class Detector:
                 raise ValueError(f"image {i}: expected an RGB uint8 array (H, W, 3), got "
                                  f"{getattr(im, 'shape', type(im))} {getattr(im, 'dtype', '')}")
         check_boxes(b, [(im.shape[1], im.shape[0]) for im in imgs] if n else np.zeros((0, 2)))
-        M = crop_matrices(b, self.config.input_size, mirror=_as_left(hands, n))
+        M = crop_matrices(b, self.config.input_size, mirror=as_left(hands, n))
         crops = crop_images(imgs, M, self.config.input_size) if n else np.zeros((0, self.input_size,
                                                                                   self.input_size, 3), np.uint8)
         return crops, M

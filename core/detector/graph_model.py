@@ -102,12 +102,6 @@ class GraphModel:
             views[b][:] = np.frombuffer(new.tobytes(), np.uint8)
         return bytes(data)
 
-    def round_to_storage(self) -> None:
-        """Round the weights to what `written_back` stores (fp16), so the torch network and the file agree."""
-        with torch.no_grad():
-            for p in self.net.params.values():
-                p.copy_(p.half().float())
-
 
 def export_tflite(src: str | Path, dst: str | Path) -> Path:
     """Write the graph checkpoint `src` as a `.tflite` file (its best weights in the original graph), atomically."""

@@ -28,7 +28,7 @@ import numpy as np
 
 from core.crop import check_boxes, crop_images, crop_matrices, crop_to_image
 from core.crop_priors import knuckle_direction, upright_angle
-from core.detector.detector import _as_left
+from core.detector.detector import as_left
 from core.detector.graph_model import GraphModel, make_runner
 
 SIZE = 224
@@ -139,7 +139,7 @@ class LandmarkDetector:
         a = np.full(n, np.nan) if angles is None else np.asarray(angles, np.float64).reshape(-1)
         if a.shape != (n,):
             raise ValueError(f"detect: {a.size} angles for {n} boxes")
-        left = _as_left(hands, n)
+        left = as_left(hands, n)
         kp, p = np.full((n, 21, 2), np.nan), np.full(n, -np.inf)
         prior = np.flatnonzero(np.isfinite(a))
         turned = np.zeros(0, np.int64)

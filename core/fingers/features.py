@@ -9,13 +9,13 @@ import warnings
 import numpy as np
 
 from core.fingers.geometry import (
-    _BONE_RANGE,
-    _CHAINS,
-    _chain_samples,
-    _point_to_polyline,
+    BONE_RANGE,
+    CHAINS,
+    chain_samples,
     finger_bends,
     palm_frames,
     palm_lengths,
+    point_to_polyline,
     sideways_at_base,
     thumb_bends,
 )
@@ -39,9 +39,9 @@ def shape_features(points3d: np.ndarray) -> dict[str, np.ndarray]:
     P = np.asarray(points3d, np.float64)
     F = len(P)
     scale = palm_lengths(P)  # (F,)
-    chains = P[:, _CHAINS]  # (F, 5, 4, 3)
+    chains = P[:, CHAINS]  # (F, 5, 4, 3)
     length = np.linalg.norm(np.diff(chains, axis=2), axis=-1)  # (F, 5, 3)
-    typical = _BONE_RANGE[:, 1:].mean(-1)  # (5, 3) × hand length
+    typical = BONE_RANGE[:, 1:].mean(-1)  # (5, 3) × hand length
     hand = _nanmedian((length / typical).reshape(F, 15), axis=1)  # (F,) hand length from its own bones
     own = length / (hand[:, None, None] * typical)  # 1 = in proportion to the rest of the hand
     with warnings.catch_warnings():
@@ -50,8 +50,8 @@ def shape_features(points3d: np.ndarray) -> dict[str, np.ndarray]:
         spread = np.log(np.nanmax(own, -1) / np.maximum(shortest, 1e-6))
     _, longest, _ = long_phalanges(P)
 
-    samples = _chain_samples(chains)  # (F, 5, 7, 3)
-    d = _point_to_polyline(samples[:, :, None], chains[:, None]) / scale[:, None, None, None]  # (F, a, b, 7)
+    samples = chain_samples(chains)  # (F, 5, 7, 3)
+    d = point_to_polyline(samples[:, :, None], chains[:, None]) / scale[:, None, None, None]  # (F, a, b, 7)
     d = np.where(np.eye(5, dtype=bool)[None, :, :, None], np.inf, d)
     known = np.isfinite(samples).all(-1)[:, :, None, :] & np.isfinite(d)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -101,7 +101,7 @@ def view_features(points3d: np.ndarray, inliers: np.ndarray, residuals: np.ndarr
     hand_inl = _nanmedian(np.where(n_inl > 0, n_inl, np.nan), axis=1)  # (F,)
     hand_res = _nanmedian(np.where(inl, res, np.nan).reshape(len(P), -1), axis=1)  # (F,) px
     hand_res = np.maximum(hand_res, 0.1)  # noise-free synthetic hands: keep ratios finite
-    ch = _CHAINS  # (5, 4)
+    ch = CHAINS  # (5, 4)
     share = joint_share[:, ch]  # (F, 5, 4)
     f_res = res[:, :, ch]  # (F, V, 5, 4)
     f_inl = inl[:, :, ch]

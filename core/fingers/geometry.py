@@ -11,10 +11,10 @@ from core.anatomy import BONE_FRACTION_RANGE  # anthropometric bone lengths, × 
 from core.skeleton import FINGERS
 
 KNUCKLES = (5, 9, 13, 17)  # index..little MCPs: with the wrist, the palm
-_CHAINS = np.array(FINGERS)  # (5, 4) keypoints of each finger, base to tip
-_BONE_RANGE = BONE_FRACTION_RANGE.reshape(5, 4, 2)  # (finger, wrist → base and the three phalanges, lo/hi)
+CHAINS = np.array(FINGERS)  # (5, 4) keypoints of each finger, base to tip
+BONE_RANGE = BONE_FRACTION_RANGE.reshape(5, 4, 2)  # (finger, wrist → base and the three phalanges, lo/hi)
 # The longest phalanges (5, 3) in palm lengths: hand-length fractions over the median wrist → MCP fraction.
-LONGEST_PHALANX = _BONE_RANGE[:, 1:, 1] / np.median(_BONE_RANGE[1:, 0].mean(-1))
+LONGEST_PHALANX = BONE_RANGE[:, 1:, 1] / np.median(BONE_RANGE[1:, 0].mean(-1))
 
 
 def palm_lengths(points3d: np.ndarray) -> np.ndarray:
@@ -26,7 +26,7 @@ def palm_lengths(points3d: np.ndarray) -> np.ndarray:
         return np.nanmedian(d, axis=1)
 
 
-def _point_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+def point_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
     """Distance of points (..., n, 3) to polylines (..., m, 3) broadcast over the leading axes: (..., n).
     Segments with a missing end are skipped (inf where no segment is left)."""
     a = line[..., None, :-1, :]  # (..., 1, m-1, 3)
@@ -38,7 +38,7 @@ def _point_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
     return np.min(np.where(np.isfinite(d), d, np.inf), axis=-1)
 
 
-def _chain_samples(chains: np.ndarray) -> np.ndarray:
+def chain_samples(chains: np.ndarray) -> np.ndarray:
     """Points along each chain (..., 4, 3): its joints and the middle of each bone, (..., 7, 3) base to tip."""
     mids = (chains[..., :-1, :] + chains[..., 1:, :]) / 2
     out = np.empty(chains.shape[:-2] + (7, 3))
@@ -55,7 +55,7 @@ def sideways_at_base(points3d: np.ndarray) -> np.ndarray:
     P = np.asarray(points3d, np.float64)
     fwd, normal, _ = palm_frames(P)
     side = np.cross(normal, fwd)  # (F, 3) across the palm
-    mcp, j2 = P[:, _CHAINS[1:, 0]], P[:, _CHAINS[1:, 1]]  # (F, 4, 3)
+    mcp, j2 = P[:, CHAINS[1:, 0]], P[:, CHAINS[1:, 1]]  # (F, 4, 3)
     with np.errstate(invalid="ignore", divide="ignore"):
         m = mcp - P[:, :1]
         m /= np.linalg.norm(m, axis=-1, keepdims=True)
@@ -98,7 +98,7 @@ def finger_bends(points3d: np.ndarray) -> np.ndarray:
     P = np.asarray(points3d, np.float64)
     fwd, normal, _ = palm_frames(P)
     side = np.cross(normal, fwd)[:, None, None]  # (F, 1, 1, 3)
-    chains = np.concatenate([np.repeat(P[:, None, :1], 4, axis=1), P[:, _CHAINS[1:]]], axis=2)  # (F, 4, 5, 3)
+    chains = np.concatenate([np.repeat(P[:, None, :1], 4, axis=1), P[:, CHAINS[1:]]], axis=2)  # (F, 4, 5, 3)
     bones = np.diff(chains, axis=2)  # (F, 4, 4, 3): metacarpal, proximal, middle, distal
     bones = bones - np.sum(bones * side, -1, keepdims=True) * side  # into the flexion plane
     a, b = bones[:, :, :-1], bones[:, :, 1:]

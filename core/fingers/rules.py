@@ -10,15 +10,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.fingers.geometry import (
-    _BONE_RANGE,
-    _CHAINS,
+    BONE_RANGE,
+    CHAINS,
     KNUCKLES,
     LONGEST_PHALANX,
-    _chain_samples,
-    _point_to_polyline,
+    chain_samples,
     finger_bends,
     palm_frames,
     palm_lengths,
+    point_to_polyline,
     sideways_at_base,
     thumb_bends,
 )
@@ -78,10 +78,10 @@ def collapsed_fingers(points3d: np.ndarray, params: FingerCheckParams = FingerCh
     P = np.asarray(points3d, np.float64)
     F = P.shape[0]
     scale = palm_lengths(P)  # (F,)
-    chains = P[:, _CHAINS]  # (F, 5, 4, 3)
-    samples = _chain_samples(chains)  # (F, 5, 7, 3)
+    chains = P[:, CHAINS]  # (F, 5, 4, 3)
+    samples = chain_samples(chains)  # (F, 5, 7, 3)
     # d[f, a, b, k]: sample k of finger a to the chain of finger b, in palm lengths
-    d = _point_to_polyline(samples[:, :, None], chains[:, None]) / scale[:, None, None, None]
+    d = point_to_polyline(samples[:, :, None], chains[:, None]) / scale[:, None, None, None]
     known = np.isfinite(samples).all(-1)[:, :, None, :] & np.isfinite(d)  # (F, 5, 5, 7)
     near = known & (d < params.collapse_distance)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -123,7 +123,7 @@ def through_palm_fingers(points3d: np.ndarray, params: FingerCheckParams = Finge
     over = ((along > params.palm_from) & (along < params.palm_to)
             & (across > (lo - 0.1 * width)[:, None]) & (across < (hi + 0.1 * width)[:, None]))
     inside = over & (height < params.palm_half_thickness)  # (F, 21)
-    joints = _CHAINS[:, 1:]  # joints past each finger's base (5, 3)
+    joints = CHAINS[:, 1:]  # joints past each finger's base (5, 3)
     hit = inside[:, joints]  # (F, 5, 3)
     depth = np.where(hit, height[:, joints], np.inf).min(-1)
     return hit.any(-1), np.where(np.isfinite(depth), depth, np.nan)
@@ -162,11 +162,11 @@ def thumb_through_fingers(points3d: np.ndarray, params: FingerCheckParams = Fing
     only), the finger it passes through (F,; -1 none) and the distance (F,) in palm lengths."""
     P = np.asarray(points3d, np.float64)
     F = P.shape[0]
-    chains = P[:, _CHAINS]  # (F, 5, 4, 3)
-    thumb = _chain_samples(chains[:, 0])[:, 2:]  # (F, 5, 3): MCP, …, tip
+    chains = P[:, CHAINS]  # (F, 5, 4, 3)
+    thumb = chain_samples(chains[:, 0])[:, 2:]  # (F, 5, 3): MCP, …, tip
     scale = palm_lengths(P)[:, None, None]
-    to_proximal = _point_to_polyline(thumb[:, None], chains[:, 1:, :3]) / scale  # (F, 4, 5) to MCP..DIP
-    to_whole = _point_to_polyline(thumb[:, None, :3], chains[:, 1:]) / scale  # (F, 4, 3) thumb MCP..IP, all bones
+    to_proximal = point_to_polyline(thumb[:, None], chains[:, 1:, :3]) / scale  # (F, 4, 5) to MCP..DIP
+    to_whole = point_to_polyline(thumb[:, None, :3], chains[:, 1:]) / scale  # (F, 4, 3) thumb MCP..IP, all bones
     d = np.minimum(to_proximal[..., :3], to_whole).min(-1)
     d = np.minimum(d, to_proximal[..., 3:].min(-1))  # (F, 4)
     d = np.where(np.isfinite(d), d, np.inf)
@@ -186,14 +186,14 @@ def long_phalanges(points3d: np.ndarray, params: FingerCheckParams = FingerCheck
     or one long finger does not make every bone look too long. Returns flagged (F, 5), the longest bone relative
     to its limit (F, 5; the smaller of the two; NaN where no bone is known) and which bone it is (F, 5; 0..2)."""
     P = np.asarray(points3d, np.float64)
-    chains = P[:, _CHAINS]  # (F, 5, 4, 3)
+    chains = P[:, CHAINS]  # (F, 5, 4, 3)
     length = np.linalg.norm(np.diff(chains, axis=2), axis=-1)  # (F, 5, 3) world units
     by_palm = length / palm_lengths(P)[:, None, None] / LONGEST_PHALANX
-    typical = _BONE_RANGE[:, 1:].mean(-1)  # (5, 3) mean phalanx lengths, × hand length
+    typical = BONE_RANGE[:, 1:].mean(-1)  # (5, 3) mean phalanx lengths, × hand length
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # hands without any phalanx: NaN
         hand = np.nanmedian((length / typical).reshape(len(P), 15), axis=1)  # (F,) hand length from its bones
-    by_bones = length / (hand[:, None, None] * _BONE_RANGE[:, 1:, 1])
+    by_bones = length / (hand[:, None, None] * BONE_RANGE[:, 1:, 1])
     ratio = np.minimum(by_palm, by_bones)  # NaN where either is unknown
     known = np.isfinite(ratio)
     worst = np.argmax(np.where(known, ratio, -np.inf), axis=-1)

@@ -18,7 +18,7 @@ import warnings
 
 import numpy as np
 
-from core.fingers.geometry import _CHAINS, KNUCKLES, palm_lengths
+from core.fingers.geometry import CHAINS, KNUCKLES, palm_lengths
 
 MIN_NEIGHBOURS = 2  # a median of fewer frames says nothing about which frame is off
 MIN_FINGERS_FOR_SCALE = 25  # deviations needed before the capture's typical one is trusted
@@ -77,7 +77,7 @@ def temporal_deviation(points3d: np.ndarray, frame_numbers: np.ndarray, reach: i
         med = np.nanmedian(nb, axis=1)  # (F, 21, 3)
         count = np.sum(np.isfinite(nb).all(-1), axis=1)  # (F, 21)
         d = np.where(count >= MIN_NEIGHBOURS, np.linalg.norm(Y - med, axis=-1), np.nan)  # (F, 21)
-        joints = d[:, _CHAINS[:, 1:]]  # (F, 5, 3): the three joints past each finger's base
+        joints = d[:, CHAINS[:, 1:]]  # (F, 5, 3): the three joints past each finger's base
         return np.nanmax(joints, axis=-1)
 
 

@@ -1,5 +1,6 @@
 """Readers and writers for outside formats (pure: arrays and files in, arrays and files out).
 
+- `calibration`: rig calibrations, CMU Panoptic JSON, anipose TOML and OpenCV JSON/YAML, read into a `Rig` and written.
 - `glb`: animated hand skeletons as binary glTF through trimesh (animations added to trimesh's export tree).
 - `panoptic`: Panoptic-style `hdHand3d/handRecon3D_hd{frame:08d}.json` per frame.
 - `tracks`: compact NPZ and CSV of 3D hand tracks.

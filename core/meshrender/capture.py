@@ -7,25 +7,22 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
 
-from core.calibration import write_panoptic
 from core.camera import Camera, Rig, intrinsics, look_at
+from core.formats.calibration import write_panoptic
 from core.meshrender.hand import make_motion
 from core.meshrender.mesh import hand_mesh
 from core.meshrender.raster import Lighting, Sensor, background, rasterise, shade
+from core.progress import Progress, tracked
 
 GENERATOR = "mvboot.meshrender"
 VERSION = 1
 CENTRE = np.array([0.0, -105.0, 0.0])  # cm; y points down, as in Panoptic
 UP = np.array([0.0, -1.0, 0.0])
 COCO19 = {"r_shoulder": 9, "r_elbow": 10, "r_wrist": 11}
-
-Progress = Callable[[Iterable, int, str], Iterable]
-
 
 def mesh_rig(views: int, width: int, height: int, seed: int, distance: float = 60.0) -> Rig:
     """`views` cameras spread over elevations -20°..70° around the capture centre, each with its own field of view
@@ -62,7 +59,7 @@ def _prepare(out: Path, meta: dict, force: bool) -> None:
 
 def write_mesh_capture(out: str | Path, views: int = 12, frames: int = 30, seed: int = 0, width: int = 320,
                        height: int = 240, force: bool = False,
-                       progress: Progress = lambda it, total, desc: it) -> Path:
+                       progress: Progress | None = None) -> Path:
     """Render and write a capture (see the module docstring); returns its folder."""
     if int(frames) < 1 or int(views) < 2:
         raise ValueError(f"frames {frames}, views {views}: need at least 1 frame and 2 views")
@@ -94,7 +91,7 @@ def write_mesh_capture(out: str | Path, views: int = 12, frames: int = 30, seed:
     size = np.full((F, V, 2), np.nan, np.float32)
     pts3 = np.full((F, 2, 21, 3), np.nan)
     tol = _joint_tolerance(motion.hand)
-    for f in progress(range(F), F, "render"):
+    for f in tracked(range(F), F, "render", progress):
         J = motion.joints[f]
         mesh = hand_mesh(motion.hand, J, motion.R[f], motion.elbow[f], skin, mottle_seed=seed)
         p2 = rig.project(J)  # (V, 21, 2)

@@ -23,10 +23,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from core.calib.charuco import BoardSpec, Progress, _no_progress
-from core.calibration import write_panoptic
+from core.calib.charuco import BoardSpec
 from core.camera import Camera, Rig
 from core.formats.atomic import write_json
+from core.formats.calibration import write_panoptic
+from core.progress import Progress, tracked
 from core.synth.capture import GENERATOR, prepare_output
 from core.synth.rigs import CENTER, make_rig
 
@@ -237,7 +238,7 @@ def board_meta(params: dict, seed: int) -> dict:
 def write_board_capture(out: str | Path, rig: str = "dome10", frames: int = 200, seed: int = 0, width: int = 640,
                         height: int = 480, views: int | None = None, focal: float | None = None,
                         distance: float = 110.0, distortion: str = "mild", spec: BoardSpec | None = None,
-                        fmt: str = "mp4", force: bool = False, progress: Progress = _no_progress) -> Path:
+                        fmt: str = "mp4", force: bool = False, progress: Progress | None = None) -> Path:
     """Render board footage through a preset rig (core.synth.rigs) and write it with the true calibration.
     `fmt`: 'mp4' (mp4v), 'mkv' (lossless FFV1), 'avi' (MJPG) videos, or 'png' / 'jpg' image folders."""
     spec = spec or BoardSpec((7, 5), 4.0, 3.0)
@@ -265,12 +266,12 @@ def write_board_capture(out: str | Path, rig: str = "dome10", frames: int = 200,
 
 
 def _write_camera(out: Path, cam: Camera, spec: BoardSpec, R_wb: np.ndarray, t_wb: np.ndarray, seed: int,
-                  fmt: str, progress: Progress) -> None:
+                  fmt: str, progress: Progress | None) -> None:
     renderer = ViewRenderer(cam, spec, seed)
     rng = np.random.default_rng([int(seed), 31, zlib.crc32(cam.name.encode())])
     R_cb = np.einsum("ij,fjk->fik", cam.R, R_wb)
     t_cb = t_wb @ cam.R.T + cam.t
-    frames = progress(range(len(R_wb)), len(R_wb), f"render {cam.name}")
+    frames = tracked(range(len(R_wb)), len(R_wb), f"render {cam.name}", progress)
     if fmt in VIDEO_FORMATS:
         folder = out / "videos"
         folder.mkdir(exist_ok=True)

@@ -7,9 +7,9 @@ import numpy as np
 
 from core.camera import Camera, Rig
 
-_NEAR = 1.0  # cm: primitives nearer than this to a camera are not drawn
+NEAR = 1.0  # cm: primitives nearer than this to a camera are not drawn
 
-class _Canvas:
+class Canvas:
     """Ideal pinhole canvas for one camera: intrinsics, size and the remap from image pixels."""
 
     def __init__(self, cam: Camera):
@@ -43,13 +43,13 @@ class _Canvas:
         self.map = np.nan_to_num(ideal - lo, nan=-1e6).astype(np.float32)  # (h, w, 2) canvas coords per pixel
 
 
-def _bbox_of_spheres(c: np.ndarray, r: np.ndarray, K: np.ndarray, w: int, h: int) -> np.ndarray:
+def bbox_of_spheres(c: np.ndarray, r: np.ndarray, K: np.ndarray, w: int, h: int) -> np.ndarray:
     """Conservative pixel boxes (N, 4) x0, y0, x1, y1 (exclusive) of spheres (N, 3), (N,) in camera coords.
 
     Spheres that reach behind the near plane get the full canvas; spheres fully behind get an empty box."""
     cz = c[:, 2]
-    front = cz - r > _NEAR
-    zs = np.stack([np.maximum(cz - r, _NEAR), cz + r], -1)                      # (N, 2)
+    front = cz - r > NEAR
+    zs = np.stack([np.maximum(cz - r, NEAR), cz + r], -1)                      # (N, 2)
     xs = np.stack([c[:, 0] - r, c[:, 0] + r], -1)
     ys = np.stack([c[:, 1] - r, c[:, 1] + r], -1)
     qx = xs[:, :, None] / zs[:, None, :]
@@ -61,15 +61,15 @@ def _bbox_of_spheres(c: np.ndarray, r: np.ndarray, K: np.ndarray, w: int, h: int
     box = np.stack([np.floor(u0), np.floor(v0), np.ceil(u1) + 1, np.ceil(v1) + 1], -1)
     box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, w)
     box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, h)
-    box[~front & (cz + r > _NEAR)] = (0, 0, w, h)
-    box[cz + r <= _NEAR] = (0, 0, 0, 0)
+    box[~front & (cz + r > NEAR)] = (0, 0, w, h)
+    box[cz + r <= NEAR] = (0, 0, 0, 0)
     return box.astype(np.int64)
 
 
-class _DepthLookup:
+class DepthLookup:
     """Nearest-surface depth at canvas pixels, for the visibility test."""
 
-    def __init__(self, data, cv: _Canvas):
+    def __init__(self, data, cv: Canvas):
         self.data = data
         self.cv = cv
 

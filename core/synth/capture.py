@@ -10,14 +10,14 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from core.calibration import read_panoptic, write_panoptic
 from core.camera import Camera, Rig, look_at
+from core.formats.calibration import read_panoptic, write_panoptic
+from core.progress import Progress, tracked
 from core.synth import looks as lk
 from core.synth import scene as sc
 from core.synth.hand import HandShape, forward_kinematics, sample_pose, view_angles
@@ -31,13 +31,6 @@ VERSION = 1
 JPEG_QUALITY = 92
 HAND_SIDES = ("right", "left")
 _OUTPUTS = ("hdImgs", "hdHand3d", "hdPose3d_stage1_coco19", "gt", "images", "labels.json", "meta.json")
-
-Progress = Callable[[Iterable, int, str], Iterable]
-
-
-def _no_progress(it: Iterable, total: int, desc: str) -> Iterable:
-    return it
-
 
 def _dumps(obj) -> str:
     return json.dumps(obj, indent=1, sort_keys=True) + "\n"
@@ -139,7 +132,7 @@ def write_capture(out: str | Path, rig: str = "dome31", frames: int = 300, seed:
                   height: int = 360, focal: float | None = None, views: int | None = None,
                   distortion: str = "mild", occluders: float = 0.0, hands: int = 1,
                   distance: float = DEFAULT_DISTANCE, motion_radius: float = 6.0, force: bool = False,
-                  progress: Progress = _no_progress, workers: int = 1, look: str | list[str] | None = None) -> Path:
+                  progress: Progress | None = None, workers: int = 1, look: str | list[str] | None = None) -> Path:
     """Render and write a capture; returns the output folder. See the module docstring. `workers` > 1 renders
     frames in that many forked processes (same bytes as one process). `look`: a look name or several
     (core.synth.looks.parse_looks), one drawn per frame; None is "default"."""
@@ -166,7 +159,7 @@ def write_capture(out: str | Path, rig: str = "dome31", frames: int = 300, seed:
     return out
 
 
-def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progress = _no_progress,
+def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progress | None = None,
                    workers: int = 1) -> None:
     F, V = params["frames"], len(rig)
     rng = np.random.default_rng([seed, 1])
@@ -208,7 +201,7 @@ def render_capture(out: Path, rig: Rig, params: dict, seed: int, progress: Progr
         pool = None
         results = map(state, range(F))
     try:
-        for f, res in progress(zip(range(F), results, strict=True), F, "render"):
+        for f, res in tracked(zip(range(F), results, strict=True), F, "render", progress):
             for slot, r in res.items():
                 pts3[f, slot], pts2[f, :, slot], inim[f, :, slot], vis[f, :, slot] = r[:4]
                 az[f, :, slot], el[f, :, slot], hsize[f, :, slot] = r[4:]
@@ -406,7 +399,7 @@ def render_single(rng: np.random.Generator, size: int = 256, occluders: float = 
 
 
 def write_singles(out: str | Path, count: int = 2000, seed: int = 0, size: int = 256, occluders: float = 0.2,
-                  force: bool = False, progress: Progress = _no_progress, look: str | list[str] | None = None) -> Path:
+                  force: bool = False, progress: Progress | None = None, look: str | list[str] | None = None) -> Path:
     """Write `count` labelled crops to out/images/{i:06d}.jpg and out/labels.json (docs/conventions.md). `look`:
     a look name or several, one drawn per crop (recorded as the item's "look" unless plain default)."""
     if int(count) < 1:
@@ -422,7 +415,7 @@ def write_singles(out: str | Path, count: int = 2000, seed: int = 0, size: int =
     out = prepare_output(out, singles_meta(params, seed), force)
     (out / "images").mkdir(exist_ok=True)
     items = []
-    for i in progress(range(int(count)), int(count), "render"):
+    for i in tracked(range(int(count)), int(count), "render", progress):
         # The look comes from its own stream: item i is item i of the set rendered in that look alone.
         the_look = looks[int(lk.pick(np.random.default_rng([int(seed), 12, i]), len(looks)))]
         img, label = render_single(np.random.default_rng([int(seed), 11, i]), int(size), float(occluders), the_look)

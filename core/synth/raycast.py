@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def _pairs(rel: np.ndarray, rw: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def box_pixels(rel: np.ndarray, rw: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(primitive index, flat region pixel) for every pixel of every primitive's box (N, 4) x0 y0 x1 y1, and
     the pixel count per primitive (the pairs come sorted by primitive, so gathers can be np.repeat)."""
     w = np.maximum(rel[:, 2] - rel[:, 0], 0)
@@ -24,7 +24,7 @@ def _pairs(rel: np.ndarray, rw: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return prim, pix, n
 
 
-def _cones_t(PA, PB, RA, RB, counts, dx, dy, dz):
+def cones_t(PA, PB, RA, RB, counts, dx, dy, dz):
     """Ray hits with round cones (two spheres joined by their tangent cone), after I. Quilez, for pairs of
     (cone index, ray). Returns t (inf = miss) and what the normal needs."""
     ba = PB - PA
@@ -63,7 +63,7 @@ def _cones_t(PA, PB, RA, RB, counts, dx, dy, dz):
     return t, {"body": body, "use2": use2, "y": y}
 
 
-def _cones_normal(PA, PB, RA, RB, prim, t, dx, dy, dz, aux):
+def cones_normal(PA, PB, RA, RB, prim, t, dx, dy, dz, aux):
     pa, pb = PA[prim].astype(np.float32), PB[prim].astype(np.float32)
     ba = pb - pa
     d2 = (np.sum((PB - PA) ** 2, 1) - (RA - RB) ** 2).astype(np.float32)[prim]
@@ -79,7 +79,7 @@ def _cones_normal(PA, PB, RA, RB, prim, t, dx, dy, dz, aux):
     return nx, ny, nz
 
 
-def _ellipsoids_t(EC, Minv, counts, dx, dy, dz):
+def ellipsoids_t(EC, Minv, counts, dx, dy, dz):
     o = -np.einsum("nij,nj->ni", Minv, EC)
     table = np.concatenate([Minv.reshape(-1, 9), o, (np.sum(o * o, 1) - 1.0)[:, None]], 1).T.astype(np.float32)
     m00, m01, m02, m10, m11, m12, m20, m21, m22, o0, o1, o2, cc = np.repeat(table, counts, axis=1)
@@ -95,7 +95,7 @@ def _ellipsoids_t(EC, Minv, counts, dx, dy, dz):
     return t, Minv
 
 
-def _ellipsoids_normal(EC, Minv, prim, t, dx, dy, dz):
+def ellipsoids_normal(EC, Minv, prim, t, dx, dy, dz):
     M = Minv[prim].astype(np.float32)
     q = np.stack([t * dx, t * dy, t * dz], -1) - EC[prim].astype(np.float32)
     loc = np.einsum("pij,pj->pi", M, q)
@@ -103,7 +103,7 @@ def _ellipsoids_normal(EC, Minv, prim, t, dx, dy, dz):
     return n[:, 0], n[:, 1], n[:, 2]
 
 
-def _box(c, Rc, half, dx, dy, dz):
+def box_hits(c, Rc, half, dx, dy, dz):
     o = -(Rc.T @ c)
     ds = [Rc[0, k] * dx + Rc[1, k] * dy + Rc[2, k] * dz for k in range(3)]
     tn = np.full(dx.shape, -np.inf)

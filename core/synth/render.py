@@ -17,9 +17,9 @@ import cv2
 import numpy as np
 
 from core.camera import Rig
-from core.synth.canvas import _NEAR, _bbox_of_spheres, _Canvas, _DepthLookup
+from core.synth.canvas import NEAR, Canvas, DepthLookup, bbox_of_spheres
 from core.synth.primitives import Lighting, Materials, Scene
-from core.synth.raycast import _box, _cones_normal, _cones_t, _ellipsoids_normal, _ellipsoids_t, _pairs
+from core.synth.raycast import box_hits, box_pixels, cones_normal, cones_t, ellipsoids_normal, ellipsoids_t
 
 
 @dataclass
@@ -36,13 +36,13 @@ class Renderer:
 
     def __init__(self, rig: Rig, supersample: int = 1, cull: bool = True):
         self.rig = rig
-        self.canvases = [_Canvas(c) for c in rig]
+        self.canvases = [Canvas(c) for c in rig]
         self.ss = int(supersample)
         self.cull = bool(cull)  # False: test every primitive on every pixel (the benchmark's baseline)
         self.normal_blur = 1.2  # pixels
 
     # -- per view ----------------------------------------------------------------------------------------
-    def render(self, scene: Scene, light: Lighting, view: int) -> tuple[ViewRender, _DepthLookup]:
+    def render(self, scene: Scene, light: Lighting, view: int) -> tuple[ViewRender, DepthLookup]:
         cv = self.canvases[view]
         cam = self.rig[view]
         R, t = cam.R, cam.t
@@ -51,7 +51,7 @@ class Renderer:
         # spheres: the cone lies in their convex hull, so the union of their boxes bounds its projection).
         nc, ne, nb = len(scene.cones), len(scene.ellipsoids), len(scene.boxes)
         if nc + ne + nb == 0:
-            return ViewRender(None, None, None), _DepthLookup(None, cv)
+            return ViewRender(None, None, None), DepthLookup(None, cv)
         cen, rad = [np.zeros((0, 3))], [np.zeros(0)]
         if nc:
             PA = np.array([c[0] for c in scene.cones]) @ R.T + t
@@ -79,7 +79,7 @@ class Renderer:
             K[0, 2] = (cv.K[0, 2] + 0.5) * ss - 0.5
             K[1, 2] = (cv.K[1, 2] + 0.5) * ss - 0.5
         W, H = cv.w * ss, cv.h * ss
-        sb = _bbox_of_spheres(cen, rad, K, W, H)
+        sb = bbox_of_spheres(cen, rad, K, W, H)
         n_prim = nc + ne + nb
         big = np.iinfo(np.int64).max
         valid = (sb[:, 2] > sb[:, 0]) & (sb[:, 3] > sb[:, 1])
@@ -90,7 +90,7 @@ class Renderer:
         np.maximum.at(boxes[:, 2], owner, np.where(valid, sb[:, 2], 0))
         np.maximum.at(boxes[:, 3], owner, np.where(valid, sb[:, 3], 0))
         # A cone reaching from in front of the camera to behind it: test the whole canvas.
-        behind = cen[:, 2] + rad <= _NEAR
+        behind = cen[:, 2] + rad <= NEAR
         mixed = np.zeros(n_prim, bool)
         np.logical_or.at(mixed, owner, behind)
         front = np.zeros(n_prim, bool)
@@ -100,7 +100,7 @@ class Renderer:
             boxes[front] = (0, 0, W, H)
         nonempty = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
         if not nonempty.any():
-            return ViewRender(None, None, None), _DepthLookup(None, cv)
+            return ViewRender(None, None, None), DepthLookup(None, cv)
         boxes[~nonempty] = 0
         rx0, ry0 = boxes[nonempty, 0].min(), boxes[nonempty, 1].min()
         rx1, ry1 = boxes[nonempty, 2].max(), boxes[nonempty, 3].max()
@@ -117,22 +117,22 @@ class Renderer:
         T = np.full(rh * rw, np.inf, np.float32)
         results = []
         if nc:
-            prim, pix, cnt = _pairs(rel[:nc], rw)
+            prim, pix, cnt = box_pixels(rel[:nc], rw)
             if pix.size:
-                tc, aux = _cones_t(PA, PB, RA, RB, cnt, dx[pix], dy[pix], dz[pix])
+                tc, aux = cones_t(PA, PB, RA, RB, cnt, dx[pix], dy[pix], dz[pix])
                 np.minimum.at(T, pix, tc)
                 results.append(("c", prim, pix, tc, aux))
         if ne:
-            prim, pix, cnt = _pairs(rel[nc:nc + ne], rw)
+            prim, pix, cnt = box_pixels(rel[nc:nc + ne], rw)
             if pix.size:
                 Minv = np.linalg.inv(EA)
-                te, aux = _ellipsoids_t(EC, Minv, cnt, dx[pix], dy[pix], dz[pix])
+                te, aux = ellipsoids_t(EC, Minv, cnt, dx[pix], dy[pix], dz[pix])
                 np.minimum.at(T, pix, te)
                 results.append(("e", prim, pix, te, aux))
         for k, (c, Rb, half, m) in enumerate(scene.boxes):
-            prim, pix, _ = _pairs(rel[nc + ne + k:nc + ne + k + 1], rw)
+            prim, pix, _ = box_pixels(rel[nc + ne + k:nc + ne + k + 1], rw)
             if pix.size:
-                tb_, nrm = _box(R @ c + t, R @ Rb, half, dx[pix], dy[pix], dz[pix])
+                tb_, nrm = box_hits(R @ c + t, R @ Rb, half, dx[pix], dy[pix], dz[pix])
                 np.minimum.at(T, pix, tb_)
                 results.append(("b", np.full(pix.size, m, np.int32), pix, tb_, nrm))
         NX = np.zeros(rh * rw, np.float32)
@@ -145,11 +145,11 @@ class Renderer:
                 continue
             p = pix[win]
             if kind == "c":
-                nx, ny, nz = _cones_normal(PA, PB, RA, RB, prim[win], tt[win], dx[p], dy[p], dz[p],
+                nx, ny, nz = cones_normal(PA, PB, RA, RB, prim[win], tt[win], dx[p], dy[p], dz[p],
                                            {k: v[win] for k, v in aux.items()})
                 MID[p] = CM[prim[win]]
             elif kind == "e":
-                nx, ny, nz = _ellipsoids_normal(EC, aux, prim[win], tt[win], dx[p], dy[p], dz[p])
+                nx, ny, nz = ellipsoids_normal(EC, aux, prim[win], tt[win], dx[p], dy[p], dz[p])
                 MID[p] = EM[prim[win]]
             else:
                 nx, ny, nz = aux[0][win], aux[1][win], aux[2][win]
@@ -170,7 +170,7 @@ class Renderer:
         else:
             # Soften the silhouette: average colour across the edge with the neighbourhood.
             alpha = _soft_edges(alpha)
-        lookup = _DepthLookup((rx0, ry0, depth), cv)
+        lookup = DepthLookup((rx0, ry0, depth), cv)
         return self._to_image(cv, rx0, ry0, color, alpha), lookup
 
     def _shade(self, T, hit, NX, NY, NZ, MID, DX, DY, DZ, mats: Materials, scene: Scene, light: Lighting,
@@ -230,7 +230,7 @@ class Renderer:
         out.reshape(-1, 3)[idx] = col
         return out
 
-    def _to_image(self, cv: _Canvas, rx0: int, ry0: int, color: np.ndarray, alpha: np.ndarray) -> ViewRender:
+    def _to_image(self, cv: Canvas, rx0: int, ry0: int, color: np.ndarray, alpha: np.ndarray) -> ViewRender:
         h, w = alpha.shape
         W, H = cv.cam.width, cv.cam.height
         if cv.map is None:

@@ -15,7 +15,7 @@ _MAX_GRID = 4_000_000  # bound on elements × terms in one exact binomial summat
 
 
 # -- validation -------------------------------------------------------------------------------------------------------
-def _as_int_array(x, name: str, minimum: int) -> np.ndarray:
+def as_int_array(x, name: str, minimum: int) -> np.ndarray:
     a = np.asarray(x)
     if a.dtype == bool or not np.issubdtype(a.dtype, np.number):
         raise ValueError(f"{name} must be an integer, got {x!r}")
@@ -27,7 +27,7 @@ def _as_int_array(x, name: str, minimum: int) -> np.ndarray:
     return a
 
 
-def _as_prob_array(x, name: str) -> np.ndarray:
+def as_prob_array(x, name: str) -> np.ndarray:
     a = np.asarray(x, dtype=np.float64)
     if not np.all(np.isfinite(a)) or np.any((a < 0) | (a > 1)):
         raise ValueError(f"{name} must be a probability in [0, 1], got {x!r}")
@@ -85,8 +85,8 @@ def _flat_tail_args(k, N, p) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[
     k = np.asarray(k)
     if not np.all(k == np.round(k)):
         raise ValueError(f"k must be an integer, got {k!r}")
-    N = _as_int_array(N, "N", 0)
-    p = _as_prob_array(p, "p")
+    N = as_int_array(N, "N", 0)
+    p = as_prob_array(p, "p")
     k, N, p = np.broadcast_arrays(k.astype(np.int64), N, p)
     return k.ravel(), N.ravel(), p.ravel(), k.shape
 

@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from core.theory.binomial import _as_int_array, _as_prob_array
-from core.theory.results import _check_views_inliers, predict
+from core.theory.binomial import as_int_array, as_prob_array
+from core.theory.results import check_views_inliers, predict
 
 
 def _check_targets(tp, fdr) -> None:
@@ -37,9 +37,9 @@ def min_views(pck: float, inliers: int = 3, sigma: float = 4.0, width: float = 3
     is evaluated and the first that meets the targets is returned: every smaller V fails them.
     """
     _check_targets(tp, fdr)
-    _as_prob_array(pck, "pck")
-    n = int(_as_int_array(inliers, "inliers", 2))
-    max_views = int(_as_int_array(max_views, "max_views", 2))
+    as_prob_array(pck, "pck")
+    n = int(as_int_array(inliers, "inliers", 2))
+    max_views = int(as_int_array(max_views, "max_views", 2))
     if max_views < n:
         return None
     V = np.arange(max(n, 2), max_views + 1)
@@ -56,7 +56,7 @@ def min_pck(views: int, inliers: int = 3, sigma: float = 4.0, width: float = 368
     TP = 1, FDR = 0, so the feasible set is an interval [PCK*, 1]; bisection finds PCK*.
     """
     _check_targets(tp, fdr)
-    V, n = _check_views_inliers(views, inliers)
+    V, n = check_views_inliers(views, inliers)
     V, n = int(V), int(n)
 
     def ok(p: float) -> bool:

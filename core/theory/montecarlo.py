@@ -15,8 +15,8 @@ import numpy as np
 
 from core.camera import Camera, Rig, intrinsics, look_at
 from core.reprojection import reprojection_error
-from core.theory.binomial import _as_int_array
-from core.theory.results import _check_geometry, _check_views_inliers, false_triangulation
+from core.theory.binomial import as_int_array
+from core.theory.results import check_geometry, check_views_inliers, false_triangulation
 
 
 def dome_rig(views: int, width: int = 368, *, radius: float = 250.0, field: float = 40.0,
@@ -27,7 +27,7 @@ def dome_rig(views: int, width: int = 368, *, radius: float = 250.0, field: floa
     ≈ 2.2 hand sizes) rather than a whole HD frame. Camera directions follow a Fibonacci spiral between the two
     elevations (Panoptic-like: all around, mostly above the subject); `seed` jitters them (None: none).
     """
-    V = int(_as_int_array(views, "views", 2))
+    V = int(as_int_array(views, "views", 2))
     if radius <= 0 or field <= 0:
         raise ValueError("radius and field must be positive")
     rng = np.random.default_rng(seed)
@@ -99,12 +99,12 @@ def monte_carlo_false_triangulation(rig: Rig, inliers: int, sigma: float, trials
     The images must be square (w × w) for the comparison with Result 1 to make sense.
     """
     V = len(rig)
-    _check_views_inliers(V, inliers)
+    check_views_inliers(V, inliers)
     w = int(rig.sizes[0, 0])
     if np.any(rig.sizes != w):
         raise ValueError("monte_carlo_false_triangulation: the theory needs square w×w images of one size")
-    _check_geometry(sigma, w)
-    trials = int(_as_int_array(trials, "trials", 1))
+    check_geometry(sigma, w)
+    trials = int(as_int_array(trials, "trials", 1))
     if triangulator is None:
         from core.triangulate import triangulate as triangulator  # lazy: keeps the analytic part importable alone
     kwargs = dict(conf_threshold=0.2, sigma=float(sigma), min_inliers=int(inliers), groups="points")
@@ -135,9 +135,9 @@ def exhaustive_false_triangulation(rig: Rig, inliers: int, sigma: float, trials:
     for the same seed.
     """
     V = len(rig)
-    _check_views_inliers(V, inliers)
+    check_views_inliers(V, inliers)
     w = int(rig.sizes[0, 0])
-    _check_geometry(sigma, w)
+    check_geometry(sigma, w)
     if rig.has_distortion:
         raise ValueError("exhaustive_false_triangulation supports distortion-free rigs only")
     ia, ib = np.triu_indices(V, 1)

@@ -30,10 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.theory.binomial import _as_int_array, _as_prob_array, log1mexp, log_binom_cdf_below, log_binom_sf
+from core.theory.binomial import as_int_array, as_prob_array, log1mexp, log_binom_cdf_below, log_binom_sf
 
 
-def _check_geometry(sigma, width) -> tuple[np.ndarray, np.ndarray]:
+def check_geometry(sigma, width) -> tuple[np.ndarray, np.ndarray]:
     s = np.asarray(sigma, dtype=np.float64)
     w = np.asarray(width, dtype=np.float64)
     if not np.all(np.isfinite(s)) or np.any(s <= 0):
@@ -46,9 +46,9 @@ def _check_geometry(sigma, width) -> tuple[np.ndarray, np.ndarray]:
     return s, w
 
 
-def _check_views_inliers(views, inliers) -> tuple[np.ndarray, np.ndarray]:
-    V = _as_int_array(views, "views", 2)
-    n = _as_int_array(inliers, "inliers", 2)
+def check_views_inliers(views, inliers) -> tuple[np.ndarray, np.ndarray]:
+    V = as_int_array(views, "views", 2)
+    n = as_int_array(inliers, "inliers", 2)
     if np.any(n > V):
         raise ValueError(f"inliers must not exceed views (n ≤ V), got inliers={inliers!r}, views={views!r}")
     return V, n
@@ -58,19 +58,19 @@ def _check_views_inliers(views, inliers) -> tuple[np.ndarray, np.ndarray]:
 # -- preliminaries and Result 1 ---------------------------------------------------------------------------------------
 def pair_probability(sigma, width) -> np.ndarray:
     """q2 ≈ 2σw / w²: two uniform points in a pair of (rectified) w×w views triangulate within σ."""
-    s, w = _check_geometry(sigma, width)
+    s, w = check_geometry(sigma, width)
     return 2.0 * s * w / (w * w)
 
 
 def support_probability(sigma, width) -> np.ndarray:
     """πσ² / w²: a uniform point in a further view lies within σ of a spurious triangulation's projection."""
-    s, w = _check_geometry(sigma, width)
+    s, w = check_geometry(sigma, width)
     return np.pi * s * s / (w * w)
 
 
 def log_support_tail(views, inliers, sigma, width) -> np.ndarray:
     """log p_{n−2} = log Pr(X ≥ n − 2), X ~ B(V − 2, πσ²/w²)."""
-    V, n = _check_views_inliers(views, inliers)
+    V, n = check_views_inliers(views, inliers)
     return log_binom_sf(n - 2, V - 2, support_probability(sigma, width))
 
 
@@ -81,7 +81,7 @@ def log_q_n(views, inliers, sigma, width) -> np.ndarray:
 
 def log_false_triangulation(views, inliers, sigma, width) -> np.ndarray:
     """Result 1: log FT_n = log Pr(Y ≥ 1), Y ~ B(C(V, 2), q_n)."""
-    V, _ = _check_views_inliers(views, inliers)
+    V, _ = check_views_inliers(views, inliers)
     q = np.exp(log_q_n(views, inliers, sigma, width))
     return log_binom_sf(1, V * (V - 1) // 2, q)
 
@@ -94,8 +94,8 @@ def false_triangulation(views, inliers, sigma, width) -> np.ndarray:
 # -- Results 2 and 3 --------------------------------------------------------------------------------------------------
 def log_point_rates(views, inliers, pck, sigma, width) -> tuple[np.ndarray, np.ndarray]:
     """Result 2: (log TP_p, log FP_p) with TP_p = Pr(Z ≥ n), Z ~ B(V, PCK), FP_p = (1 − TP_p) · FT_n."""
-    V, n = _check_views_inliers(views, inliers)
-    p = _as_prob_array(pck, "pck")
+    V, n = check_views_inliers(views, inliers)
+    p = as_prob_array(pck, "pck")
     log_tp = log_binom_sf(n, V, p)
     log_fp = log_binom_cdf_below(n, V, p) + log_false_triangulation(V, n, sigma, width)
     return log_tp, log_fp
@@ -107,7 +107,7 @@ def log_frame_rates(log_tp_point, log_fp_point, keypoints) -> tuple[np.ndarray, 
     FP = Σ_{k=1..P} C(P,k) TP_p^{P−k} FP_p^k = (TP_p + FP_p)^P − TP_p^P, evaluated as
     (TP_p + FP_p)^P · (1 − (TP_p / (TP_p + FP_p))^P) so FP_p ≪ TP_p loses nothing to cancellation.
     """
-    P = _as_int_array(keypoints, "keypoints", 1)
+    P = as_int_array(keypoints, "keypoints", 1)
     a = np.asarray(log_tp_point, dtype=np.float64)
     b = np.asarray(log_fp_point, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):

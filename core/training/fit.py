@@ -247,7 +247,7 @@ def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, n
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
-def _lr_at(step: int, total: int, cfg: TrainConfig, time_frac: float = 0.0) -> float:
+def lr_at(step: int, total: int, cfg: TrainConfig, time_frac: float = 0.0) -> float:
     """Linear warm-up, then cosine decay over the steps or over `time_frac` of the time limit, whichever is ahead."""
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
@@ -295,7 +295,8 @@ class TrainingDiverged(ValueError):
     """The loss stopped being finite; the checkpoint on disk keeps the last finite epoch."""
 
 
-ProgressFn = Callable[[dict], None]
+# What training reports after every step and epoch (loss, rate, metrics): a log of the run, richer than progress.
+TrainingLog = Callable[[dict], None]
 
 
 def _epoch_batches(order: np.ndarray, steps: int, bs: int) -> list[np.ndarray]:
@@ -311,7 +312,7 @@ def _epoch_batches(order: np.ndarray, steps: int, bs: int) -> list[np.ndarray]:
 
 
 def train(samples: Sequence[Sample], out: str | Path, config: TrainConfig | None = None, *,
-          val_samples: Sequence[Sample] | None = None, progress: ProgressFn | None = None, resume: bool = False,
+          val_samples: Sequence[Sample] | None = None, log: TrainingLog | None = None, resume: bool = False,
           init: str | Path | None = None, overwrite: bool = False) -> dict:
     """Train a detector (a CPM, or MediaPipe's landmark network from `init`) on `samples`, writing a checkpoint to
     `out` after every epoch; returns the run's summary.
@@ -319,7 +320,7 @@ def train(samples: Sequence[Sample], out: str | Path, config: TrainConfig | None
     - `val_samples` None: a `val_fraction` of `samples` is held out (deterministic under the seed).
     - `resume`: continue the run saved in `out` (after a kill), from its last finished epoch.
     - `init`: fine-tune from the weights (and configuration) of another checkpoint.
-    - `progress(info)` is called after every step (`info["kind"] == "step"`) and epoch (`"epoch"`).
+    - `log(info)` is called after every step (`info["kind"] == "step"`) and epoch (`"epoch"`).
     The checkpoint keeps the last weights (for resuming) and the best ones by validation PCK@0.2 (for use).
     """
     cfg = config or TrainConfig()
@@ -399,7 +400,7 @@ def train(samples: Sequence[Sample], out: str | Path, config: TrainConfig | None
                 time_frac = 0.0
                 if cfg.time_limit_s:
                     time_frac = (state["elapsed_s"] + time.perf_counter() - t0) / cfg.time_limit_s
-                lr = _lr_at(state["step"], total_steps, cfg, time_frac)
+                lr = lr_at(state["step"], total_steps, cfg, time_frac)
                 for g in opt.param_groups:
                     g["lr"] = lr
                 bt = pending.result()
@@ -419,8 +420,8 @@ def train(samples: Sequence[Sample], out: str | Path, config: TrainConfig | None
                 n_seen += len(idx)
                 stage_sums = per_stage if stage_sums is None else [a + s for a, s in zip(stage_sums, per_stage,
                                                                                          strict=True)]
-                if progress:
-                    progress({"kind": "step", "epoch": epoch, "epochs": cfg.epochs, "step": b + 1,
+                if log:
+                    log({"kind": "step", "epoch": epoch, "epochs": cfg.epochs, "step": b + 1,
                               "steps": steps_per_epoch, "loss": float(loss.detach()), "lr": lr,
                               "samples_per_s": n_seen / max(1e-9, time.perf_counter() - t0)})
             train_time = time.perf_counter() - t0
@@ -454,8 +455,8 @@ def train(samples: Sequence[Sample], out: str | Path, config: TrainConfig | None
                                     "epoch": epoch, "metrics": metrics, "optimizer": opt.state_dict(),
                                     "train_state": state}, task.fmt)
             prev_sd = cur_sd
-            if progress:
-                progress({"kind": "epoch", "epoch": epoch, "epochs": cfg.epochs, "metrics": m, "best": is_best,
+            if log:
+                log({"kind": "epoch", "epoch": epoch, "epochs": cfg.epochs, "metrics": m, "best": is_best,
                           "stopped": stop})
             if stop:
                 break

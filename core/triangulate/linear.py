@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -50,20 +51,32 @@ def dlt(points2d: np.ndarray, projections: np.ndarray, weights: np.ndarray | Non
     return np.where(enough[..., None], out, np.nan)
 
 
-def _normalised_rig(rig: Rig) -> tuple[np.ndarray, np.ndarray, float]:
-    """Projection matrices for ideal pixels in a normalised world frame, plus that frame's centre and scale."""
+@dataclass(frozen=True)
+class NormalisedRig:
+    """A rig in a normalised world frame (its camera centres about the origin at unit scale), where the DLT is well
+    conditioned: projection matrices `P` (V, 3, 4) for ideal pixels, and the frame's `centre` (3,) and `scale`
+    (world = normalised × scale + centre)."""
+
+    P: np.ndarray
+    centre: np.ndarray
+    scale: float
+    centers: np.ndarray  # (V, 3) the cameras' centres in the normalised frame
+
+
+def normalised_rig(rig: Rig) -> NormalisedRig:
+    """`rig` in its normalised world frame."""
     c, s = _world_normalisation(rig.centers)
     T_inv = np.eye(4)
     T_inv[:3, :3] *= s
     T_inv[:3, 3] = c
-    return rig.P @ T_inv, c, s
+    return NormalisedRig(rig.P @ T_inv, c, s, (rig.centers - c) / s)
 
 
 def triangulate_dlt(points2d: np.ndarray, rig: Rig | Iterable[Camera], weights: np.ndarray | None = None) -> np.ndarray:
     """Weighted DLT of distorted pixel detections (..., V, P, 2) with weights (..., V, P) → (..., P, 3)."""
     rig = Rig.of(rig)
     u = rig.undistort_pixels(np.asarray(points2d, dtype=np.float64))
-    Pn, c, s = _normalised_rig(rig)
+    frame = normalised_rig(rig)
     w = None if weights is None else np.moveaxis(np.asarray(weights, dtype=np.float64), -2, -1)
-    Xn = dlt(np.moveaxis(u, -3, -2), Pn, w)
-    return Xn * s + c
+    Xn = dlt(np.moveaxis(u, -3, -2), frame.P, w)
+    return Xn * frame.scale + frame.centre

@@ -1,6 +1,6 @@
 """RANSAC over views: hypotheses from view pairs (every pair for small rigs; the most confident views' pairs, then
-seeded random pairs, for large ones), each the midpoint of two rays, scored per group (`_ransac`) or per joint
-within a finger's consensus (`_ransac_joints`)."""
+seeded random pairs, for large ones), each the midpoint of two rays, scored per group (`ransac_groups`) or per joint
+within a finger's consensus (`ransac_joints`)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from itertools import combinations
 
 import numpy as np
 
-from core.camera import Rig
 from core.segments import line_closest
-from core.triangulate.gates import _finger_disagrees, _finger_gate
+from core.triangulate.gates import finger_disagrees, finger_gate
+from core.triangulate.rows import GroupRows, SolveSettings
 
 _PARALLEL_EPS = 1e-9
 
@@ -35,7 +35,7 @@ def _pairs_random(n_cand: np.ndarray, n: int, rng: np.random.Generator) -> np.nd
     return np.stack([a, b], axis=-1)
 
 
-def _midpoints(o1, d1, o2, d2):
+def midpoints(o1, d1, o2, d2):
     """Midpoints of the closest points between ray pairs; NaN where the rays are (nearly) parallel or the point is
     behind a camera."""
     s, t, ok = line_closest(o1, d1, o2, d2, parallel_eps=_PARALLEL_EPS)
@@ -53,7 +53,7 @@ def _score_hypotheses(u, cand, rays, centers, Pn, view_a, view_b, sigma):
     H = view_a.shape[1]
     rows = np.arange(N)[:, None]
     pair_ok = cand[rows, view_a] & cand[rows, view_b]
-    X = _midpoints(centers[view_a][:, :, None], rays[rows, view_a], centers[view_b][:, :, None], rays[rows, view_b])
+    X = midpoints(centers[view_a][:, :, None], rays[rows, view_a], centers[view_b][:, :, None], rays[rows, view_b])
     pair_ok &= np.all(np.isfinite(X), axis=(-1, -2))
     # Project every hypothesis into every view with one GEMM; float32 is ample for errors of a few pixels. This is
     # RANSAC's scoring kernel (ideal pixels, no distortion); the residuals returned are core.reprojection's.
@@ -77,15 +77,16 @@ def _score_hypotheses(u, cand, rays, centers, Pn, view_a, view_b, sigma):
     return inl, count - mean_err / (sigma * 1.0001)
 
 
-def _ransac(u: np.ndarray, cand: np.ndarray, score_conf: np.ndarray, rig: Rig, Pn: np.ndarray, c0: np.ndarray,
-            s0: float, rays: np.ndarray, sigma: float, max_hypotheses: int, rng: np.random.Generator) -> np.ndarray:
-    """Best hypothesis inlier masks (N, V) for groups u (N, V, G, 2) of ideal pixels; rays (N, V, G, 3) unit dirs.
+def ransac_groups(rows: GroupRows, settings: SolveSettings) -> np.ndarray:
+    """Best hypothesis inlier masks (N, V) for the groups of `rows` (candidates per group, (N, V)).
 
     Small rigs try every view pair. Large rigs first try the pairs among the most confident views; rows where that
     leaves no clear majority of the candidates as inliers go on to seeded random pairs.
     """
+    u, cand, score_conf, rays = rows.u, rows.cand, rows.view_conf, rows.dirs
+    Pn, centers, sigma = settings.frame.P, settings.frame.centers, settings.sigma
+    max_hypotheses, rng = settings.max_hypotheses, settings.rng
     N, V, G, _ = u.shape
-    centers = (rig.centers - c0) / s0  # (V, 3)
     if V * (V - 1) // 2 <= max_hypotheses // 4:
         pairs = _pairs_all(V)
         va, vb = (np.broadcast_to(pairs[:, i], (N, len(pairs))) for i in (0, 1))
@@ -119,7 +120,7 @@ def _joint_hypothesis_errors(u, cand, rays, centers, Pn, view_a, view_b):
     N, V, G, _ = u.shape
     H = view_a.shape[1]
     rows = np.arange(N)[:, None]
-    X = _midpoints(centers[view_a][:, :, None], rays[rows, view_a], centers[view_b][:, :, None], rays[rows, view_b])
+    X = midpoints(centers[view_a][:, :, None], rays[rows, view_a], centers[view_b][:, :, None], rays[rows, view_b])
     ok = cand[rows, view_a] & cand[rows, view_b] & np.all(np.isfinite(X), axis=-1)  # (N, H, G)
     Xh = np.concatenate([np.where(ok[..., None], X, 0.0), np.ones(X.shape[:-1] + (1,))], axis=-1)
     h = (Xh.reshape(-1, 4).astype(np.float32) @ Pn.reshape(V * 3, 4).T.astype(np.float32)).reshape(N, H, G, V, 3)
@@ -140,11 +141,11 @@ def _select_joint_hypotheses(err: np.ndarray, sigma: float) -> tuple[np.ndarray,
     views) is not lost. The key ranks rows' results by their joint inliers, ties broken by lower mean error.
     """
     N = err.shape[0]
-    gated = _finger_gate(err, sigma)  # (N, H, V, G)
+    gated = finger_gate(err, sigma)  # (N, H, V, G)
     count = gated.sum(axis=(-1, -2))
     mean_err = np.sum(np.where(gated, err, 0.0), axis=(-1, -2)) / np.maximum(count, 1)
     best = np.argmax(count - mean_err / (sigma * 1.0001), axis=1)
-    finger_views = ~_finger_disagrees(err[np.arange(N), best], sigma)  # (N, V)
+    finger_views = ~finger_disagrees(err[np.arange(N), best], sigma)  # (N, V)
     own = finger_views[:, None, :, None] & (err < sigma)  # (N, H, V, G)
     n_own = own.sum(axis=2)  # (N, H, G)
     own_err = np.sum(np.where(own, err, 0.0), axis=2) / np.maximum(n_own, 1)
@@ -154,16 +155,16 @@ def _select_joint_hypotheses(err: np.ndarray, sigma: float) -> tuple[np.ndarray,
     return inl, np.take_along_axis(key, pick[:, None, :], axis=1)[:, 0].sum(axis=-1)
 
 
-def _ransac_joints(u: np.ndarray, cand: np.ndarray, score_conf: np.ndarray, rig: Rig, Pn: np.ndarray,
-                   c0: np.ndarray, s0: float, rays: np.ndarray, sigma: float, max_hypotheses: int,
-                   rng: np.random.Generator) -> np.ndarray:
-    """Per-joint inlier masks (N, V, G) for finger rows u (N, V, G, 2) with per-joint candidates cand (N, V, G).
+def ransac_joints(rows: GroupRows, settings: SolveSettings) -> np.ndarray:
+    """Per-joint inlier masks (N, V, G) for finger `rows` with per-joint candidates (N, V, G).
 
-    The same hypotheses as `_ransac` (every pair for small rigs; the most confident views' pairs, then seeded
+    The same hypotheses as `ransac_groups` (every pair for small rigs; the most confident views' pairs, then seeded
     random pairs where fewer than half of the joint candidates are inliers), scored per joint and finger.
     """
+    u, cand, score_conf, rays = rows.u, rows.cand, rows.view_conf, rows.dirs
+    Pn, centers, sigma = settings.frame.P, settings.frame.centers, settings.sigma
+    max_hypotheses, rng = settings.max_hypotheses, settings.rng
     N, V, G, _ = u.shape
-    centers = (rig.centers - c0) / s0
     view_cand = cand.any(axis=-1)
     # Every pair while they fit the budget: a joint needs a pair that is right for it, which the most confident
     # views' pairs often lack when joints are wrong on their own.

@@ -53,8 +53,8 @@ def _reproject_full(rig: Rig, X: np.ndarray, jacobian: bool = True) -> tuple[np.
     return uv, J
 
 
-def _refine(rig: Rig, X: np.ndarray, obs: np.ndarray, mask: np.ndarray,
-            steps: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def refine_points(rig: Rig, X: np.ndarray, obs: np.ndarray, mask: np.ndarray,
+                  steps: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Gauss–Newton on the summed squared reprojection error (distortion included) over masked views, per point.
 
     X (N, G, 3) starts from the linear solution, which is already close, so two steps converge to well below the

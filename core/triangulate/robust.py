@@ -10,10 +10,11 @@ import numpy as np
 from core.camera import Camera, Rig
 from core.reprojection import mean_error, reprojection_error
 from core.skeleton import FINGERS, NUM_KEYPOINTS
-from core.triangulate.linear import _normalised_rig
+from core.triangulate.linear import normalised_rig
 from core.triangulate.record import Triangulation
-from core.triangulate.solve import _solve_groups, _solve_joints
-from core.triangulate.widen import _widened_gate, _widened_refit
+from core.triangulate.rows import GroupRows, LayoutFit, SolveSettings
+from core.triangulate.solve import solve_groups, solve_joints
+from core.triangulate.widen import widened_gate, widened_refit
 
 _CHUNK_ELEMENTS = 4_000_000  # bound on N × H × V per chunk (memory ~ a few hundred MB at most)
 
@@ -70,12 +71,12 @@ def triangulate(points2d: np.ndarray, conf: np.ndarray, rig: Rig | Iterable[Came
     xy = rig.normalized_undistorted(np.where(finite[..., None], pts, 0.0))  # (F, V, P, 2), undistorted once
     u = np.where(finite[..., None], rig.normalized_to_pixels(xy), np.nan)  # ideal pixels
     dirs = rig.normalized_to_rays(xy)  # (F, V, P, 3) unit world directions
-    Pn, c0, s0 = _normalised_rig(rig)
+    settings = SolveSettings(rig, normalised_rig(rig), sigma, min_inliers, max_hypotheses, rng)
     per_joint = groups == "fingers" and regate_joints
 
     points3d = np.full((F, P, 3), np.nan)
     inliers = np.zeros((F, V, P), bool)
-    buckets = []
+    fits = []
     for idx in _group_index(groups, P):
         n_groups, G = idx.shape
         # (F, V, n_groups, G, ...) → rows N = F × n_groups
@@ -91,35 +92,33 @@ def triangulate(points2d: np.ndarray, conf: np.ndarray, rig: Rig | Iterable[Came
         uv_out = np.full((N, V, G, 2), np.nan)
         if per_joint:
             cand = fg & (cg > conf_threshold)  # (N, V, G): a view is a candidate per joint
-            view_conf = np.where(cand, cg, 0.0).mean(-1)
+            rows = GroupRows(ug, og, dg, cand, np.where(cand, cg, 0.0).mean(-1))
             inl_out = np.zeros((N, V, G), bool)
         else:
-            cand = np.all(fg & (cg > conf_threshold), axis=-1)  # (N, V)
-            view_conf = cg.mean(-1)
+            rows = GroupRows(ug, og, dg, np.all(fg & (cg > conf_threshold), axis=-1), cg.mean(-1))  # cand (N, V)
             inl_out = np.zeros((N, V), bool)
-        solve = _solve_joints if per_joint else _solve_groups
+        solve = solve_joints if per_joint else solve_groups
         for s in range(0, N, chunk):
             sl = slice(s, min(N, s + chunk))
-            X_out[sl], inl_out[sl], uv_out[sl] = solve(
-                ug[sl], og[sl], dg[sl], cand[sl], view_conf[sl], rig, Pn, c0, s0, sigma, min_inliers,
-                max_hypotheses, rng)
+            X_out[sl], inl_out[sl], uv_out[sl] = solve(rows[sl], settings)
         if not per_joint:
             inl_out = np.repeat(inl_out[:, :, None], G, axis=2)
-        buckets.append((idx, ug, og, cand, X_out, inl_out, uv_out, chunk))
+        fits.append(LayoutFit(idx, rows, X_out, inl_out, uv_out, chunk))
 
     fit_views, fit_gate = None, None
     if per_joint:
-        fit_gate = _widened_gate(buckets, sigma)
+        fit_gate = widened_gate(fits, sigma)
         fit_views = np.zeros((F, V, P), bool)
-    for idx, ug, og, cand, X_out, inl_out, uv_out, chunk in buckets:
-        n_groups, G = idx.shape
+    for fit in fits:
+        n_groups, G = fit.idx.shape
+        X_out, inl_out, uv_out = fit.points, fit.inliers, fit.reproj
         V_out = inl_out.copy()
         if fit_gate is not None and fit_gate > sigma:
-            for s in range(0, len(X_out), chunk):
-                sl = slice(s, min(len(X_out), s + chunk))
-                X_out[sl], inl_out[sl], uv_out[sl], V_out[sl] = _widened_refit(
-                    rig, ug[sl], og[sl], cand[sl], X_out[sl], inl_out[sl], uv_out[sl], fit_gate, sigma, min_inliers)
-        cols = idx.ravel()
+            for s in range(0, len(X_out), fit.chunk):
+                sl = slice(s, min(len(X_out), s + fit.chunk))
+                X_out[sl], inl_out[sl], uv_out[sl], V_out[sl] = widened_refit(
+                    fit.rows[sl], settings, X_out[sl], inl_out[sl], uv_out[sl], fit_gate)
+        cols = fit.idx.ravel()
         points3d[:, cols] = X_out.reshape(F, n_groups * G, 3)
         inliers[:, :, cols] = inl_out.reshape(F, n_groups, V, G).transpose(0, 2, 1, 3).reshape(F, V, -1)
         if fit_views is not None:

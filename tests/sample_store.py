@@ -1,4 +1,4 @@
-"""A small review-ready store without a detector: for UI tests, the frame benchmark and screenshots.
+"""A small review-ready store without a detector: for the UI's tests, the frame benchmark and screenshots.
 
 A tiny synthetic capture (core/synth) is imported; "detections" are the 2D ground truth plus Gaussian noise (and
 a few gross outliers), stored for every image under a model named `gt-noise`; round 0 is then started by the loop
@@ -10,8 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
+from app.loop.simulated import simulated_detections
 from db.store import Store
 
 
@@ -32,8 +31,7 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
                        noisy_px: float = 20.0) -> dict:
     """Import `capture_dir` into the store at `db` and queue round 0 from noisy ground truth. Idempotent.
 
-    offset_view: shift that view's detections by `offset_px` (a systematic offset, like a calibration fault);
-    noisy_view: add `noisy_px` of Gaussian noise to that view's detections (a view the detector is bad at).
+    offset_view, noisy_view: as app.loop.simulated.simulated_detections.
     Returns {"store": Store, "capture_id", "round_id", "model_id", "candidates": [ids]}."""
     from app.loop.start import start_round
     from db.panoptic import import_panoptic
@@ -44,7 +42,7 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
                             metrics={"note": "fake detections for UI tests"})
     rnd = store.get_round(0)
     if rnd is None or not store.candidates(rnd.id):
-        fake_detections(store, cid, model.id, noise_px=noise_px, outlier_rate=outlier_rate, seed=seed,
+        simulated_detections(store, cid, model.id, noise_px=noise_px, outlier_rate=outlier_rate, seed=seed,
                         offset_view=offset_view, offset_px=offset_px, noisy_view=noisy_view, noisy_px=noisy_px)
         frames = len(store.image_grid(cid).frame_ids)
         rnd = start_round(store, round_index=0, model=model.id, capture_ids=[cid],
@@ -52,30 +50,3 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
                                   "min_avg_inliers": 3.0})
     return {"store": store, "capture_id": cid, "round_id": rnd.id, "model_id": model.id,
             "candidates": [c.id for c in store.candidates(rnd.id)]}
-
-
-def fake_detections(store: Store, cid: int, model_id: int, *, noise_px: float = 1.5, outlier_rate: float = 0.05,
-                    seed: int = 0, offset_view: int | None = None, offset_px: float = 15.0,
-                    noisy_view: int | None = None, noisy_px: float = 20.0) -> int:
-    """Store 'detections' for `model_id` on every image of capture `cid`: the right hand's 2D ground truth + Gaussian
-    noise, a share of gross outliers, lower confidence on hidden joints. Returns the number of detections stored."""
-    gt = store.get_gt_hands2d(cid)
-    grid = store.image_grid(cid)
-    rng = np.random.default_rng(seed)
-    pts = gt["points"][:, :, 0].astype(np.float64)  # right hand (F, V, 21, 2)
-    F, V = pts.shape[:2]
-    noisy = pts + rng.normal(0, noise_px, pts.shape)
-    bad = rng.random((F, V, 21)) < outlier_rate
-    noisy[bad] += rng.normal(0, 40, (int(bad.sum()), 2))
-    if offset_view is not None:
-        noisy[:, offset_view] += offset_px / np.sqrt(2)
-    if noisy_view is not None:
-        noisy[:, noisy_view] += rng.normal(0, noisy_px, noisy[:, noisy_view].shape)
-    conf = np.where(np.isfinite(noisy[..., 0]), rng.uniform(0.5, 0.95, (F, V, 21)), 0.0)
-    conf = np.where(gt["visible"][:, :, 0], conf, conf * 0.3)
-    # Every readable image gets a row (NaN and confidence 0 where the hand is not in it), as a detector's run leaves
-    # them: the loop then finds nothing left to detect.
-    fi, vi = np.nonzero((grid.image_ids >= 0) & grid.ok)
-    store.bulk_add_detections(model_id, grid.image_ids[fi, vi], noisy[fi, vi].astype(np.float32),
-                              conf[fi, vi].astype(np.float32))
-    return len(fi)

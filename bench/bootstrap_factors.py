@@ -208,7 +208,7 @@ def pseudo_samples(store: Store, rnd, labels, exclude_captures: set[int], passed
         body = bodies_on_grid(store, cid, sub.frame_ids)
         kp, w, vis = relabel(rig, sub.tri.points3d, sub.tri.inliers, np.zeros((len(sel), 5), bool), params,
                              torso=body if cap.has_torso else None, elbows=elbows_from_body(body, sub.hands),
-                             unit_m=cap.metres_per_unit)
+                             unit_m=cap.unit_m)
         rows = grid_rows(grid, sub.frame_ids)
         img = grid.image_ids[rows]
         use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)

@@ -152,7 +152,7 @@ def main() -> None:
     det = store.get_detections(cid, model_row.id)
     t = time.time()
     res = triangulate_and_rank(det.keypoints.astype(np.float64), det.confidence.astype(np.float64), rig,
-                               det.frame_numbers, p, cap.metres_per_unit)
+                               det.frame_numbers, p, cap.unit_m)
     log(f"triangulated and filtered {len(det.frame_ids)} frames in {time.time() - t:.1f} s")
     gt = store.get_gt_hands2d(cid)
     gt2d = gt["points"][:, :, 0].astype(np.float64)

@@ -65,7 +65,7 @@ def collect(work: Path, preset: str, overrides: dict, model: str) -> dict[str, n
         rig = store.rig(cid)
         det = store.get_detections(cid, model_row.id)
         res = triangulate_and_rank(det.keypoints.astype(np.float64), det.confidence.astype(np.float64), rig,
-                                   det.frame_numbers, p, store.get_capture(cid).metres_per_unit)
+                                   det.frame_numbers, p, store.get_capture(cid).unit_m)
         gt = store.get_gt_hands2d(cid)
     finally:
         store.close()

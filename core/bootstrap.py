@@ -42,15 +42,15 @@ class RoundResult:
     queue: np.ndarray  # indices into F, best first
 
 
-def triangulate_and_rank(points2d: np.ndarray, conf: np.ndarray, rig: Rig, frame_numbers: np.ndarray,
+def triangulate_and_rank(keypoints: np.ndarray, confidence: np.ndarray, rig: Rig, frame_numbers: np.ndarray,
                          params: BootstrapParams, unit_m: float, body: np.ndarray | None = None) -> RoundResult:
     """Steps b–d on detections (F, V, 21, 2), (F, V, 21) of one hand (either: the body capsules leave out both
     forearms)."""
-    tri = triangulate(points2d, conf, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
+    tri = triangulate(keypoints, confidence, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
                       min_inliers=params.min_inliers, groups=params.groups)
     occluded = occlusion_by_body(rig, tri.points3d, body, unit_m, params)
     filters = filter_frames(tri, frame_numbers, params, unit_m, occluded)
-    scores = frame_scores(tri, conf)
+    scores = frame_scores(tri, confidence)
     queue = select_candidates(scores, filters.passed, frame_numbers, params.window,
                               params.n_best_for(len(frame_numbers)))
     return RoundResult(tri=tri, scores=scores, filters=filters, occluded=occluded, queue=queue)

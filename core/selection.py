@@ -8,9 +8,9 @@ import numpy as np
 from core.triangulate import Triangulation
 
 
-def frame_scores(tri: Triangulation, conf: np.ndarray) -> np.ndarray:
-    """Eq. 7 per frame (F,): the sum over keypoints of the inlier views' detection confidences."""
-    return tri.score(conf)
+def frame_scores(tri: Triangulation, confidence: np.ndarray) -> np.ndarray:
+    """Eq. 7 per frame (F,): the sum over keypoints of the inlier views' detection confidences (F, V, P)."""
+    return tri.score(confidence)
 
 
 def select_candidates(scores: np.ndarray, passed: np.ndarray, frame_numbers: np.ndarray, window: int,

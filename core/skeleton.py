@@ -13,6 +13,22 @@ import numpy as np
 NUM_KEYPOINTS = 21
 HANDS = ("right", "left")  # hand slot order: slot 0 is the right hand, slot 1 the left
 
+
+def hand_slot(hand: int | str) -> int:
+    """The slot a hand is kept at (0 right, 1 left), given as its name or as that slot; ValueError otherwise."""
+    if isinstance(hand, str):
+        if hand not in HANDS:
+            raise ValueError(f"hand {hand!r}: expected one of {', '.join(HANDS)}")
+        return HANDS.index(hand)
+    if isinstance(hand, bool) or int(hand) not in range(len(HANDS)):
+        raise ValueError(f"hand {hand!r}: expected one of {', '.join(HANDS)} or its slot 0..{len(HANDS) - 1}")
+    return int(hand)
+
+
+def hand_name(slot: int) -> str:
+    """'right' or 'left' for a hand slot (or a name, returned as it is); ValueError otherwise."""
+    return HANDS[hand_slot(slot)]
+
 FINGER_NAMES: tuple[str, ...] = ("thumb", "index", "middle", "ring", "little")
 
 # Per finger, its 4 keypoints from the base to the tip.

@@ -79,11 +79,12 @@ def parse_box(text: str | None, width: int, height: int) -> np.ndarray:
     return b
 
 
-def next_box(kp: np.ndarray, conf: np.ndarray, prev: np.ndarray, *, conf_threshold: float = 0.2,
+def next_box(keypoints: np.ndarray, confidence: np.ndarray, prev: np.ndarray, *, conf_threshold: float = 0.2,
              min_keypoints: int = 6) -> np.ndarray | None:
     """Single-view tracking: the training-box rule around the confident keypoints (P, 2) of one frame, for the next
     frame; None when fewer than `min_keypoints` are confident (the caller keeps `prev`)."""
-    ok = np.isfinite(kp).all(-1) & (conf >= conf_threshold)
+    kp = keypoints
+    ok = np.isfinite(kp).all(-1) & (confidence >= conf_threshold)
     if ok.sum() < min_keypoints:
         return None
     b = training_boxes(kp[None], ok[None])[0]

@@ -53,13 +53,13 @@ def holdout(keys: np.ndarray, share: float, seed: int, min_keep: int = 1, min_he
     return np.isin(keys, held)
 
 
-def leave_one_view_out(kp: np.ndarray, conf: np.ndarray, rig: Rig, params: BootstrapParams) -> np.ndarray:
+def leave_one_view_out(keypoints: np.ndarray, confidence: np.ndarray, rig: Rig, params: BootstrapParams) -> np.ndarray:
     """References `(F, V, P, 2)`: each view's joints triangulated (the round's RANSAC) from every *other* view's
     detections `(F, V, P, 2)` / `(F, V, P)`, projected into that view; NaN where they do not triangulate."""
-    kp = np.asarray(kp, np.float64)
+    kp = np.asarray(keypoints, np.float64)
     F, V = kp.shape[:2]
     big_kp = np.repeat(kp, V, axis=0)  # (F*V, V, P, 2): row (f, v) is frame f with view v left out
-    big_cf = np.repeat(np.asarray(conf, np.float64), V, axis=0)
+    big_cf = np.repeat(np.asarray(confidence, np.float64), V, axis=0)
     v_out = np.tile(np.arange(V), F)
     big_cf[np.arange(F * V), v_out] = 0.0
     tri = triangulate(big_kp, big_cf, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,

@@ -21,7 +21,7 @@ from core.anatomy import FINGER_RADII  # surface radii × L at (base, j2, j3, ti
 from core.body import COCO19
 from core.camera import Rig
 from core.segments import segment_closest
-from core.skeleton import FINGERS, HANDS, NUM_KEYPOINTS
+from core.skeleton import FINGERS, NUM_KEYPOINTS, hand_name
 
 PALM_HALF_THICKNESS = 0.062  # × L
 WRIST_HALF_WIDTH = 0.12  # × L: the palm's width where it meets the forearm, each side of the wrist joint
@@ -100,7 +100,7 @@ def elbows_from_body(body: np.ndarray | None, hands: np.ndarray) -> np.ndarray |
     if body is None:
         return None
     b = np.asarray(body, np.float64)
-    idx = np.array([COCO19[f"{HANDS[int(h)][0]}_elbow"] for h in np.asarray(hands).ravel()], dtype=np.int64)
+    idx = np.array([COCO19[f"{hand_name(h)[0]}_elbow"] for h in np.asarray(hands).ravel()], dtype=np.int64)
     e = b[np.arange(len(b)), idx] if len(b) else np.zeros((0, 4))
     with np.errstate(invalid="ignore"):
         return np.where((e[:, 3] > 0)[:, None], e[:, :3], np.nan)

@@ -12,7 +12,7 @@ import numpy as np
 
 from core.formats.atomic import write_bytes
 from core.formats.coco import CocoItem, read_coco, write_coco
-from core.skeleton import HANDS
+from core.skeleton import hand_name
 from db.panoptic import CaptureImportError, image_inside, probe_image
 from db.store import ROUND_SOURCES, Store
 
@@ -45,7 +45,7 @@ def export_training_coco(store: Store, out_dir: str | Path, *, rounds: Sequence[
         (out / "images").mkdir(exist_ok=True)
     for i in range(len(labels.label_ids)):
         kp = np.where((labels.weight[i] > 0)[:, None], labels.keypoints[i].astype(np.float64), np.nan)
-        hand = HANDS[int(labels.hands[i])]
+        hand = hand_name(labels.hands[i])
         if not np.isfinite(kp).any():
             skipped += 1
             continue

@@ -86,11 +86,6 @@ class Capture(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow, onupdate=utcnow)
 
-    @property
-    def metres_per_unit(self) -> float:
-        """Metres per world unit; a capture stored without a unit is taken to be in centimetres."""
-        return float(self.unit_m or 0.01)
-
 
 class Camera(Base):
     __tablename__ = "camera"
@@ -239,7 +234,7 @@ class Triangulation(Base):
 class Candidate(Base):
     """One entry of a round's N-best review queue, with a reviewer lease.
 
-    `decision` mirrors the effective verdict (None = still to review); the verdict table is the record.
+    `decision` mirrors the standing verdict (None = still to review); the verdict table is the record.
     """
 
     __tablename__ = "candidate"

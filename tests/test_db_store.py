@@ -329,7 +329,7 @@ def test_threads_never_share_a_candidate(tmp_path, db_url):
     assert not errors
     all_ids = [i for ids in claims.values() for i in ids]
     assert len(all_ids) == 40 and len(set(all_ids)) == 40
-    assert len(store.effective_verdicts(rnd.id)) == 40
+    assert len(store.standing_verdicts(rnd.id)) == 40
 
 
 def test_verdict_undo_lineage(loaded):
@@ -340,11 +340,11 @@ def test_verdict_undo_lineage(loaded):
     v1 = store.add_verdict(c0.id, "ann", "accept", rejected_fingers={"thumb": "tip off"}, seconds=3.0)
     c1 = store.next_candidate(rid, "ann")
     v2 = store.add_verdict(c1.id, "ann", "reject", reason="wrong hand")
-    assert [e.candidate_id for e in store.effective_verdicts(rid)] == [cids[0], cids[1]]
+    assert [e.candidate_id for e in store.standing_verdicts(rid)] == [cids[0], cids[1]]
     u = store.undo_last_verdict("ann")
     assert u.decision == "undo" and u.supersedes_id == v2.id
     assert store.next_candidate(rid, "ann").id == c1.id  # back to the undone frame
-    eff = store.effective_verdicts(rid)
+    eff = store.standing_verdicts(rid)
     assert [e.verdict_id for e in eff] == [v1.id] and eff[0].rejected_fingers == {"thumb": "tip off"}
     v3 = store.add_verdict(c1.id, "ann", "accept")
     assert v3.supersedes_id == u.id
@@ -353,7 +353,7 @@ def test_verdict_undo_lineage(loaded):
     assert store.undo_last_verdict("ann").supersedes_id == v3.id
     assert store.undo_last_verdict("ann").supersedes_id == v1.id
     assert store.undo_last_verdict("ann") is None
-    assert store.effective_verdicts(rid) == []
+    assert store.standing_verdicts(rid) == []
     assert table_rows(store.url)["verdict"] == 6  # nothing deleted
     with pytest.raises(StoreError, match="unknown finger"):
         store.add_verdict(cids[2], "ann", "accept", rejected_fingers=["pinkie"])
@@ -361,9 +361,9 @@ def test_verdict_undo_lineage(loaded):
         store.add_verdict(cids[2], "ann", "maybe")
     # an auto review in one go
     vids = store.add_verdicts(cids, "auto", ["accept", "reject", "accept"], reasons=[None, "bones", None])
-    assert [e.decision for e in store.effective_verdicts(rid)] == ["accept", "reject", "accept"]
+    assert [e.decision for e in store.standing_verdicts(rid)] == ["accept", "reject", "accept"]
     assert store.verdict_history(cids[0])[-1].id == vids[0]
-    assert [e.candidate_id for e in store.effective_verdicts(rid, decisions=["accept"])] == [cids[0], cids[2]]
+    assert [e.candidate_id for e in store.standing_verdicts(rid, decisions=["accept"])] == [cids[0], cids[2]]
 
 
 def test_labels_supersede_and_training_set(loaded):
@@ -396,7 +396,7 @@ def test_labels_supersede_and_training_set(loaded):
     t = store.training_labels(rounds=[0])
     assert new[0] in t.label_ids and ids[0] not in t.label_ids
     np.testing.assert_allclose(t.keypoints[list(t.label_ids).index(new[0])], kp2[0], rtol=1e-6)
-    assert store.retire_labels(manual, "wrong person") == 1
+    assert store.supersede_labels(manual, "wrong person") == 1
     assert len(store.training_labels().label_ids) == 0
     # labels on a corrupt image are not used for training
     store.mark_image(int(imgs[2]), "corrupt", "bad")
@@ -545,7 +545,7 @@ def test_processes_never_share_a_candidate(tmp_path, db_url):
     assert all(p.returncode == 0 for p in procs)
     ids = [int(x) for out in outs for x in out.split()]
     assert len(ids) == 60 and len(set(ids)) == 60
-    assert len(store.effective_verdicts(rnd.id)) == 60
+    assert len(store.standing_verdicts(rnd.id)) == 60
 
 
 def test_not_a_database_file(tmp_path):

@@ -377,7 +377,7 @@ def test_six_reviewing_processes_never_share_a_frame_and_lose_no_verdict(tmp_pat
     assert len(ids) == 90 and len(set(ids)) == 90 and held in ids  # none twice, none lost, the dead one's re-served
     assert sum(bool(got) for got in served.values()) >= 2  # the processes did share the queue
     who = {c: name for name, got in served.items() for c in got}
-    verdicts = store.effective_verdicts(rnd.id)
+    verdicts = store.standing_verdicts(rnd.id)
     assert len(verdicts) == 90 and table_counts(db)["verdict"] == 90
     assert all(who[v.candidate_id] == v.reviewer for v in verdicts)
     assert all(v.decision == ("accept" if v.candidate_id % 3 else "reject") for v in verdicts)

@@ -278,7 +278,7 @@ def test_auto_review_rejects_the_flagged_finger_and_its_labels_drop_it(capture, 
         assert recs and all(set(r["flagged"]) == {"little"} for r in recs)
         out = auto_review(store)
         assert out["accepted"] == len(store.candidates(rnd.id)) > 0 and out["fingers_rejected"] == out["accepted"]
-        vs = store.effective_verdicts(rnd.id)
+        vs = store.standing_verdicts(rnd.id)
         assert all(set(v.rejected_fingers) == {"little"} and "lies on the index" in v.rejected_fingers["little"]
                    for v in vs)
         assert build_labels(store) > 0

@@ -26,7 +26,7 @@ def test_the_importer_reads_it_with_its_ground_truth(mesh_cap, tmp_path):
         rep = import_panoptic(store, mesh_cap)
         assert rep.images == 48 and rep.hands2d_gt == 48 and rep.bodies3d == 6
         cap = store.get_capture(rep.capture_id)
-        assert cap.kind == "synthetic" and cap.metres_per_unit == 0.01
+        assert cap.kind == "synthetic" and cap.unit_m == 0.01
         gt = store.get_gt_hands2d(rep.capture_id)
         assert gt["has"][:, :, 0].all() and np.isfinite(gt["elevation_deg"][:, :, 0]).all()
 

@@ -126,7 +126,7 @@ def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, t
         n = len(store.candidates(rnd.id))
         out = simulated_review(store, max_finger_px=6.0)
         assert out == {"accepted": n, "rejected": 0, "fingers_rejected": 0}  # labels from the truth look right
-        assert {v.reviewer for v in store.effective_verdicts(rnd.id)} == {"simulated"}
+        assert {v.reviewer for v in store.standing_verdicts(rnd.id)} == {"simulated"}
         assert simulated_review(store) == {"accepted": 0, "rejected": 0, "fingers_rejected": 0}
         assert len(tris) >= n
     # a reviewer stricter than the detections' noise rejects fingers or frames, and says why
@@ -140,7 +140,7 @@ def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, t
         assert main(["review", "--simulated", "0.5", "--db", str(tmp_path / "s2.db")]) == 0  # the CLI's way in
         out = json.loads(capsys.readouterr().out)
         assert out["rejected"] + out["fingers_rejected"] > 0
-        vs = store.effective_verdicts(rnd.id)
+        vs = store.standing_verdicts(rnd.id)
         assert all("simulated reviewer" in v.reason for v in vs if v.decision == "reject")
         assert all("simulated reviewer" in why for v in vs for why in v.rejected_fingers.values())
 
@@ -161,7 +161,7 @@ def test_cli_bootstrap_runs_headless_rounds_with_the_simulated_reviewer(world, t
     assert out["round"] == 0 and out["status"] == "finished" and out["model_out"] is not None
     with Store(db) as store:
         rnd = store.get_round(0)
-        verdicts = store.effective_verdicts(rnd.id)
+        verdicts = store.standing_verdicts(rnd.id)
         assert len(verdicts) == len(store.candidates(rnd.id)) > 0  # every queued frame got a verdict
         assert {v.reviewer for v in verdicts} == {"simulated"}
         assert any(v.decision == "accept" for v in verdicts) and out["counts"]["labels"] > 0
@@ -382,7 +382,7 @@ def test_auto_review_never_overrides_a_persons_verdict(world, tmp_path):
         store.add_verdict(open_ids[0], "person", "reject", reason="thumb wrong")  # after the queue was read
         written = store.add_verdicts(open_ids, "auto", ["accept"] * len(open_ids), only_open=True)
         assert len(written) == len(open_ids) - 1
-        standing = {v.candidate_id: (v.reviewer, v.decision) for v in store.effective_verdicts(rnd.id)}
+        standing = {v.candidate_id: (v.reviewer, v.decision) for v in store.standing_verdicts(rnd.id)}
         assert standing[open_ids[0]] == ("person", "reject")
         assert auto_review(store) == {"accepted": 0, "rejected": 0, "skipped": 0}  # nothing open is left
 
@@ -414,7 +414,7 @@ def test_a_verdict_changed_after_labels_were_built_retires_its_labels(world, tmp
     with store:
         auto_review(store)
         n = build_labels(store, rnd.index)
-        accepted = store.effective_verdicts(rnd.id, decisions=["accept"])
+        accepted = store.standing_verdicts(rnd.id, decisions=["accept"])
         assert n > 0 and len(accepted) >= 2
         before = len(store.training_labels(rounds=[rnd.index], manual=False).label_ids)
         changed = accepted[0]

@@ -175,7 +175,7 @@ def test_an_undo_racing_another_undo_walks_further_back(postgres):
         t.join(10)
         assert done[0].supersedes_id == v1.id  # walked back past the verdict the other tab withdrew
         assert [v.decision for v in store.verdict_history(cids[1])] == ["reject", "undo"]
-        assert store.effective_verdicts(rid) == []
+        assert store.standing_verdicts(rid) == []
     finally:
         other.close()
         store.close()

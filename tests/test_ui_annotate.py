@@ -388,7 +388,7 @@ def t0_singles(review, tmp_path):
     cap = next(c for c in store.captures() if c.kind == "singles")
     images = store.images(capture_id=cap.id)
     left = next(r for r in images if r.extra.get("hand") == "left")
-    store.retire_labels([lb.id for lb in store.labels_for_image(left.id)], "test: to be labelled again")
+    store.supersede_labels([lb.id for lb in store.labels_for_image(left.id)], "test: to be labelled again")
     return {"capture": cap, "left": left.id}
 
 

@@ -112,7 +112,7 @@ def test_a_wrong_finger_corrected_in_two_views_becomes_a_label_on_the_truth(brow
         assert statistics.median(redraws) < 1.0, redraws  # click → redrawn enlarged view (about 0.5 s asked)
         page.wait_for_timeout(200)
         press_and_wait(page, "y")
-        accepted = store.effective_verdicts(review["round_id"], decisions=["accept"])
+        accepted = store.standing_verdicts(review["round_id"], decisions=["accept"])
         mine = [v for v in accepted if v.candidate_id == first.id]
         assert len(mine) == 1 and mine[0].corrected
         fix = store.corrections([mine[0].verdict_id])[mine[0].verdict_id]

@@ -95,4 +95,4 @@ def test_two_processes_one_verdict_per_state(queue, tmp_path):
     # both decided every frame from the same undecided state: one verdict per frame stands, the other was refused
     assert stored == len(cids) and stale == len(cids)
     assert all(len(store.verdict_history(c)) == 1 for c in cids)
-    assert len(store.effective_verdicts(rid)) == len(cids)
+    assert len(store.standing_verdicts(rid)) == len(cids)

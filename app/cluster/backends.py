@@ -14,7 +14,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from app.cluster.work import Detections, WorkItems
-from core.skeleton import HANDS, NUM_KEYPOINTS
+from core.skeleton import NUM_KEYPOINTS, hand_slot
 from db.store import Store
 
 log = logging.getLogger("mvboot.cluster")
@@ -75,7 +75,7 @@ def grid_items(grid, rows: np.ndarray, boxes: np.ndarray, hand: str, angles: np.
     cells = np.argwhere(usable)
     f, v = cells[:, 0], cells[:, 1]
     paths = [grid.paths[int(rows[a])][int(b)] for a, b in cells]
-    items = WorkItems.of(grid.image_ids[rows[f], v], paths, boxes[f, v], HANDS.index(hand),
+    items = WorkItems.of(grid.image_ids[rows[f], v], paths, boxes[f, v], hand_slot(hand),
                          None if angles is None else np.asarray(angles)[f, v])
     return items, cells
 

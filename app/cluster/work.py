@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.loop.detect import read_rgb
-from core.skeleton import HANDS, NUM_KEYPOINTS
+from core.skeleton import NUM_KEYPOINTS, hand_name
 
 BATCH = 64  # images per detector call, as core.detect.detect_views (results do not depend on it)
 
@@ -131,7 +131,7 @@ def detect_chunk(detect: Callable, items: WorkItems, batch: int = BATCH) -> Dete
         keep = idx[ok]
         if len(keep):
             kp, cf = detect([im for im in images if im is not None], items.boxes[keep],
-                            [HANDS[h] for h in items.hands[keep]], angles=items.angles[keep])
+                            [hand_name(h) for h in items.hands[keep]], angles=items.angles[keep])
             out.keypoints[keep], out.confidence[keep], out.detected[keep] = kp, cf, True
     return out
 

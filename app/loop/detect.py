@@ -22,7 +22,7 @@ from core.detector.palm_boxes import with_palm_retry
 from core.formats.images import ImageFileError, decodable, read_image_file
 from core.params import BootstrapParams
 from core.progress import Progress
-from core.skeleton import HANDS
+from core.skeleton import hand_slot
 from core.tracking import box_corners, frame_boxes, track_hand
 from db.store import Store
 
@@ -126,9 +126,9 @@ def detect_capture(store: Store, model_row, capture_id: int, params: BootstrapPa
     dict) gathers what an in-process detector that counts its crops ran: views, with a prior, refined, searched,
     crops."""
     rig = store.rig(capture_id)
-    unit_m = store.get_capture(capture_id).metres_per_unit
+    unit_m = store.get_capture(capture_id).unit_m
     grid = store.image_grid(capture_id)
-    hand_i = HANDS.index(hand)
+    hand_i = hand_slot(hand)
     done_ids = store.detected_image_ids(model_row.id, capture_id, hand=hand_i)
     have = np.isin(grid.image_ids, list(done_ids)) | ~grid.ok
     todo = np.flatnonzero(~have.all(axis=1))

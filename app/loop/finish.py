@@ -23,7 +23,7 @@ from core.detector.checkpoint import load_raw
 from core.params import BootstrapParams
 from core.progress import Progress
 from core.relabel import relabel
-from core.skeleton import FINGER_NAMES, HANDS
+from core.skeleton import FINGER_NAMES, hand_name
 from core.training import ImageReadError, Sample, TrainConfig, image_problem, split_indices, train, train_config_for
 from core.visibility import elbows_from_body
 from db.store import RoundStatus, Store
@@ -38,13 +38,13 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
     Each joint's visibility in each view comes from the hand itself (core.visibility: rays against its finger, palm
     and forearm capsules); hidden joints keep their weight and are stored as not visible. Stored with round_index
     i, the round that produced them (its triangulations and verdicts). Labels whose verdict no longer stands are
-    retired first (kept, flagged). Idempotent. Returns the number of labels (images) written."""
+    superseded first (kept, flagged). Idempotent. Returns the number of labels (images) written."""
     rnd = open_round(store, round_index)
-    accepted = store.effective_verdicts(rnd.id, decisions=["accept"])
+    accepted = store.standing_verdicts(rnd.id, decisions=["accept"])
     # A verdict changed since the labels were built (rejected, undone, re-judged): its labels leave training.
-    retired = store.retire_stale_bootstrap_labels(rnd.index, [v.verdict_id for v in accepted])
-    if retired:
-        log.info("round %d: %d labels retired (their verdicts no longer stand)", rnd.index, retired)
+    stale = store.supersede_stale_bootstrap_labels(rnd.index, [v.verdict_id for v in accepted])
+    if stale:
+        log.info("round %d: %d labels superseded (their verdicts no longer stand)", rnd.index, stale)
     if not accepted:
         return 0
     tris = store.get_triangulations(rnd.id, ids=[v.triangulation_id for v in accepted if v.triangulation_id])
@@ -65,7 +65,7 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
         X, inliers, clicked = corrected_geometry(sub, [fixes.get(v.verdict_id) for v, _ in sel])
         body = bodies_on_grid(store, int(cid), sub.frame_ids)
         kp, w, vis = relabel(rig, X, inliers, rej, params, clicked=clicked, torso=body if cap.has_torso else None,
-                             elbows=elbows_from_body(body, sub.hands), unit_m=cap.metres_per_unit)
+                             elbows=elbows_from_body(body, sub.hands), unit_m=cap.unit_m)
         rows = grid_rows(grid, sub.frame_ids)
         img = grid.image_ids[rows]  # (n, V)
         use = (img >= 0) & grid.ok[rows] & (w.sum(axis=-1) > 0)
@@ -110,7 +110,7 @@ def samples_from_labels(labels, occluded_weight: float = 1.0) -> list[Sample]:
         w = np.where(vis, 1.0, float(occluded_weight)) * labels.weight[i]
         if not (w > 0).any():
             continue
-        out.append(Sample(labels.paths[i], kp, w, hand=HANDS[int(labels.hands[i])],
+        out.append(Sample(labels.paths[i], kp, w, hand=hand_name(labels.hands[i]),
                           meta={"label_id": int(labels.label_ids[i]), "source": labels.sources[i], "visible": vis}))
     return out
 

@@ -136,13 +136,13 @@ def _write_outputs(store: Store, capture_id: int, grid, out: Path, final: np.nda
     rel = np.array([[(str(Path(p).relative_to(root)) if p and Path(p).is_relative_to(root) else (p or ""))
                      for p in row] for row in grid.paths], dtype=str).reshape(F, V)
     save_tracks_npz(out / "tracks.npz", points=final, frames=grid.frame_numbers, hands=hands, raw=t.raw,
-                    reproj_error=t.error, n_inliers=t.n_inliers, unit_m=cap.metres_per_unit, inliers=t.inliers,
+                    reproj_error=t.error, n_inliers=t.n_inliers, unit_m=cap.unit_m, inliers=t.inliers,
                     camera_names=np.array(rig.names), K=rig.K, R=rig.R, t=rig.t, dist=rig.dist,
                     sizes=rig.sizes, image_root=np.array(str(root)), image_paths=rel, fps=np.float64(fps))
     save_tracks_csv(out / "tracks.csv", points=final, frames=grid.frame_numbers, hands=hands, raw=t.raw,
                     reproj_error=t.error, n_inliers=t.n_inliers)
     if options.glb and F:
-        write_skeleton_glb(out / "skeleton.glb", final, grid.frame_numbers, fps=fps, unit_m=cap.metres_per_unit,
+        write_skeleton_glb(out / "skeleton.glb", final, grid.frame_numbers, fps=fps, unit_m=cap.unit_m,
                            hand_names=hands)
 
 

@@ -31,7 +31,7 @@ def auto_review(store: Store, round_index: int | None = None, reviewer: str = "a
     written = store.add_verdicts([c.id for c in open_c], reviewer, decisions, reasons=reasons,
                                  rejected_fingers=fingers, only_open=True)
     mine = set(written)
-    kept = {v.candidate_id: v for v in store.effective_verdicts(rnd.id) if v.verdict_id in mine}
+    kept = {v.candidate_id: v for v in store.standing_verdicts(rnd.id) if v.verdict_id in mine}
     return {"accepted": sum(v.decision == "accept" for v in kept.values()),
             "rejected": sum(v.decision == "reject" for v in kept.values()),
             "skipped": len(open_c) - len(written),

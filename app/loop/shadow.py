@@ -13,7 +13,7 @@ from app.loop.detectors import load_detector
 from core.evaluate import evaluate_detector
 from core.samples import Sample
 from core.shadow_metrics import false_triangulations, label_errors
-from core.skeleton import FINGERS, HANDS, NUM_KEYPOINTS
+from core.skeleton import FINGERS, NUM_KEYPOINTS, hand_name
 from core.theory import predict
 from db.store import Store
 
@@ -44,7 +44,7 @@ def gt_samples(store: Store, capture_id: int, hand: int = 0, min_visible: int = 
             kp = np.where(gt["in_image"][fi, v, hand][:, None], pts[fi, v], np.nan)
             ok = np.isfinite(kp).all(-1)
             c = (np.nanmin(kp[ok], 0) + np.nanmax(kp[ok], 0)) / 2
-            out.append(Sample(grid.paths[fi][v], kp, ok.astype(float), hand=HANDS[hand], norm=float(norm[fi, v]),
+            out.append(Sample(grid.paths[fi][v], kp, ok.astype(float), hand=hand_name(hand), norm=float(norm[fi, v]),
                               test_box=np.array([c[0], c[1], 2.2 * norm[fi, v]]),
                               meta={"azimuth_deg": float(gt["azimuth_deg"][fi, v, hand]),
                                     "elevation_deg": float(gt["elevation_deg"][fi, v, hand]),
@@ -135,7 +135,7 @@ def accepted_hand_errors_mm(store: Store, rnd) -> dict[str, Any]:
     The figure automatic multiview annotation is judged by."""
     from core.skeleton import FINGER_NAMES, FINGERS
 
-    accepted = store.effective_verdicts(rnd.id, decisions=["accept"])
+    accepted = store.standing_verdicts(rnd.id, decisions=["accept"])
     ids = [v.triangulation_id for v in accepted if v.triangulation_id]
     if not ids:
         return {}
@@ -148,7 +148,7 @@ def accepted_hand_errors_mm(store: Store, rnd) -> dict[str, Any]:
         if not np.isfinite(truth).any():
             continue
         row = {int(f): i for i, f in enumerate(fids)}
-        mm = 1000.0 * store.get_capture(int(cid)).metres_per_unit
+        mm = 1000.0 * store.get_capture(int(cid)).unit_m
         for k in np.flatnonzero(m):
             X = tris.tri.points3d[k].copy()
             for name in (by_id[int(tris.ids[k])].rejected_fingers or {}):

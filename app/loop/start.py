@@ -17,7 +17,7 @@ from app.loop.detectors import registered_model, resolve_model
 from core.bootstrap import triangulate_and_rank
 from core.params import BootstrapParams, finger_flag, param_flag
 from core.progress import Progress
-from core.skeleton import HANDS
+from core.skeleton import hand_slot
 from db.store import RoundStatus, Store
 
 log = logging.getLogger("mvboot.loop")
@@ -36,7 +36,7 @@ def start_round(store: Store, *, round_index: int | None = None, model: int | st
         raise PipelineError(f"round {round_index} is finished; start round {round_index + 1}")
     p = round_params(existing, params)
     hands = tuple(hands)
-    reviewed = existing is not None and bool(store.effective_verdicts(existing.id))
+    reviewed = existing is not None and bool(store.standing_verdicts(existing.id))
     if reviewed:
         _refuse_changes_after_verdicts(store, existing, p, hands, model)
     if existing is not None and existing.model_in_id is not None and model is None:
@@ -143,7 +143,7 @@ def _detect_and_queue(store: Store, rnd, model_row, caps: Sequence[int], p: Boot
             if note and note not in counts.setdefault("notes", []):
                 counts["notes"].append(note)
                 log.warning("%s", note)
-            queue += [(float(res.scores[i]), int(det.frame_ids[i]), HANDS.index(hand), tri_ids[i])
+            queue += [(float(res.scores[i]), int(det.frame_ids[i]), hand_slot(hand), tri_ids[i])
                       for i in res.queue]
     if not reviewed:
         queue.sort(key=lambda q: -q[0])
@@ -191,5 +191,5 @@ def triangulate_capture(store: Store, model_row, capture_id: int, p: BootstrapPa
     det = store.get_detections(capture_id, model_row.id, hand=hand)
     body = bodies_on_grid(store, capture_id, det.frame_ids) if cap.has_torso else None
     res = triangulate_and_rank(det.keypoints.astype(np.float64), det.confidence.astype(np.float64), rig,
-                               det.frame_numbers, p, cap.metres_per_unit, body=body)
+                               det.frame_numbers, p, cap.unit_m, body=body)
     return res, det

@@ -60,13 +60,13 @@ def _frames_part(store: Store, cid: int, hand: int, sub, labels, held, model_in,
                  params: BootstrapParams, progress) -> HeldOut:
     """Held-out frames of one capture and hand: references left-one-view-out from d_i's detections, where the
     frame's label weights a joint as visible."""
-    from core.skeleton import HANDS
+    from core.skeleton import hand_name
 
     rig = store.rig(cid)
     grid = store.image_grid(cid)
     rows = grid_rows(grid, sub.frame_ids)
     for model in (model_in, model_out):  # d_i's are normally stored already: nothing to detect for it
-        detect_capture(store, model, cid, params, hand=HANDS[hand], rows=with_lead_in(rows),
+        detect_capture(store, model, cid, params, hand=hand_name(hand), rows=with_lead_in(rows),
                        progress=(lambda s, d, t, n=model.name: progress(f"validate {n}", d, t)) if progress else None)
     before = store.get_detections(cid, int(model_in.id), hand=hand, frame_ids=sub.frame_ids)
     after = store.get_detections(cid, int(model_out.id), hand=hand, frame_ids=sub.frame_ids)
@@ -91,11 +91,11 @@ def _t0_part(labels, t0: np.ndarray, model_in, model_out) -> HeldOut:
     """Held-out T0 images: both models on the label's training box (2.2 × its joints' tight box), normalised by
     that box's larger side."""
     from app.loop.detect import read_rgb
-    from core.skeleton import HANDS
+    from core.skeleton import hand_name
 
     idx = [i for i in np.flatnonzero(t0) if (labels.weight[i] > 0).any()]
     samples = [Sample(labels.paths[i], np.where(labels.weight[i][:, None] > 0, labels.keypoints[i], np.nan),
-                      labels.weight[i], hand=HANDS[int(labels.hands[i])]) for i in idx]
+                      labels.weight[i], hand=hand_name(labels.hands[i])) for i in idx]
     images = [read_rgb(s.image) for s in samples]
     ok = [k for k, im in enumerate(images) if im is not None]
     if not ok:

@@ -244,7 +244,7 @@ def observed_rates(store, round_id: int) -> dict[str, int]:
     the fingers judged (a rejected frame counts all its fingers)."""
     from core.skeleton import FINGER_NAMES
 
-    judged = store.effective_verdicts(round_id, ("accept", "reject"))
+    judged = store.standing_verdicts(round_id, ("accept", "reject"))
     rejected = sum(v.decision == "reject" for v in judged)
     part = [v for v in judged if v.decision == "accept" and v.rejected_fingers]
     fingers = len(FINGER_NAMES)

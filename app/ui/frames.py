@@ -95,7 +95,7 @@ def load_capture(store, capture_id: int) -> LoadedCapture:
     cap = store.get_capture(capture_id)
     return LoadedCapture(capture_id, rig, list(rig.names), {int(f): i for i, f in enumerate(grid.frame_ids)},
                        grid.paths, grid.image_ids, np.array([[c.width, c.height] for c in rig]),
-                       cap.metres_per_unit)
+                       cap.unit_m)
 
 
 @dataclass

@@ -42,7 +42,7 @@ class Triangulation:
                              self.residuals[rows], None if self.fit_views is None else self.fit_views[rows],
                              self.fit_gate)
 
-    def score(self, conf: np.ndarray) -> np.ndarray:
-        """Eq. 7, per frame (F,): the sum of inlier detection confidences over all keypoints."""
-        c = np.nan_to_num(np.asarray(conf, dtype=np.float64), nan=0.0)
+    def score(self, confidence: np.ndarray) -> np.ndarray:
+        """Eq. 7, per frame (F,): the sum of inlier detection confidences (F, V, P) over all keypoints."""
+        c = np.nan_to_num(np.asarray(confidence, dtype=np.float64), nan=0.0)
         return np.sum(np.where(self.inliers, c, 0.0), axis=(1, 2))

@@ -19,19 +19,19 @@ from core.triangulate.widen import widened_gate, widened_refit
 _CHUNK_ELEMENTS = 4_000_000  # bound on N × H × V per chunk (memory ~ a few hundred MB at most)
 
 
-def _check_inputs(points2d, conf, rig, groups) -> tuple[np.ndarray, np.ndarray, Rig]:
-    pts = np.asarray(points2d, dtype=np.float64)
+def _check_inputs(keypoints, confidence, rig, groups) -> tuple[np.ndarray, np.ndarray, Rig]:
+    pts = np.asarray(keypoints, dtype=np.float64)
     if pts.ndim != 4 or pts.shape[-1] != 2:
-        raise ValueError(f"points2d must have shape (F, V, P, 2), got {pts.shape}")
-    c = np.asarray(conf, dtype=np.float64)
+        raise ValueError(f"keypoints must have shape (F, V, P, 2), got {pts.shape}")
+    c = np.asarray(confidence, dtype=np.float64)
     if c.shape != pts.shape[:-1]:
-        raise ValueError(f"conf must have shape (F, V, P) = {pts.shape[:-1]}, got {c.shape}")
+        raise ValueError(f"confidence must have shape (F, V, P) = {pts.shape[:-1]}, got {c.shape}")
     try:
         rig = Rig.of(rig)
     except TypeError:
         raise ValueError("rig must be a Rig or a sequence of Camera") from None
     if len(rig) != pts.shape[1]:
-        raise ValueError(f"rig has {len(rig)} cameras but points2d has {pts.shape[1]} views")
+        raise ValueError(f"rig has {len(rig)} cameras but keypoints has {pts.shape[1]} views")
     rig.validate()
     if groups == "fingers" and pts.shape[2] != NUM_KEYPOINTS:
         raise ValueError(f'groups="fingers" needs P = {NUM_KEYPOINTS} hand keypoints, got P = {pts.shape[2]}')
@@ -47,9 +47,9 @@ def _group_index(groups: str, P: int) -> list[np.ndarray]:
     return [np.array([[0]]), np.array(FINGERS)]
 
 
-def triangulate(points2d: np.ndarray, conf: np.ndarray, rig: Rig | Iterable[Camera], *, conf_threshold: float = 0.2,
-                sigma: float = 4.0, min_inliers: int = 3, groups: str = "fingers", max_hypotheses: int = 60,
-                seed: int = 0, regate_joints: bool = True) -> Triangulation:
+def triangulate(keypoints: np.ndarray, confidence: np.ndarray, rig: Rig | Iterable[Camera], *,
+                conf_threshold: float = 0.2, sigma: float = 4.0, min_inliers: int = 3, groups: str = "fingers",
+                max_hypotheses: int = 60, seed: int = 0, regate_joints: bool = True) -> Triangulation:
     """Robust triangulation of detections (F, V, P, 2) with confidences (F, V, P) in a calibrated rig.
 
     groups="fingers": the wrist alone and each finger's 4 keypoints together (P must be 21); the finger's consensus
@@ -59,7 +59,7 @@ def triangulate(points2d: np.ndarray, conf: np.ndarray, rig: Rig | Iterable[Came
     `sigma` (the paper's rule). groups="points": every keypoint alone (any P). Non-finite detections are treated as
     missing. See the module docstring for the algorithm.
     """
-    pts, conf, rig = _check_inputs(points2d, conf, rig, groups)
+    pts, conf, rig = _check_inputs(keypoints, confidence, rig, groups)
     if sigma <= 0 or not np.isfinite(sigma):
         raise ValueError(f"sigma must be a positive number of pixels, got {sigma}")
     if min_inliers < 2:

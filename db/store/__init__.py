@@ -45,12 +45,12 @@ from db.store.records import (
     CandidateInfo,
     CaptureInfo,
     DetectionArrays,
-    EffectiveVerdict,
     ImageGrid,
     ImageRow,
     LabelArrays,
     ModelInfo,
     RoundInfo,
+    StandingVerdict,
     StoredCorrection,
     StoredTriangulations,
 )
@@ -66,7 +66,7 @@ class Store(TruthArea, DetectionsArea, CapturesArea, RoundsArea, ReviewArea, Lab
 
 __all__ = [
     "DEFAULT_DB", "DatabaseError", "ENV_VAR", "LEASE_SECONDS", "ROUND_SOURCES", "RoundStatus", "CandidateInfo",
-    "CaptureInfo", "ModelInfo", "RoundInfo", "DetectionArrays", "EffectiveVerdict", "ImageGrid", "ImageRow",
+    "CaptureInfo", "ModelInfo", "RoundInfo", "DetectionArrays", "StandingVerdict", "ImageGrid", "ImageRow",
     "LabelArrays", "LeaseError", "ReadOnlyStoreError", "SchemaVersionError", "StaleVerdictError", "Store",
     "StoreError", "StoredCorrection", "StoredTriangulations", "database_url", "not_writable", "resolve_url",
 ]

@@ -118,10 +118,10 @@ class LabelsArea(StoreCore):
                                                      FrameLabel.person == person).order_by(FrameLabel.id.desc())
                             .limit(1))
 
-    def retire_stale_bootstrap_labels(self, round_index: int, standing_verdict_ids: Iterable[int]) -> int:
-        """Retire (keep, flag superseded) the standing bootstrap labels round `round_index` made whose verdict no longer
+    def supersede_stale_bootstrap_labels(self, round_index: int, standing_verdict_ids: Iterable[int]) -> int:
+        """Supersede (keep, flag) the standing bootstrap labels round `round_index` made whose verdict no longer
         stands — the frame was rejected, undone or judged again since the labels were built. Checked and written in
-        one transaction; returns how many were retired."""
+        one transaction; returns how many were superseded."""
         keep = {int(v) for v in standing_verdict_ids}
         n = 0
         with self.session(write=True) as s:
@@ -138,7 +138,7 @@ class LabelsArea(StoreCore):
                         superseded=True, superseded_reason=f"verdict {vid} no longer stands")).rowcount
         return n
 
-    def retire_labels(self, label_ids: Sequence[int], reason: str) -> int:
+    def supersede_labels(self, label_ids: Sequence[int], reason: str) -> int:
         """Take labels out of training without a replacement (kept, flagged superseded with `reason`)."""
         with self.session(write=True) as s:
             n = 0

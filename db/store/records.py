@@ -35,7 +35,7 @@ def record_of(cls, row):
 
 @dataclass
 class CaptureInfo:
-    """A capture as stored: its images live under `root`; `unit_m` metres per world unit."""
+    """A capture as stored: its images live under `root`; `unit_m` metres per world unit (`unit` its name)."""
 
     id: int
     name: str
@@ -48,10 +48,8 @@ class CaptureInfo:
     created_at: datetime
     updated_at: datetime
 
-    @property
-    def metres_per_unit(self) -> float:
-        """Metres per world unit; a capture stored without a unit is taken to be in centimetres."""
-        return float(self.unit_m or 0.01)
+    def __post_init__(self) -> None:
+        self.unit_m = float(self.unit_m or 0.01)  # a capture stored without a scale is taken to be in centimetres
 
     @property
     def has_torso(self) -> bool:
@@ -172,7 +170,7 @@ class CandidateInfo:
 
 
 @dataclass
-class EffectiveVerdict:
+class StandingVerdict:
     verdict_id: int
     candidate_id: int
     frame_id: int

@@ -26,7 +26,7 @@ from db.models import (
     utcnow,
 )
 from db.store.base import StoreCore
-from db.store.records import CandidateInfo, EffectiveVerdict, StoredCorrection
+from db.store.records import CandidateInfo, StandingVerdict, StoredCorrection
 from db.store.rounds import candidate_info, verdict_head
 from db.store.values import chunks, jsonable
 
@@ -330,7 +330,7 @@ class ReviewArea(StoreCore):
         out["done"] = out["total"] - out["open"]
         return out
 
-    def effective_verdicts(self, round_id: int, decisions: Sequence[str] | None = None) -> list[EffectiveVerdict]:
+    def standing_verdicts(self, round_id: int, decisions: Sequence[str] | None = None) -> list[StandingVerdict]:
         """The standing verdict of each reviewed candidate of the round (the latest row of its chain, when that
         is not an undo), in candidate rank order."""
         latest = (select(func.max(Verdict.id).label("vid")).join(Candidate, Candidate.id == Verdict.candidate_id)
@@ -342,7 +342,7 @@ class ReviewArea(StoreCore):
         if decisions is not None:
             q = q.where(Verdict.decision.in_(list(decisions)))
         with self.session() as s:
-            return [EffectiveVerdict(v.id, c.id, c.frame_id, c.person, c.hand, c.triangulation_id, v.decision,
+            return [StandingVerdict(v.id, c.id, c.frame_id, c.person, c.hand, c.triangulation_id, v.decision,
                                      dict(v.rejected_fingers or {}), v.reason, v.reviewer, v.seconds, v.created_at,
                                      corrected=k is not None)
                     for v, c, k in s.execute(q)]

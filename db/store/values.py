@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from core.formats.jsonable import jsonable
-from core.skeleton import HANDS
+from core.skeleton import hand_slot as skeleton_hand_slot
 from db.engine import StoreError
 
 CHUNK = 500  # ids per IN (...) list
@@ -25,14 +25,11 @@ def set_fields(row, scalars: dict[str, Any], dicts: dict[str, dict[str, Any] | N
 
 
 def hand_slot(hand: int | str) -> int:
-    """A hand as the store keeps it: 0 right, 1 left (core.skeleton.HANDS), given as that slot or as its name."""
-    if isinstance(hand, str):
-        if hand not in HANDS:
-            raise StoreError(f"hand {hand!r}: expected one of {', '.join(HANDS)}")
-        return HANDS.index(hand)
-    if isinstance(hand, bool) or int(hand) not in range(len(HANDS)):
-        raise StoreError(f"hand {hand!r}: expected one of {', '.join(HANDS)} or its slot 0..{len(HANDS) - 1}")
-    return int(hand)
+    """A hand as the store keeps it: 0 right, 1 left (core.skeleton.hand_slot), given as that slot or as its name."""
+    try:
+        return skeleton_hand_slot(hand)
+    except ValueError as exc:
+        raise StoreError(str(exc)) from None
 
 
 def hand_slots(value: int | str | Sequence[int | str] | np.ndarray | None, n: int) -> np.ndarray:

@@ -26,7 +26,7 @@ from app.ui.annotate.markers import MarkerDrawing
 from app.ui.annotate.pointer_js import POINTER_SPACER_JS
 from app.ui.ordered_worker import OrderedWorker
 from app.ui.reference_hand import ABSENT, PLACED, UNSET, reference_hand_svg
-from core.skeleton import HANDS, KEYPOINT_NAMES, NUM_KEYPOINTS
+from core.skeleton import HANDS, KEYPOINT_NAMES, NUM_KEYPOINTS, hand_name, hand_slot
 
 ALL_VIEWS = "Label every view of the frame"
 
@@ -333,14 +333,14 @@ class AnnotateView(JointEdits, MarkerDrawing, FrameAnnotation):
             w = placed.astype(np.float32)  # a joint marked not visible (X): no position, weight 0
             kp = np.where(placed[:, None], self.points, np.nan).astype(np.float32)
             vis = (self.visible & placed)[None]
-            hand = HANDS.index(self.hand_dd.value)
+            hand = hand_slot(self.hand_dd.value)
             ids = self.app.store.add_labels([self.image_id], kp[None], w[None], vis, source="manual",
                                             created_by=self.reviewer, hands=self.hand_dd.value)
             # a single holds one hand: a label saved with the other hand replaces that one, never stands beside it
             other = [lb.id for lb in self.app.store.labels_for_image(self.image_id)
                      if lb.source == "manual" and lb.person == 0 and lb.hand != hand and lb.id != ids[0]]
             if other and "hand" in (self.app.store.images(image_ids=[self.image_id])[0].extra or {}):
-                self.app.store.retire_labels(other, f"replaced by label {ids[0]} ({self.hand_dd.value} hand)")
+                self.app.store.supersede_labels(other, f"replaced by label {ids[0]} ({self.hand_dd.value} hand)")
             self.note = f"Saved label #{ids[0]} for image #{self.image_id}."
         return ids[0]
 
@@ -352,4 +352,4 @@ def image_hand(extra: dict | None, labels) -> str | None:
     if hand in HANDS:
         return hand
     manual = [lb for lb in labels if lb.source == "manual"]
-    return HANDS[manual[-1].hand] if manual and 0 <= manual[-1].hand < len(HANDS) else None
+    return hand_name(manual[-1].hand) if manual and 0 <= manual[-1].hand < len(HANDS) else None

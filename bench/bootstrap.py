@@ -197,7 +197,7 @@ def main() -> None:
         # every round's d_{i+1} is measured, whatever the validation says of it (recorded in the row)
         rnd = finish_round(store, rnd.index, epochs=args.epochs, out_dir=work, blend=blend, accept_worse=True)
         after = store.get_model(rnd.model_out_id)
-        accepted = len(store.standing_verdicts(rnd.id, decisions=["accept"]))
+        accepted = len(store.standing_verdicts(rnd.index, decisions=["accept"]))
         row = {"round": f"d{k + 1}", "eval": evaluate(after), "report": rep, "accepted": accepted,
                "counts": rnd.counts, "validation": (rnd.metrics or {}).get("validation", {}).get("verdict")}
         if not args.no_ceiling:  # the same fine-tuning from the ceiling chain's model, with true joints

@@ -35,7 +35,7 @@ def truth_samples(store: Store, capture_id: int, round_index: int, which: str) -
     samples = gt_samples(store, capture_id)
     if which == "accepted":
         rnd = store.get_round(round_index)
-        frames = {int(v.frame_id) for v in store.standing_verdicts(rnd.id, decisions=["accept"])}
+        frames = {int(v.frame_id) for v in store.standing_verdicts(rnd.index, decisions=["accept"])}
         grid = store.image_grid(capture_id)
         numbers = {int(n) for f, n in zip(grid.frame_ids, grid.frame_numbers, strict=True) if int(f) in frames}
         samples = [s for s in samples if s.meta["frame"] in numbers]

@@ -115,7 +115,7 @@ def label_context(store: Store, labels, round_index: int) -> dict[int, dict]:
     each label joint, and the test-style crop box (2.2 × projected hand length from the triangulated hand)."""
     rnd = store.get_round(round_index)
     boot = [i for i, s in enumerate(labels.sources) if s == "bootstrap"]
-    tris = store.get_triangulations(rnd.id, ids=sorted({int(labels.triangulation_ids[i]) for i in boot}))
+    tris = store.get_triangulations(rnd.index, ids=sorted({int(labels.triangulation_ids[i]) for i in boot}))
     row_of = {int(t): k for k, t in enumerate(tris.ids)}
     out: dict[int, dict] = {}
     for cid in np.unique(tris.capture_ids):
@@ -187,8 +187,8 @@ def pseudo_samples(store: Store, rnd, labels, exclude_captures: set[int], passed
     filters. meta: source 'pseudo', frame, view, visible, the true joints (`truth`, NaN outside the image) and
     the renderer's view class (`hard_gt`)."""
     params = BootstrapParams.from_dict(rnd.params)
-    tris = store.get_triangulations(rnd.id)
-    queued = {(int(c.frame_id), int(c.person), int(c.hand)) for c in store.candidates(rnd.id, active_only=False)}
+    tris = store.get_triangulations(rnd.index)
+    queued = {(int(c.frame_id), int(c.person), int(c.hand)) for c in store.candidates(rnd.index, active_only=False)}
     by_id = {int(t): k for k, t in enumerate(tris.ids)}
     labelled = {int(tris.frame_ids[by_id[int(t)]]) for t, s in zip(labels.triangulation_ids, labels.sources,
                                                                     strict=True)

@@ -47,11 +47,11 @@ def build_queue(url: str, n_frames: int, root: Path) -> int:
         cap = store.add_capture("review-load", root)
         frames = store.add_frames(cap.id, range(n_frames))
         rnd = store.add_round(0, params={"source": "bench/review_load.py"})
-        store.set_candidates(rnd.id, list(frames.values()))
-        return rnd.id
+        store.set_candidates(rnd.index, list(frames.values()))
+        return rnd.index
 
 
-def reviewer(url: str, round_id: int, name: str, frames: int, deadline: float, start, results) -> None:
+def reviewer(url: str, round_index: int, name: str, frames: int, deadline: float, start, results) -> None:
     """One reviewer process: claim and decide `frames` frames (every fifth rejected), or stop at `deadline`."""
     import logging
 
@@ -63,7 +63,7 @@ def reviewer(url: str, round_id: int, name: str, frames: int, deadline: float, s
         start.wait()
         while len(decided) < frames and time.time() < deadline:
             t0 = time.perf_counter()
-            c = store.next_candidate(round_id, name)
+            c = store.next_candidate(round_index, name)
             if c is None:
                 break
             decision = "reject" if len(decided) % 5 == 4 else "accept"
@@ -76,11 +76,11 @@ def reviewer(url: str, round_id: int, name: str, frames: int, deadline: float, s
 
 
 def run_load(url: str, reviewers: int, frames: int, time_limit: float, root: Path) -> dict:
-    round_id = build_queue(url, reviewers * frames, root)
+    round_index = build_queue(url, reviewers * frames, root)
     ctx = mp.get_context("spawn")
     start, results = ctx.Barrier(reviewers + 1), ctx.Queue()
     deadline = time.time() + time_limit
-    procs = [ctx.Process(target=reviewer, args=(url, round_id, f"r{i}", frames, deadline, start, results))
+    procs = [ctx.Process(target=reviewer, args=(url, round_index, f"r{i}", frames, deadline, start, results))
              for i in range(reviewers)]
     for p in procs:
         p.start()
@@ -100,21 +100,21 @@ def run_load(url: str, reviewers: int, frames: int, time_limit: float, root: Pat
         if p.is_alive():
             p.terminate()
             errors.append(f"{p.name}: still running at the time limit, stopped")
-    return summarise(url, round_id, reviewers, frames, got, errors, t_start)
+    return summarise(url, round_index, reviewers, frames, got, errors, t_start)
 
 
-def summarise(url: str, round_id: int, reviewers: int, frames: int, got: dict, errors: list[str],
+def summarise(url: str, round_index: int, reviewers: int, frames: int, got: dict, errors: list[str],
               t_start: float) -> dict:
     served = [cid for decided, _ in got.values() for cid, _, _ in decided]
     told = {vid for decided, _ in got.values() for _, vid, _ in decided}
     per_call = [dt for decided, _ in got.values() for _, _, dt in decided]
     wall = max((t_end for _, t_end in got.values()), default=t_start) - t_start
     with Store(url, create=False) as store, store.session() as s:
-        stored = set(s.scalars(select(Verdict.id).join(Candidate).where(Candidate.round_id == round_id)))
+        stored = set(s.scalars(select(Verdict.id).join(Candidate).where(Candidate.round_id == round_index)))
         per_candidate = list(s.scalars(select(func.count()).select_from(Verdict).join(Candidate)
-                                       .where(Candidate.round_id == round_id).group_by(Verdict.candidate_id)))
+                                       .where(Candidate.round_id == round_index).group_by(Verdict.candidate_id)))
         still_open = s.scalar(select(func.count()).select_from(Candidate).where(
-            Candidate.round_id == round_id, Candidate.decision.is_(None)))
+            Candidate.round_id == round_index, Candidate.decision.is_(None)))
     checks = {
         "every reviewer reported": len(got) == reviewers and not errors,
         "no frame served twice": len(served) == len(set(served)),

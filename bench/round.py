@@ -140,7 +140,7 @@ def run(work: Path, cap: Path, t0: Path, model: str, path: str, finish: bool, ep
     s = timed_start(store, d0, path, model=d0.id)
     rows_all = eval_rows(store, [cid], max_views=None)
     out.update({k: v for k, v in s.items() if k != "round"}, accuracy=stored_pck(store, d0, rows_all),
-               queued=len(store.candidates(s["round"].id)))
+               queued=len(store.candidates(s["round"].index)))
     if finish:
         auto_review(store)
         t1 = time.perf_counter()

@@ -64,7 +64,7 @@ def main() -> int:
     store = info["store"]
     print(f"setup {time.time() - t0:.1f} s: {a.views} views, {a.frames} frames, {a.width}x{a.height}")
     app = App(store, prefetch=0)
-    cands = store.candidates(info["round_id"])
+    cands = store.candidates(info["round_index"])
     frames = [app.frame(c) for c in cands]
     V = frames[0].views
     naive, cold, warm = [], [], []
@@ -86,10 +86,10 @@ def main() -> int:
     claim = []
     for _ in frames:
         t = time.perf_counter()
-        c = store.next_candidate(info["round_id"], "bench")
+        c = store.next_candidate(info["round_index"], "bench")
         fr = app.frame(c)
         app.renderer.render(fr)
-        app.queue_counts(info["round_id"])
+        app.queue_counts(info["round_index"])
         claim.append((time.perf_counter() - t) * 1e3)
         store.add_verdict(c.id, "bench", "accept")
     nb = med(naive)
@@ -138,7 +138,7 @@ def premarked_first(info: dict) -> int | None:
     """Put the best-ranked candidate with a pre-marked finger first in the queue (the ones before it skipped, so
     they come back later); its id, or None when the queue has none."""
     store, app = info["store"], App(info["store"], prefetch=0)
-    cands = store.candidates(info["round_id"])
+    cands = store.candidates(info["round_index"])
     flagged = [c for c in cands if app.frame(c).flagged_fingers]
     if not flagged:
         return None

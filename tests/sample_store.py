@@ -32,7 +32,7 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
     """Import `capture_dir` into the store at `db` and queue round 0 from noisy ground truth. Idempotent.
 
     offset_view, noisy_view: as app.loop.simulated.simulated_detections.
-    Returns {"store": Store, "capture_id", "round_id", "model_id", "candidates": [ids]}."""
+    Returns {"store": Store, "capture_id", "round_index", "model_id", "candidates": [ids]}."""
     from app.loop.start import start_round
     from db.panoptic import import_panoptic
 
@@ -41,12 +41,12 @@ def build_review_store(db: str | Path, capture_dir: str | Path, *, noise_px: flo
     model = store.add_model("gt-noise", architecture="ground truth + noise",
                             metrics={"note": "fake detections for UI tests"})
     rnd = store.get_round(0)
-    if rnd is None or not store.candidates(rnd.id):
+    if rnd is None or not store.candidates(rnd.index):
         simulated_detections(store, cid, model.id, noise_px=noise_px, outlier_rate=outlier_rate, seed=seed,
                         offset_view=offset_view, offset_px=offset_px, noisy_view=noisy_view, noisy_px=noisy_px)
         frames = len(store.image_grid(cid).frame_ids)
         rnd = start_round(store, round_index=0, model=model.id, capture_ids=[cid],
                           params={"window": window, "n_best": n_best if n_best is not None else frames,
                                   "min_avg_inliers": 3.0})
-    return {"store": store, "capture_id": cid, "round_id": rnd.id, "model_id": model.id,
-            "candidates": [c.id for c in store.candidates(rnd.id)]}
+    return {"store": store, "capture_id": cid, "round_index": rnd.index, "model_id": model.id,
+            "candidates": [c.id for c in store.candidates(rnd.index)]}

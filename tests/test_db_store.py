@@ -31,7 +31,7 @@ def loaded(tmp_path, db_url):
     rep = import_panoptic(store, make_panoptic(tmp_path / "cap"))
     model = store.add_model("d0", path="ckpt/d0.pt", architecture="cpm", training_set={"t0": "render"})
     rnd = store.add_round(0, model_in_id=model.id, params={"N": 3})
-    return store, rep.capture_id, model.id, rnd.id
+    return store, rep.capture_id, model.id, rnd.index
 
 
 def test_sqlite_file_wal_foreign_keys(tmp_path):
@@ -85,7 +85,7 @@ def test_models_and_rounds(loaded):
     assert store.get_model("d1").metrics == {"pck@0.2": 0.5, "pck@0.1": 0.3}
     assert store.get_model(child.id).parent_id == mid
     assert [m.name for m in store.models()] == ["d0", "d1"]
-    assert store.add_round(0).id == rid
+    assert store.add_round(0).index == rid
     store.update_round(rid, status="review", model_out_id=child.id, counts={"candidates": 3},
                        metrics={"x": np.float32(1.5)})
     r = store.get_round(0)
@@ -308,14 +308,14 @@ def test_threads_never_share_a_candidate(tmp_path, db_url):
     cap = store.add_capture("c", tmp_path)
     fr = store.add_frames(cap.id, range(40))
     rnd = store.add_round(0)
-    store.set_candidates(rnd.id, list(fr.values()))
+    store.set_candidates(rnd.index, list(fr.values()))
     claims: dict[str, list[int]] = {}
     errors = []
 
     def reviewer(name: str) -> None:
         try:
             got = claims.setdefault(name, [])
-            while (c := store.next_candidate(rnd.id, name)) is not None:
+            while (c := store.next_candidate(rnd.index, name)) is not None:
                 got.append(c.id)
                 store.add_verdict(c.id, name, "accept")
         except Exception as exc:  # pragma: no cover
@@ -329,7 +329,7 @@ def test_threads_never_share_a_candidate(tmp_path, db_url):
     assert not errors
     all_ids = [i for ids in claims.values() for i in ids]
     assert len(all_ids) == 40 and len(set(all_ids)) == 40
-    assert len(store.standing_verdicts(rnd.id)) == 40
+    assert len(store.standing_verdicts(rnd.index)) == 40
 
 
 def test_verdict_undo_lineage(loaded):
@@ -467,7 +467,7 @@ def test_undo_returns_reviewer_to_previous_frame(loaded):
     store.add_verdict(store.next_candidate(rid, "ann").id, "ann", "accept")
     on = store.next_candidate(rid, "ann")
     assert on.id == cids[1]
-    store.undo_last_verdict("ann", round_id=rid)
+    store.undo_last_verdict("ann", round_index=rid)
     assert store.next_candidate(rid, "ann").id == cids[0]  # the undone frame, claimed again
     assert store.next_candidate(rid, "bob").id == cids[1]  # ann's claim on the next one was released
     assert store.get_candidate(cids[0]).lease_reviewer == "ann"
@@ -537,15 +537,15 @@ def test_processes_never_share_a_candidate(tmp_path, db_url):
     cap = store.add_capture("c", tmp_path)
     fr = store.add_frames(cap.id, range(60))
     rnd = store.add_round(0)
-    store.set_candidates(rnd.id, list(fr.values()))
-    code = _CLAIM_SCRIPT.format(root=str(ROOT), db=str(db), rid=rnd.id)
+    store.set_candidates(rnd.index, list(fr.values()))
+    code = _CLAIM_SCRIPT.format(root=str(ROOT), db=str(db), rid=rnd.index)
     procs = [subprocess.Popen([sys.executable, "-c", code, f"p{i}"], stdout=subprocess.PIPE, text=True)
              for i in range(2)]
     outs = [p.communicate(timeout=60)[0] for p in procs]
     assert all(p.returncode == 0 for p in procs)
     ids = [int(x) for out in outs for x in out.split()]
     assert len(ids) == 60 and len(set(ids)) == 60
-    assert len(store.standing_verdicts(rnd.id)) == 60
+    assert len(store.standing_verdicts(rnd.index)) == 60
 
 
 def test_not_a_database_file(tmp_path):

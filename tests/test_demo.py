@@ -17,13 +17,13 @@ def test_demo_builds_a_queue_and_reruns_idempotently(tmp_path, capsys):
     with Store(work / "mvboot.db") as store:
         rnd = store.get_round(0)
         assert rnd.status == "review"
-        queue = [c.id for c in store.candidates(rnd.id)]
+        queue = [c.id for c in store.candidates(rnd.index)]
         assert len(queue) >= 3
         n_models, n_images = len(store.models()), len(store.images())
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "capture: reusing" in out and "MediaPipe's hand landmark network" in out
     with Store(work / "mvboot.db") as store:
-        assert [c.id for c in store.candidates(store.get_round(0).id)] == queue
+        assert [c.id for c in store.candidates(0)] == queue
         assert len(store.models()) == n_models and len(store.images()) == n_images
         assert len(store.rounds()) == 1

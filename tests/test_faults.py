@@ -417,7 +417,7 @@ def test_finger_checks_are_round_parameters_stored_and_checked(db, capsys):
         fc = rnd.params["finger_checks"]
         assert fc["collapse_distance"] == 1.5 and fc["max_phalanx_ratio"] == 1.01 and fc["verifier"] is False
         flagged = sum(len((f or {}).get("fingers", {}).get("flagged") or {})
-                      for f in store.get_triangulations(rnd.id).filters)
+                      for f in store.get_triangulations(rnd.index).filters)
     # the same detections with the default thresholds flag fewer fingers: the stored thresholds were used
     rc, err = run_cli(["round", "start", "--db", str(db), *GOOD, "--finger-collapse-distance", "0.1",
                        "--finger-max-phalanx-ratio", "1.5"], capsys)
@@ -425,7 +425,7 @@ def test_finger_checks_are_round_parameters_stored_and_checked(db, capsys):
     with Store(db) as store:
         rnd = store.get_round(0)
         default = sum(len((f or {}).get("fingers", {}).get("flagged") or {})
-                      for f in store.get_triangulations(rnd.id).filters)
+                      for f in store.get_triangulations(rnd.index).filters)
         assert flagged > default
     rc, err = run_cli(["round", "start", "--db", str(db), *GOOD], capsys)  # a rerun keeps the stored thresholds
     assert rc == 0, err

@@ -150,7 +150,7 @@ def test_a_page_from_another_origin_cannot_open_the_review(browser, open_ui, rev
         ctx.close()
     assert "open" not in events and "message" not in events, events
     assert open_ui.clients == {} and open_ui.server.get_clients() == {}
-    assert not any(c.lease_reviewer for c in review["store"].candidates(review["round_id"]))  # nothing was claimed
+    assert not any(c.lease_reviewer for c in review["store"].candidates(review["round_index"]))  # nothing was claimed
     ok_ctx, ok_page = open_page(browser, open_ui.url)  # the UI's own page still works
     ok_ctx.close()
 

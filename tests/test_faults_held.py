@@ -361,14 +361,14 @@ def test_six_reviewing_processes_never_share_a_frame_and_lose_no_verdict(tmp_pat
     cap = store.add_capture("c", tmp_path)
     frames = store.add_frames(cap.id, range(90))
     rnd = store.add_round(0)
-    store.set_candidates(rnd.id, list(frames.values()))
+    store.set_candidates(rnd.index, list(frames.values()))
     code = REVIEWER.format(root=str(ROOT), db=str(db))
-    doomed = subprocess.Popen([sys.executable, "-c", code, "doomed", str(rnd.id), "dies"], stdout=subprocess.PIPE,
+    doomed = subprocess.Popen([sys.executable, "-c", code, "doomed", str(rnd.index), "dies"], stdout=subprocess.PIPE,
                               text=True)
     held = int(doomed.stdout.readline())
     doomed.send_signal(signal.SIGKILL)
     doomed.wait()
-    procs = [subprocess.Popen([sys.executable, "-c", code, f"r{i}", str(rnd.id), "lives"], stdout=subprocess.PIPE,
+    procs = [subprocess.Popen([sys.executable, "-c", code, f"r{i}", str(rnd.index), "lives"], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for i in range(6)]
     outs = [p.communicate(timeout=120) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1][-800:] for o in outs]
@@ -377,7 +377,7 @@ def test_six_reviewing_processes_never_share_a_frame_and_lose_no_verdict(tmp_pat
     assert len(ids) == 90 and len(set(ids)) == 90 and held in ids  # none twice, none lost, the dead one's re-served
     assert sum(bool(got) for got in served.values()) >= 2  # the processes did share the queue
     who = {c: name for name, got in served.items() for c in got}
-    verdicts = store.standing_verdicts(rnd.id)
+    verdicts = store.standing_verdicts(rnd.index)
     assert len(verdicts) == 90 and table_counts(db)["verdict"] == 90
     assert all(who[v.candidate_id] == v.reviewer for v in verdicts)
     assert all(v.decision == ("accept" if v.candidate_id % 3 else "reject") for v in verdicts)

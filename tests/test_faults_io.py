@@ -85,7 +85,7 @@ def round_in_review(tmp_path, tiny, copy_singles: bool = False):
     import_singles(store, singles)
     model = resolve_model(store, str(d0))
     rnd = store.add_round(0, model_in_id=model.id, params={})
-    store.update_round(rnd.id, status="review")
+    store.update_round(rnd.index, status="review")
     return store, db, singles
 
 

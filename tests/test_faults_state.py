@@ -55,7 +55,7 @@ def t0_round(world, db) -> Store:
     import_singles(store, world["singles"])
     model = resolve_model(store, str(world["d0"]))
     rnd = store.add_round(0, model_in_id=model.id, params={})
-    store.update_round(rnd.id, status="review")
+    store.update_round(rnd.index, status="review")
     return store
 
 
@@ -178,9 +178,9 @@ def test_verdicts_on_a_training_or_finished_round_are_refused(world, db_url, cap
     trains (its labels are built) or is finished: one line, no verdict stored; once back in review they are taken."""
     store = queued_round(world, db_url)
     rnd = store.get_round(0)
-    cands = store.candidates(rnd.id)
+    cands = store.candidates(rnd.index)
     assert cands
-    store.update_round(rnd.id, status=status)
+    store.update_round(rnd.index, status=status)
     before = rows_of(store)
     for argv in (["review", "--auto"], ["review", "--simulated", "6"]):
         rc, err = run_cli([*argv, "--db", db_url], capsys)
@@ -190,18 +190,18 @@ def test_verdicts_on_a_training_or_finished_round_are_refused(world, db_url, cap
     with pytest.raises(StoreError, match=f"round 0 is {status}"):
         store.add_verdicts([c.id for c in cands], "ana", ["accept"] * len(cands))
     assert rows_of(store) == before and store.get_round(0).status == status
-    store.update_round(rnd.id, status="review")  # e.g. the training failed: the round is open again
+    store.update_round(rnd.index, status="review")  # e.g. the training failed: the round is open again
     rc, err = run_cli(["review", "--auto", "--db", db_url], capsys)
     assert rc == 0, err
-    assert all(c.decision is not None for c in store.candidates(rnd.id))
+    assert all(c.decision is not None for c in store.candidates(rnd.index))
     # an undo changes what the labels are built from: closed too once the round trains or is finished
-    store.update_round(rnd.id, status=status)
+    store.update_round(rnd.index, status=status)
     before = rows_of(store)
     with pytest.raises(StoreError, match=f"round 0 is {status}"):
-        store.undo_last_verdict("auto", rnd.id)
+        store.undo_last_verdict("auto", rnd.index)
     assert rows_of(store) == before
-    store.update_round(rnd.id, status="review")
-    assert store.undo_last_verdict("auto", rnd.id) is not None
+    store.update_round(rnd.index, status="review")
+    assert store.undo_last_verdict("auto", rnd.index) is not None
     store.close()
 
 
@@ -219,7 +219,7 @@ def test_verdicts_while_round_finish_holds_its_lock_are_refused(world, db_url, c
     with store.session(write=True) as s:  # that finish failed and let go of its lock: the round is open again
         s.delete(s.get(Meta, "lock:round_finish:0"))
     assert run_cli(["review", "--auto", "--db", db_url], capsys)[0] == 0
-    assert all(c.decision is not None for c in store.candidates(rnd.id))
+    assert all(c.decision is not None for c in store.candidates(rnd.index))
     store.close()
 
 
@@ -244,7 +244,7 @@ def test_a_finish_lock_of_a_killed_process_on_another_host_is_taken_over_after_i
     stated timeout the next finish takes it over, says so in one line, and finishes the round."""
     url = postgres.create_database()
     store = t0_round(world, url)
-    store.update_round(store.get_round(0).id, status="training")
+    store.update_round(0, status="training")
     put_lock(store, {"pid": 4242, "host": "trainer-2", "since": ago(3600), "heartbeat": ago(5)})
     before = rows_of(store)
     with pytest.raises(PipelineError) as err:
@@ -285,7 +285,7 @@ def test_round_unlock_clears_the_lock_after_confirmation_and_the_round_resumes(w
     url = (f"sqlite:///{tmp_path / 'm.db'}" if backend == "sqlite"
            else request.getfixturevalue("postgres").create_database())
     store = t0_round(world, url)
-    store.update_round(store.get_round(0).id, status="training")
+    store.update_round(0, status="training")
     put_lock(store, {"pid": 4242, "host": "trainer-2", "since": ago(600), "heartbeat": ago(30)})
     before = rows_of(store)
     monkeypatch.setattr("sys.stdin.isatty", lambda: False)
@@ -311,7 +311,7 @@ def test_round_unlock_clears_the_lock_after_confirmation_and_the_round_resumes(w
 
 def test_round_unlock_refuses_a_live_holder_on_this_host(world, tmp_path, capsys):
     store = t0_round(world, tmp_path / "m.db")
-    store.update_round(store.get_round(0).id, status="training")
+    store.update_round(0, status="training")
     put_lock(store, {"pid": os.getpid(), "host": socket.gethostname(), "since": ago(60), "heartbeat": ago(1)})
     rc, err = run_cli(["round", "unlock", "--db", str(tmp_path / "m.db"), "--yes"], capsys)
     assert rc == 1 and len(err) == 1 and f"process {os.getpid()}" in err[0] and "alive" in err[0], err
@@ -407,14 +407,14 @@ def test_ctrl_c_during_round_start_puts_the_round_back_and_keeps_the_detections(
     rc, err = run_cli(["round", "start", "--db", str(db), "--window", "2", "--n-best", "5", "--no-progress"], capsys)
     assert rc == 0, err
     with Store(db, create=False) as store:
-        assert store.get_round(0).status == "review" and store.candidates(store.get_round(0).id)
+        assert store.get_round(0).status == "review" and store.candidates(0)
 
 
 # -- 6. free text without bounds -----------------------------------------------------------------------------------
 def test_verdict_reasons_and_reviewer_names_are_bounded(world, db_url, capsys):
     store = queued_round(world, db_url)
     rnd = store.get_round(0)
-    cands = store.candidates(rnd.id)
+    cands = store.candidates(rnd.index)
     before = rows_of(store)
     huge = "x" * 10_000_000
     with pytest.raises(StoreError, match="reason .*10000000 characters.*at most 2000"):
@@ -428,7 +428,7 @@ def test_verdict_reasons_and_reviewer_names_are_bounded(world, db_url, capsys):
     with pytest.raises(StoreError, match="reviewer name .*at most 100"):
         store.add_verdicts([cands[0].id], "r" * 101, ["reject"])
     with pytest.raises(StoreError, match="reviewer name .*at most 100"):
-        store.next_candidate(rnd.id, "r" * 101)
+        store.next_candidate(rnd.index, "r" * 101)
     assert rows_of(store) == before
     rc, err = run_cli(["review", "--auto", "--reviewer", "r" * 101, "--db", db_url], capsys)
     assert rc == 2 and len(err) == 1 and "--reviewer" in err[0] and "at most 100" in err[0], err

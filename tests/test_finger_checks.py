@@ -273,12 +273,12 @@ def test_auto_review_rejects_the_flagged_finger_and_its_labels_drop_it(capture, 
         conf = np.where(gt["in_image"][:, :, 0], 0.9, 0.05)
         store.bulk_add_detections(model.id, grid.image_ids.ravel(), kp.reshape(-1, 21, 2), conf.reshape(-1, 21))
         rnd = start_round(store, model=model.id, params={"window": 1, "n_best": 8, "min_avg_inliers": 3})
-        tris = store.get_triangulations(rnd.id)
+        tris = store.get_triangulations(rnd.index)
         recs = [r["fingers"] for r, ok in zip(tris.filters, tris.passed, strict=True) if ok]
         assert recs and all(set(r["flagged"]) == {"little"} for r in recs)
         out = auto_review(store)
-        assert out["accepted"] == len(store.candidates(rnd.id)) > 0 and out["fingers_rejected"] == out["accepted"]
-        vs = store.standing_verdicts(rnd.id)
+        assert out["accepted"] == len(store.candidates(rnd.index)) > 0 and out["fingers_rejected"] == out["accepted"]
+        vs = store.standing_verdicts(rnd.index)
         assert all(set(v.rejected_fingers) == {"little"} and "lies on the index" in v.rejected_fingers["little"]
                    for v in vs)
         assert build_labels(store) > 0

@@ -88,6 +88,25 @@ def test_the_store_is_the_only_way_into_the_database():
     assert not bad, "\n".join(bad)
 
 
+def test_the_product_imports_no_test_or_benchmark_code():
+    """Fixtures and benchmarks stay out of app/, core/ and db/ (the UI's sample store lives in tests/)."""
+    bad = [f"{p.relative_to(ROOT)} imports {sorted(h)}" for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))
+           if (h := {m for m in imported_modules(p) if m.split(".")[0] in ("tests", "bench")})]
+    assert not bad, "\n".join(bad)
+
+
+def test_no_module_imports_another_modules_private_name():
+    """A name another module uses is public inside its package: `from core.x import _y` is refused."""
+    bad = []
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+                if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] in PACKAGES:
+                    bad += [f"{path.relative_to(ROOT)}: {node.module}.{a.name}" for a in node.names
+                            if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not bad, "\n".join(bad)
+
+
 def test_no_import_circles():
     cycle = find_cycle(import_graph())
     assert cycle is None, "import circle: " + " -> ".join(cycle)

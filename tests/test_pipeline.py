@@ -58,12 +58,12 @@ def test_round_queue_review_labels_and_training(world, tmp_path):
         gt = gt_detections(store, cid, model.id, np.random.default_rng(0))
         rnd = start_round(store, model=str(d0), params={"window": 2, "n_best": 5})
         assert rnd.status == "review" and rnd.index == 0
-        cands = store.candidates(rnd.id)
+        cands = store.candidates(rnd.index)
         assert 1 <= len(cands) <= 5
         assert len({c.frame_number // 2 for c in cands}) == len(cands)  # at most one frame per window
         # rerunning is idempotent: same queue
         start_round(store, params={"window": 2, "n_best": 5})
-        assert [c.id for c in store.candidates(rnd.id)] == [c.id for c in cands]
+        assert [c.id for c in store.candidates(rnd.index)] == [c.id for c in cands]
         out = auto_review(store)
         assert out["accepted"] == len(cands)
         n = build_labels(store)
@@ -107,7 +107,7 @@ def test_label_support_gate_drops_weakly_supported_joints(world, tmp_path):
         auto_review(store)
         assert build_labels(store) > 0
         labels = store.training_labels(rounds=[0], manual=False)
-        tris = store.get_triangulations(rnd.id, ids=sorted({int(t) for t in labels.triangulation_ids}))
+        tris = store.get_triangulations(rnd.index, ids=sorted({int(t) for t in labels.triangulation_ids}))
         support = tris.tri.n_inliers  # (N, 21) inlier views per joint
         row = {int(t): i for i, t in enumerate(tris.ids)}
         s = support[[row[int(t)] for t in labels.triangulation_ids]]
@@ -122,11 +122,11 @@ def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, t
         model = resolve_model(store, str(d0))
         gt_detections(store, cid, model.id, np.random.default_rng(2))
         rnd = start_round(store, model=str(d0), params={"window": 2, "n_best": 5})
-        tris = store.get_triangulations(rnd.id)
-        n = len(store.candidates(rnd.id))
+        tris = store.get_triangulations(rnd.index)
+        n = len(store.candidates(rnd.index))
         out = simulated_review(store, max_finger_px=6.0)
         assert out == {"accepted": n, "rejected": 0, "fingers_rejected": 0}  # labels from the truth look right
-        assert {v.reviewer for v in store.standing_verdicts(rnd.id)} == {"simulated"}
+        assert {v.reviewer for v in store.standing_verdicts(rnd.index)} == {"simulated"}
         assert simulated_review(store) == {"accepted": 0, "rejected": 0, "fingers_rejected": 0}
         assert len(tris) >= n
     # a reviewer stricter than the detections' noise rejects fingers or frames, and says why
@@ -140,7 +140,7 @@ def test_simulated_review_accepts_right_hands_and_rejects_wrong_fingers(world, t
         assert main(["review", "--simulated", "0.5", "--db", str(tmp_path / "s2.db")]) == 0  # the CLI's way in
         out = json.loads(capsys.readouterr().out)
         assert out["rejected"] + out["fingers_rejected"] > 0
-        vs = store.standing_verdicts(rnd.id)
+        vs = store.standing_verdicts(rnd.index)
         assert all("simulated reviewer" in v.reason for v in vs if v.decision == "reject")
         assert all("simulated reviewer" in why for v in vs for why in v.rejected_fingers.values())
 
@@ -161,8 +161,8 @@ def test_cli_bootstrap_runs_headless_rounds_with_the_simulated_reviewer(world, t
     assert out["round"] == 0 and out["status"] == "finished" and out["model_out"] is not None
     with Store(db) as store:
         rnd = store.get_round(0)
-        verdicts = store.standing_verdicts(rnd.id)
-        assert len(verdicts) == len(store.candidates(rnd.id)) > 0  # every queued frame got a verdict
+        verdicts = store.standing_verdicts(rnd.index)
+        assert len(verdicts) == len(store.candidates(rnd.index)) > 0  # every queued frame got a verdict
         assert {v.reviewer for v in verdicts} == {"simulated"}
         assert any(v.decision == "accept" for v in verdicts) and out["counts"]["labels"] > 0
     assert main(["bootstrap", "--db", db, "--auto", "--simulated", "8"]) == 1
@@ -377,12 +377,12 @@ def test_auto_review_never_overrides_a_persons_verdict(world, tmp_path):
     auto run read the queue stands."""
     store, rnd = _queued_store(world, tmp_path / "a.db", 1)
     with store:
-        open_ids = [c.id for c in store.candidates(rnd.id) if c.decision is None]
+        open_ids = [c.id for c in store.candidates(rnd.index) if c.decision is None]
         assert len(open_ids) >= 4
         store.add_verdict(open_ids[0], "person", "reject", reason="thumb wrong")  # after the queue was read
         written = store.add_verdicts(open_ids, "auto", ["accept"] * len(open_ids), only_open=True)
         assert len(written) == len(open_ids) - 1
-        standing = {v.candidate_id: (v.reviewer, v.decision) for v in store.standing_verdicts(rnd.id)}
+        standing = {v.candidate_id: (v.reviewer, v.decision) for v in store.standing_verdicts(rnd.index)}
         assert standing[open_ids[0]] == ("person", "reject")
         assert auto_review(store) == {"accepted": 0, "rejected": 0, "skipped": 0}  # nothing open is left
 
@@ -395,7 +395,7 @@ def test_concurrent_auto_reviews_leave_one_verdict_per_candidate(world, db_url):
     from db.models import Verdict
 
     store, rnd = _queued_store(world, db_url, 2)
-    n = len(store.candidates(rnd.id))
+    n = len(store.candidates(rnd.index))
     store.close()
     ctx = mp.get_context("spawn")
     procs = [ctx.Process(target=_auto_review_in_process, args=(db_url,)) for _ in range(2)]
@@ -414,7 +414,7 @@ def test_a_verdict_changed_after_labels_were_built_retires_its_labels(world, tmp
     with store:
         auto_review(store)
         n = build_labels(store, rnd.index)
-        accepted = store.standing_verdicts(rnd.id, decisions=["accept"])
+        accepted = store.standing_verdicts(rnd.index, decisions=["accept"])
         assert n > 0 and len(accepted) >= 2
         before = len(store.training_labels(rounds=[rnd.index], manual=False).label_ids)
         changed = accepted[0]

@@ -88,7 +88,7 @@ def _queue(url: str, n: int = 3):
     cap = store.add_capture("c", "/nonexistent")
     frames = store.add_frames(cap.id, range(n))
     rnd = store.add_round(0)
-    return store, rnd.id, store.set_candidates(rnd.id, list(frames.values()))
+    return store, rnd.index, store.set_candidates(rnd.index, list(frames.values()))
 
 
 def test_a_claim_skips_a_row_another_transaction_has_locked(postgres):

@@ -193,7 +193,7 @@ def test_round_start_with_ray_queues_what_the_single_process_run_queues(world, r
         assert main(["round", "start", "--db", str(db), "--model", str(world[3]), "--no-progress", *extra]) == 0
         with Store(db) as store:
             rnd = store.get_round()
-            queues.append((detection_rows(store), [(c.frame_id, c.rank) for c in store.candidates(rnd.id)]))
+            queues.append((detection_rows(store), [(c.frame_id, c.rank) for c in store.candidates(rnd.index)]))
     assert queues[0] == queues[1] and queues[0][0]
     assert ray_local.is_initialized()  # joined this process's instance, and left it running
     db = str(copy_store(world, tmp_path / "many.db"))

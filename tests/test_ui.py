@@ -184,7 +184,7 @@ def test_two_browsers_get_different_frames_and_reload_resumes(browser, server, r
     try:
         c1, c2 = candidate(p1), candidate(p2)
         assert c1 != c2
-        leases = {c.id: c.lease_reviewer for c in review["store"].candidates(review["round_id"]) if c.lease_reviewer}
+        leases = {c.id: c.lease_reviewer for c in review["store"].candidates(review["round_index"]) if c.lease_reviewer}
         assert len(set(leases.values())) == 2
         p1.reload()
         p1.wait_for_selector("#mvb-grid[data-candidate]", timeout=30_000)
@@ -368,8 +368,8 @@ def test_retrain_tiny_model_progress_bar_finishes(browser, review, tmp_path):
     train(load_singles(singles), tmp_path / "d0.pt", cfg)
     d0 = store.add_model("tiny-d0", path=str(tmp_path / "d0.pt"), architecture="cpu")
     rnd = store.get_round(0)
-    store.update_round(rnd.id, model_in_id=d0.id)
-    for c in store.candidates(rnd.id)[:4]:
+    store.update_round(rnd.index, model_in_id=d0.id)
+    for c in store.candidates(rnd.index)[:4]:
         store.add_verdict(c.id, "t", "accept")
     cfg2 = TrainConfig(**{**cfg.__dict__, "epochs": 2})
     ui = UIServer(store, "127.0.0.1", free_port(), finish_kwargs={"config": cfg2, "max_samples": 24,
@@ -479,7 +479,7 @@ def test_dashboard_flags_offset_camera(tmp_path, capture_dir):
     from app.ui.state import App
 
     info = build_review_store(tmp_path / "off.db", capture_dir, offset_view=3, offset_px=20.0)
-    cr = camera_residuals(info["store"], info["round_id"], info["capture_id"])
+    cr = camera_residuals(info["store"], info["round_index"], info["capture_id"])
     assert cr["flagged"] == [cr["names"][3]]
     html = dashboard_html(App(info["store"]))
     assert "likely calibration fault" in html and "Section 5 prediction" in html
@@ -497,7 +497,7 @@ def test_dashboard_calls_a_camera_the_detector_is_bad_at_a_detector_residual_not
     from app.ui.state import App
 
     info = build_review_store(tmp_path / "noisy.db", capture_dir, noisy_view=3, noisy_px=20.0)
-    cr = camera_residuals(info["store"], info["round_id"], info["capture_id"])
+    cr = camera_residuals(info["store"], info["round_index"], info["capture_id"])
     assert cr["detector"] == [cr["names"][3]] and cr["flagged"] == []
     assert cr["consistency"][3] < 0.3
     app = App(info["store"])
@@ -559,12 +559,12 @@ def test_a_closed_tab_releases_its_claim(browser, server, review):
     ctx, page = open_page(browser, server.url)
     cid = int(candidate(page))
     store = review["store"]
-    held = [c for c in store.candidates(review["round_id"]) if c.id == cid][0]
+    held = [c for c in store.candidates(review["round_index"]) if c.id == cid][0]
     assert held.lease_reviewer is not None
     ctx.close()
     deadline = time.time() + 15
     while time.time() < deadline:
-        c = [c for c in store.candidates(review["round_id"]) if c.id == cid][0]
+        c = [c for c in store.candidates(review["round_index"]) if c.id == cid][0]
         if c.lease_reviewer is None:
             break
         time.sleep(0.2)

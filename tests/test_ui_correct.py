@@ -79,8 +79,8 @@ def _click_at(page, fr, v: int, xy: np.ndarray) -> float:
 
 def test_a_wrong_finger_corrected_in_two_views_becomes_a_label_on_the_truth(browser, server, review):
     store = review["store"]
-    first = store.candidates(review["round_id"])[0]
-    tri = store.get_triangulations(review["round_id"], ids=[first.triangulation_id])
+    first = store.candidates(review["round_index"])[0]
+    tri = store.get_triangulations(review["round_index"], ids=[first.triangulation_id])
     _break_finger(review["db"], first.triangulation_id, tri.tri.points3d[0])
     truth = _truth_2d(store, review["capture_id"], first.frame_id)
     ctx, page = open_page(browser, server.url)
@@ -112,7 +112,7 @@ def test_a_wrong_finger_corrected_in_two_views_becomes_a_label_on_the_truth(brow
         assert statistics.median(redraws) < 1.0, redraws  # click → redrawn enlarged view (about 0.5 s asked)
         page.wait_for_timeout(200)
         press_and_wait(page, "y")
-        accepted = store.standing_verdicts(review["round_id"], decisions=["accept"])
+        accepted = store.standing_verdicts(review["round_index"], decisions=["accept"])
         mine = [v for v in accepted if v.candidate_id == first.id]
         assert len(mine) == 1 and mine[0].corrected
         fix = store.corrections([mine[0].verdict_id])[mine[0].verdict_id]

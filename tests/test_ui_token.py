@@ -217,7 +217,7 @@ def test_reviewer_names_come_from_the_tokens(browser, server, review):
     ctx_a, page_a = open_page(browser, f"{server.url}?token={ALICE}")
     ctx_b, page_b = open_page(browser, f"{server.url}?token={BOB}")
     try:
-        claims = {c.lease_reviewer: c.id for c in store.candidates(review["round_id"]) if c.lease_reviewer}
+        claims = {c.lease_reviewer: c.id for c in store.candidates(review["round_index"]) if c.lease_reviewer}
         assert set(claims) == {"alice", "bob"}
         assert candidate(page_a) == str(claims["alice"]) and candidate(page_b) == str(claims["bob"])
         assert "reviewer alice" in page_a.inner_text("body")
@@ -300,7 +300,7 @@ def test_shared_token_asks_each_browser_for_a_name(browser, review):
         page_d.goto(f"{ui.url}?token={shared}")
         login(page_d, "dave")
         page_d.wait_for_selector("#mvb-grid[data-candidate]", timeout=30_000)
-        claims = {c.lease_reviewer: c.id for c in store.candidates(review["round_id"]) if c.lease_reviewer}
+        claims = {c.lease_reviewer: c.id for c in store.candidates(review["round_index"]) if c.lease_reviewer}
         assert set(claims) == {"carol", "dave"} and candidate(page_c) == str(claims["carol"])
         before = candidate(page_c)
         page_c.wait_for_timeout(300)

@@ -182,7 +182,7 @@ def _flag_fingers(db, triangulation_id: int, flagged: dict[str, str]) -> None:
 
 def test_fingers_flagged_by_the_checks_are_pre_ticked_and_stored_on_accept(browser, server, review):
     store = review["store"]
-    first = store.candidates(review["round_id"])[0]
+    first = store.candidates(review["round_index"])[0]
     payload = '<img src=x onerror="window.__mvb_xss=1">'
     _flag_fingers(review["db"], first.triangulation_id, {"index": f"bent backwards {payload}",
                                                          "ring": "too long"})
@@ -221,7 +221,7 @@ def test_view_residuals_are_coloured_against_sigma(tmp_path, capture_dir):
     info = build_review_store(tmp_path / "off.db", capture_dir, offset_view=3, offset_px=40.0)
     try:
         app = App(info["store"], prefetch=0)
-        cand = info["store"].candidates(info["round_id"])[0]
+        cand = info["store"].candidates(info["round_index"])[0]
         fr = app.frame(cand)
         got = dict(re.findall(r'data-view="(\d+)" data-inlier="\d" data-residual="(\w+)"',
                               app.renderer.render(fr).html))
@@ -270,7 +270,7 @@ def test_a_verify_frame_holds_its_candidate_and_its_row_of_the_store_record(revi
 
     from app.ui.state import App
 
-    store, rid = review["store"], review["round_id"]
+    store, rid = review["store"], review["round_index"]
     app = App(store, prefetch=0)
     cand = store.candidates(rid)[1]
     fr = app.frame(cand)
@@ -296,7 +296,7 @@ def test_enlarged_view_has_thicker_lines_than_a_tile(review):
     from app.ui.state import App
 
     app = App(review["store"], prefetch=0)
-    fr = app.frame(review["store"].candidates(review["round_id"])[0])
+    fr = app.frame(review["store"].candidates(review["round_index"])[0])
     v = int(np.flatnonzero(np.isfinite(fr.boxes[:, 0]))[0])
     jpeg = FrameRenderer().render_zoom(fr, v)
     im = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
@@ -343,13 +343,13 @@ def test_dashboard_shows_observed_rates_beside_the_predicted_fdr(review):
     from app.ui.state import App
 
     store = review["store"]
-    ids = [c.id for c in store.candidates(review["round_id"])]
+    ids = [c.id for c in store.candidates(review["round_index"])]
     store.add_verdict(ids[0], "r", "accept")
     store.add_verdict(ids[1], "r", "accept", rejected_fingers={"thumb": "along the forearm"})
     store.add_verdict(ids[2], "r", "accept")
     store.add_verdict(ids[3], "r", "reject")
     store.add_verdict(ids[4], "r", "skip")
-    obs = observed_rates(store, review["round_id"])
+    obs = observed_rates(store, review["round_index"])
     assert obs == {"judged": 4, "rejected": 1, "frames_wrong": 2, "fingers_rejected": 6, "fingers_judged": 20}
     html = dashboard_html(App(store))
     block = html.split("id='mvb-observed-fdr'", 1)[1].split("</table>", 1)[0]
@@ -365,7 +365,7 @@ def test_a_frame_being_prefetched_is_not_drawn_twice(review):
     from app.ui.state import App
 
     app = App(review["store"], prefetch=0)
-    fr = app.frame(review["store"].candidates(review["round_id"])[0])
+    fr = app.frame(review["store"].candidates(review["round_index"])[0])
     r = FrameRenderer()
     calls = []
     real = r._render

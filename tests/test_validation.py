@@ -134,7 +134,7 @@ def test_a_worse_round_keeps_d_i_and_a_better_one_is_taken(world, tmp_path, monk
         assert v["held_out"]["frames"] >= 4 and v["groups"]["all"]["before"]["examples"] >= 20
         # no label of a held-out frame (any of its views) was trained on
         labels = store.training_labels(rounds=[rnd.index], manual=False)
-        tris = store.get_triangulations(rnd.id)
+        tris = store.get_triangulations(rnd.index)
         held_frames = {int(t) for t, lid in zip(labels.triangulation_ids, labels.label_ids, strict=True)
                        if lid not in trained_on}
         assert len(held_frames) == v["held_out"]["frames"]

@@ -22,8 +22,8 @@ def queue(tmp_path, db_url):
     cap = store.add_capture("c", tmp_path)
     fr = store.add_frames(cap.id, range(30))
     rnd = store.add_round(0)
-    cids = store.set_candidates(rnd.id, list(fr.values()))
-    return store, db, rnd.id, cids
+    cids = store.set_candidates(rnd.index, list(fr.values()))
+    return store, db, rnd.index, cids
 
 
 def test_stale_tab_cannot_overwrite_a_verdict(queue):

@@ -223,7 +223,7 @@ def cmd_round_unlock(args) -> int:
             cur = store.get_round(rnd.index)
             reopened = cur.status == RoundStatus.TRAINING
             if reopened:
-                store.update_round(cur.id, status=RoundStatus.REVIEW, metrics={
+                store.update_round(cur.index, status=RoundStatus.REVIEW, metrics={
                     "train_error": f"training stopped ({describe(holder, now) if held else 'no lock'}); "
                                    "its lock was cleared by hand"})
     print(f"round {rnd.index}: lock cleared" + ("; the round is in review: rerun `mvboot round finish` to train it"

@@ -97,7 +97,7 @@ def run_demo(opts: DemoOptions, step: Callable[[int, str], None], note: Callable
         rnd = start_round(store, model=model, params={"window": opts.window, "n_best": opts.n_best,
                                                       "sigma": opts.sigma, "min_avg_inliers": opts.min_avg_inliers},
                           progress=progress)
-    cands = store.candidates(rnd.id)
+    cands = store.candidates(rnd.index)
     return DemoResult(store, rnd, len(cands), sum(c.decision is None for c in cands), d0)
 
 

@@ -132,11 +132,13 @@ def resolve_model(store: Store, model: int | str | None, round_index: int | None
 
 
 def _register_checkpoint(store: Store, path: Path, source: str):
-    """A new model row for a checkpoint file that reads as a hand keypoint detector (one that does not never becomes
-    a model). Its network is built when it first detects (and cached), not here."""
+    """A new model row for a checkpoint file that loads (a file that does not never becomes a model, weights that do
+    not fit its configuration included). The network loaded here stays in the process's detector cache, so the
+    detection that follows does not load it again."""
     from core.detector.loading import checkpoint_summary
 
     info = checkpoint_summary(path)  # ValueError naming the file if it is not a hand keypoint detector
+    DETECTORS.detector(path)
     name = path.stem
     if store.get_model(name) is not None:  # another file with the same stem
         name = f"{path.stem}-{abs(hash(str(path.resolve()))) % 10**6}"

@@ -40,14 +40,14 @@ def build_labels(store: Store, round_index: int | None = None, created_by: str =
     i, the round that produced them (its triangulations and verdicts). Labels whose verdict no longer stands are
     superseded first (kept, flagged). Idempotent. Returns the number of labels (images) written."""
     rnd = open_round(store, round_index)
-    accepted = store.standing_verdicts(rnd.id, decisions=["accept"])
+    accepted = store.standing_verdicts(rnd.index, decisions=["accept"])
     # A verdict changed since the labels were built (rejected, undone, re-judged): its labels leave training.
     stale = store.supersede_stale_bootstrap_labels(rnd.index, [v.verdict_id for v in accepted])
     if stale:
         log.info("round %d: %d labels superseded (their verdicts no longer stand)", rnd.index, stale)
     if not accepted:
         return 0
-    tris = store.get_triangulations(rnd.id, ids=[v.triangulation_id for v in accepted if v.triangulation_id])
+    tris = store.get_triangulations(rnd.index, ids=[v.triangulation_id for v in accepted if v.triangulation_id])
     by_id = {int(t): i for i, t in enumerate(tris.ids)}
     fixes = store.corrections([v.verdict_id for v in accepted if v.corrected])
     params = BootstrapParams.from_dict(rnd.params)
@@ -202,19 +202,19 @@ def _finish_locked(store: Store, round_index: int, **kw):
         return rnd
     # Training from here on: verdicts are refused (the store checks the status inside their transaction) before the
     # labels are read, so no accept arrives that the labels would miss. Any failure puts the round back in review.
-    store.update_round(rnd.id, status=RoundStatus.TRAINING)
+    store.update_round(rnd.index, status=RoundStatus.TRAINING)
     try:
         return _finish_training(store, rnd, **kw)
     except BaseException:
         if store.get_round(rnd.index).status == RoundStatus.TRAINING:
-            store.update_round(rnd.id, status=RoundStatus.REVIEW)
+            store.update_round(rnd.index, status=RoundStatus.REVIEW)
         raise
 
 
 def _finish_training(store: Store, rnd, *, epochs: int, out_dir: Path, config: TrainConfig | None,
                      progress: Progress | None, eval_capture_ids: Sequence[int] | None, max_samples: int | None,
                      blend: float | None, eval_views: int | None, accept_worse: bool, holdout_share: float):
-    open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
+    open_c = [c for c in store.candidates(rnd.index) if c.decision is None]
     n_labels = build_labels(store, rnd.index)
     model_in = store.get_model(int(rnd.model_in_id))
     labels = store.training_labels(rounds=[rnd.index], manual=True)  # T_{i+1}: the labels round i produced
@@ -229,7 +229,7 @@ def _finish_training(store: Store, rnd, *, epochs: int, out_dir: Path, config: T
     tuned = out if blend is None else out.with_name(f"{out.stem}-tuned.pt")  # what training writes and resumes
     anchor = chain_root(store, model_in)
     cfg = config or default_train_config(epochs, arch=model_in.architecture)
-    store.update_round(rnd.id, status=RoundStatus.TRAINING, counts={
+    store.update_round(rnd.index, status=RoundStatus.TRAINING, counts={
         "labels": n_labels, "train_samples": len(samples), "open_candidates": len(open_c),
         "unreadable_images": n_unreadable, "held_out_labels": len(held_ids)})
     resume = tuned.exists() and _resumable(tuned, cfg, len(samples))
@@ -242,7 +242,8 @@ def _finish_training(store: Store, rnd, *, epochs: int, out_dir: Path, config: T
     except Exception as exc:
         if isinstance(exc, ImageReadError):  # unreadable since the check: marked, so a rerun leaves it out
             _mark_unreadable(store, labels, exc.path, "missing" if exc.missing else "corrupt", str(exc))
-        store.update_round(rnd.id, status=RoundStatus.REVIEW, metrics={"train_error": f"{type(exc).__name__}: {exc}"})
+        store.update_round(rnd.index, status=RoundStatus.REVIEW,
+                           metrics={"train_error": f"{type(exc).__name__}: {exc}"})
         raise
     model_out = _register_output(store, rnd, model_in, out, tuned, anchor, blend, len(samples), summary)
     metrics: dict[str, Any] = {"train_seconds": round(time.time() - t0, 1)}
@@ -266,7 +267,7 @@ def _finish_training(store: Store, rnd, *, epochs: int, out_dir: Path, config: T
         metrics["eval_seconds"] = round(time.time() - t1, 1)
     # Replaces the metrics (not merged): a train_error of an earlier failed try does not describe this round.
     earlier = {k: v for k, v in (store.get_round(rnd.index).metrics or {}).items() if k != "train_error"}
-    return store.update_round(rnd.id, status=RoundStatus.FINISHED, model_out_id=model_next.id,
+    return store.update_round(rnd.index, status=RoundStatus.FINISHED, model_out_id=model_next.id,
                               metrics={**earlier, **metrics}, merge=False)
 
 

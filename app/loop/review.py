@@ -16,10 +16,10 @@ def auto_review(store: Store, round_index: int | None = None, reviewer: str = "a
     accepted frame's fingers flagged by the per-finger checks (its filter record's "fingers") are rejected, with
     their reasons, so its labels leave them out."""
     rnd = open_round(store, round_index)
-    open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
+    open_c = [c for c in store.candidates(rnd.index) if c.decision is None]
     if not open_c:
         return {"accepted": 0, "rejected": 0, "skipped": 0}
-    tris = store.get_triangulations(rnd.id, ids=[c.triangulation_id for c in open_c if c.triangulation_id])
+    tris = store.get_triangulations(rnd.index, ids=[c.triangulation_id for c in open_c if c.triangulation_id])
     passed = dict(zip(tris.ids.tolist(), tris.passed.tolist(), strict=True))
     flagged = {int(t): dict(((rec or {}).get("fingers") or {}).get("flagged") or {})
                for t, rec in zip(tris.ids.tolist(), tris.filters, strict=True)}
@@ -31,7 +31,7 @@ def auto_review(store: Store, round_index: int | None = None, reviewer: str = "a
     written = store.add_verdicts([c.id for c in open_c], reviewer, decisions, reasons=reasons,
                                  rejected_fingers=fingers, only_open=True)
     mine = set(written)
-    kept = {v.candidate_id: v for v in store.standing_verdicts(rnd.id) if v.verdict_id in mine}
+    kept = {v.candidate_id: v for v in store.standing_verdicts(rnd.index) if v.verdict_id in mine}
     return {"accepted": sum(v.decision == "accept" for v in kept.values()),
             "rejected": sum(v.decision == "reject" for v in kept.values()),
             "skipped": len(open_c) - len(written),
@@ -45,10 +45,10 @@ def simulated_review(store: Store, round_index: int | None = None, max_finger_px
     Fingers off by more than `max_finger_px` are rejected; the frame is rejected when the wrist is off or more than
     `max_wrong_fingers` fingers are. The filters are not consulted (a person sees the images)."""
     rnd = open_round(store, round_index)
-    open_c = [c for c in store.candidates(rnd.id) if c.decision is None]
+    open_c = [c for c in store.candidates(rnd.index) if c.decision is None]
     if not open_c:
         return {"accepted": 0, "rejected": 0, "fingers_rejected": 0}
-    tris = store.get_triangulations(rnd.id, ids=[c.triangulation_id for c in open_c if c.triangulation_id])
+    tris = store.get_triangulations(rnd.index, ids=[c.triangulation_id for c in open_c if c.triangulation_id])
     verdict: dict[int, tuple[str, str, dict[str, str]]] = {}
     for cid in np.unique(tris.capture_ids):
         gt = store.get_gt_hands2d(int(cid))

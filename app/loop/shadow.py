@@ -135,11 +135,11 @@ def accepted_hand_errors_mm(store: Store, rnd) -> dict[str, Any]:
     The figure automatic multiview annotation is judged by."""
     from core.skeleton import FINGER_NAMES, FINGERS
 
-    accepted = store.standing_verdicts(rnd.id, decisions=["accept"])
+    accepted = store.standing_verdicts(rnd.index, decisions=["accept"])
     ids = [v.triangulation_id for v in accepted if v.triangulation_id]
     if not ids:
         return {}
-    tris = store.get_triangulations(rnd.id, ids=ids)
+    tris = store.get_triangulations(rnd.index, ids=ids)
     by_id = {v.triangulation_id: v for v in accepted}
     errs = []
     for cid in np.unique(tris.capture_ids):
@@ -171,9 +171,9 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
     report: dict[str, Any] = {"round": rnd.index}
     labels = store.training_labels(rounds=[rnd.index], manual=False)
     errs, rel, n_false, n_tri, pck_hits, pck_total, widths, views, n_points = [], [], 0, 0, 0, 0, [], 0, 0
-    queued = {int(c.triangulation_id) for c in store.candidates(rnd.id) if c.triangulation_id is not None}
+    queued = {int(c.triangulation_id) for c in store.candidates(rnd.index) if c.triangulation_id is not None}
     q_false = q_tri = 0
-    for cid in {int(c) for c in store.get_triangulations(rnd.id).capture_ids}:
+    for cid in {int(c) for c in store.get_triangulations(rnd.index).capture_ids}:
         gt = store.get_gt_hands2d(cid)
         if not gt["has"].any():
             continue
@@ -187,7 +187,7 @@ def shadow_report(store: Store, round_index: int, sigma: float = 4.0) -> dict[st
                 rel.append(errs[-1] / gt["hand_size_px"][f, v, h])  # in hand sizes (NaN where unknown)
         rig = store.rig(cid)
         views = len(rig)
-        tris = store.get_triangulations(rnd.id, capture_id=cid)
+        tris = store.get_triangulations(rnd.index, capture_id=cid)
         rows = grid_rows(grid, tris.frame_ids)
         for h in np.unique(tris.hands):
             m = tris.hands == h

@@ -36,7 +36,7 @@ def start_round(store: Store, *, round_index: int | None = None, model: int | st
         raise PipelineError(f"round {round_index} is finished; start round {round_index + 1}")
     p = round_params(existing, params)
     hands = tuple(hands)
-    reviewed = existing is not None and bool(store.standing_verdicts(existing.id))
+    reviewed = existing is not None and bool(store.standing_verdicts(existing.index))
     if reviewed:
         _refuse_changes_after_verdicts(store, existing, p, hands, model)
     if existing is not None and existing.model_in_id is not None and model is None:
@@ -47,7 +47,7 @@ def start_round(store: Store, *, round_index: int | None = None, model: int | st
     _check_views(store, caps, p)
     rnd = store.add_round(round_index, model_in_id=model_row.id, params=p.to_dict())
     before = rnd.status
-    store.update_round(rnd.id, status=RoundStatus.DETECTING, model_in_id=model_row.id,
+    store.update_round(rnd.index, status=RoundStatus.DETECTING, model_in_id=model_row.id,
                        params={**p.to_dict(), "hands": list(hands)})
     try:
         backend = backends(model_row) if backends is not None else None
@@ -55,7 +55,7 @@ def start_round(store: Store, *, round_index: int | None = None, model: int | st
     except (Exception, KeyboardInterrupt) as exc:
         # Not left in 'detecting' (Ctrl-C included): the round goes back to where it was, with the error; a rerun
         # resumes from the detections stored so far.
-        store.update_round(rnd.id, status=before if before != RoundStatus.DETECTING else RoundStatus.STARTED,
+        store.update_round(rnd.index, status=before if before != RoundStatus.DETECTING else RoundStatus.STARTED,
                            metrics={"start_error": f"{type(exc).__name__}: {exc}"[:500]})
         raise
 
@@ -136,7 +136,7 @@ def _detect_and_queue(store: Store, rnd, model_row, caps: Sequence[int], p: Boot
             res, det = triangulate_capture(store, model_row, cid, p, hand)
             if progress:
                 progress("triangulate", 1, 1)
-            tri_ids = store.add_triangulations(rnd.id, det.frame_ids, res.tri, res.scores, res.filters.passed,
+            tri_ids = store.add_triangulations(rnd.index, det.frame_ids, res.tri, res.scores, res.filters.passed,
                                                res.filters.as_records(), hands=hand)
             _count(counts, res, det)
             note = short_capture_note(p, len(det.frame_ids), f"capture {cid}")
@@ -147,13 +147,13 @@ def _detect_and_queue(store: Store, rnd, model_row, caps: Sequence[int], p: Boot
                       for i in res.queue]
     if not reviewed:
         queue.sort(key=lambda q: -q[0])
-        store.set_candidates(rnd.id, [q[1] for q in queue], np.arange(len(queue)), hands=[q[2] for q in queue],
+        store.set_candidates(rnd.index, [q[1] for q in queue], np.arange(len(queue)), hands=[q[2] for q in queue],
                              triangulation_ids=[q[3] for q in queue])
         counts["candidates"] = len(queue)
         if not counts.get("crops"):  # a detector that does not count its crops, or nothing detected now
             counts.pop("crops", None)
-        store.update_round(rnd.id, counts=counts)
-    return store.update_round(rnd.id, status=RoundStatus.REVIEW)
+        store.update_round(rnd.index, counts=counts)
+    return store.update_round(rnd.index, status=RoundStatus.REVIEW)
 
 
 SHORT_QUEUE = 5  # fewer frames than this a round from the paper's N is not worth a retrain

@@ -40,7 +40,7 @@ def validate(store: Store, rnd, model_in, model_out, labels, held: np.ndarray, p
     boot = np.array([s in ROUND_SOURCES for s in labels.sources], bool)
     tri_ids = np.unique(labels.triangulation_ids[held & boot])
     if len(tri_ids):
-        tris = store.get_triangulations(rnd.id, ids=[int(t) for t in tri_ids])
+        tris = store.get_triangulations(rnd.index, ids=[int(t) for t in tri_ids])
         for cid in np.unique(tris.capture_ids):
             for h in np.unique(tris.hands[tris.capture_ids == cid]):
                 m = (tris.capture_ids == cid) & (tris.hands == h)

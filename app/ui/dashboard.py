@@ -27,12 +27,12 @@ CONSISTENCY = 0.6
 MIN_EVIDENCE, MIN_FRAMES = 30, 5
 
 
-def camera_residuals(store, round_id: int, capture_id: int) -> dict[str, Any]:
+def camera_residuals(store, round_index: int, capture_id: int) -> dict[str, Any]:
     """Per camera over the round's triangulated keypoints: the median residual (px); the consistency of the signed
     residuals (|mean vector| / mean length, detections of the round's model against the reprojected points);
     the cameras that stand out, split into `flagged` (calibration evidence) and `detector` (high detector
     residual)."""
-    tris = store.get_triangulations(round_id, capture_id=capture_id)
+    tris = store.get_triangulations(round_index, capture_id=capture_id)
     if len(tris) == 0:
         return {"names": [], "median": np.zeros(0), "flagged": [], "detector": []}
     med = median_per_view(tris.tri.residuals)  # (N, V, 21) -> (V,)
@@ -40,7 +40,7 @@ def camera_residuals(store, round_id: int, capture_id: int) -> dict[str, Any]:
     overall = float(np.nanmedian(med)) if np.isfinite(med).any() else float("nan")
     high = [v for v in range(len(med))
             if np.isfinite(med[v]) and np.isfinite(overall) and med[v] > FAULT_FACTOR * overall and med[v] > 4.0]
-    consistency, evidence = signed_consistency(store, round_id, capture_id, tris)
+    consistency, evidence = signed_consistency(store, round_index, capture_id, tris)
     calib = [v for v in high if evidence[v] and consistency[v] >= CONSISTENCY]
     return {"names": names, "median": med, "overall": overall, "consistency": consistency,
             "flagged": [names[v] for v in calib], "detector": [names[v] for v in high if v not in calib]}
@@ -70,11 +70,11 @@ def round_residuals(store, model_id: int | None, capture_id: int, rig, tris
     return np.concatenate(parts), np.concatenate(confs), np.concatenate(widths)
 
 
-def signed_consistency(store, round_id: int, capture_id: int, tris) -> tuple[np.ndarray, np.ndarray]:
+def signed_consistency(store, round_index: int, capture_id: int, tris) -> tuple[np.ndarray, np.ndarray]:
     """(V,) |mean residual vector| / mean residual length of each camera (detection − reprojection over the
     triangulated joints of the round's frames), and (V,) whether there is enough of it (MIN_EVIDENCE joints in
     MIN_FRAMES frames)."""
-    rnd = store.get_round(id=round_id)
+    rnd = store.get_round(round_index)
     d_all, _, _ = round_residuals(store, rnd.model_in_id if rnd is not None else None, capture_id,
                                   store.rig(capture_id), tris)
     ok = np.isfinite(d_all).all(axis=-1)  # (n, V, 21)
@@ -156,9 +156,9 @@ def dashboard_html(app) -> str:
         parts.append(calibration_report_html(cap))
     rnd = store.get_round()
     if rnd is not None:
-        caps = sorted({c.capture_id for c in store.candidates(rnd.id)}) or [c.id for c in store.captures()[:1]]
+        caps = sorted({c.capture_id for c in store.candidates(rnd.index)}) or [c.id for c in store.captures()[:1]]
         for cid in caps:
-            cr = camera_residuals(store, rnd.id, cid)
+            cr = camera_residuals(store, rnd.index, cid)
             if not cr["names"]:
                 continue
             mark = {**{n: "high detector residual" for n in cr["detector"]}, **{n: "⚠ calibration?"
@@ -186,7 +186,7 @@ def dashboard_html(app) -> str:
                              "worse there, not the calibration)</span><br>")
         pred = prediction(app, rnd, caps[0] if caps else None)
         parts.append(prediction_html(pred))
-        parts.append(observed_html(rnd.index, observed_rates(store, rnd.id), pred))
+        parts.append(observed_html(rnd.index, observed_rates(store, rnd.index), pred))
     parts.append("</div>")
     return "".join(parts)
 
@@ -202,7 +202,7 @@ def prediction(app, rnd, capture_id: int | None) -> dict | None:
         return None
     cap = app.capture(capture_id)
     V = len(cap.rig)
-    sigma = app.round_sigma(rnd.id)
+    sigma = app.round_sigma(rnd.index)
     pck_known, width = measured_detector(app.store, rnd, capture_id, cap.rig, sigma)
     pcks = [pck_known] if pck_known is not None else [0.3, 0.5, 0.7]
     w = width if width is not None else 368.0
@@ -217,7 +217,7 @@ def measured_detector(store, rnd, capture_id: int, rig, sigma: float) -> tuple[f
     px) on a capture; None where there is nothing to measure."""
     if rnd.model_in_id is None:
         return None, None
-    tris = store.get_triangulations(rnd.id, capture_id=capture_id)
+    tris = store.get_triangulations(rnd.index, capture_id=capture_id)
     d, conf, w = round_residuals(store, rnd.model_in_id, capture_id, rig, tris)
     seen = np.isfinite(d).all(axis=-1) & (conf > 0)
     with np.errstate(invalid="ignore"):
@@ -238,13 +238,13 @@ def prediction_html(pred: dict | None) -> str:
             f"<table id='mvb-theory' style='width:100%;font-size:11px'><tr><th>PCK</th>{head}</tr>{rows}</table>")
 
 
-def observed_rates(store, round_id: int) -> dict[str, int]:
+def observed_rates(store, round_index: int) -> dict[str, int]:
     """What the reviewers found in the round's queue (standing verdicts; skips are not judgements): frames judged,
     frames rejected, frames found wrong (rejected, or accepted with a finger rejected), and fingers rejected of
     the fingers judged (a rejected frame counts all its fingers)."""
     from core.skeleton import FINGER_NAMES
 
-    judged = store.standing_verdicts(round_id, ("accept", "reject"))
+    judged = store.standing_verdicts(round_index, ("accept", "reject"))
     rejected = sum(v.decision == "reject" for v in judged)
     part = [v for v in judged if v.decision == "accept" and v.rejected_fingers]
     fingers = len(FINGER_NAMES)

@@ -172,7 +172,7 @@ class FrameData:
 
 def load_frame(store, cand: CandidateInfo, cap: LoadedCapture, sigma: float = 4.0) -> FrameData:
     """FrameData for a claimed candidate; `sigma` the round's inlier threshold."""
-    rec = store.get_triangulations(cand.round_id, ids=[int(cand.triangulation_id)])
+    rec = store.get_triangulations(cand.round_index, ids=[int(cand.triangulation_id)])
     if len(rec) != 1:
         raise LookupError(f"candidate {cand.id}: its triangulation {cand.triangulation_id} is not in round "
                           f"{cand.round_index}")

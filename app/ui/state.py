@@ -75,20 +75,20 @@ class App:
         """The latest round (the one under review), or None."""
         return self.store.get_round()
 
-    def round_sigma(self, round_id: int) -> float:
+    def round_sigma(self, round_index: int) -> float:
         """The round's inlier threshold σ (px) from its parameters (the residual colours are relative to it)."""
         with self._lock:
-            got = self._sigma.get(int(round_id))
+            got = self._sigma.get(int(round_index))
         if got is None:
-            rnd = self.store.get_round(id=int(round_id))
+            rnd = self.store.get_round(int(round_index))
             val = (rnd.params or {}).get("sigma") if rnd is not None else None
             got = float(val) if isinstance(val, int | float) and val > 0 else 4.0
             with self._lock:
-                self._sigma[int(round_id)] = got
+                self._sigma[int(round_index)] = got
         return got
 
     def frame(self, cand) -> FrameData:
-        return load_frame(self.store, cand, self.capture(cand.capture_id), sigma=self.round_sigma(cand.round_id))
+        return load_frame(self.store, cand, self.capture(cand.capture_id), sigma=self.round_sigma(cand.round_index))
 
     def detections(self, fr: FrameData, model_id: int | None) -> np.ndarray | None:
         """Raw detections (V, 21, 2) of the round's input model for this frame (the capture's loaded once)."""
@@ -114,10 +114,10 @@ class App:
         row = got[0].get(int(c.frame_id))
         return None if row is None else (got[1][row], got[2][row])
 
-    def browse_candidate(self, round_id: int, after_id: int | None):
+    def browse_candidate(self, round_index: int, after_id: int | None):
         """Read-only stores: the round's candidate after `after_id` in rank order (the first after the last), open
         ones first; nothing is claimed."""
-        cands = [c for c in self.store.candidates(round_id) if c.triangulation_id is not None]
+        cands = [c for c in self.store.candidates(round_index) if c.triangulation_id is not None]
         if not cands:
             return None
         ids = [c.id for c in cands]
@@ -125,31 +125,31 @@ class App:
         order = cands[start:] + cands[:start]
         return next((c for c in order if c.decision is None), order[0])
 
-    def prefetch_after(self, round_id: int, current_id: int | None) -> None:
+    def prefetch_after(self, round_index: int, current_id: int | None) -> None:
         """Decode and crop the next few open candidates nobody holds (what this reviewer will likely get next),
         in a background thread."""
         if self.n_prefetch <= 0:
             return
-        threading.Thread(target=self._prefetch, args=(round_id, current_id), daemon=True).start()
+        threading.Thread(target=self._prefetch, args=(round_index, current_id), daemon=True).start()
 
-    def _prefetch(self, round_id: int, current_id: int | None) -> None:
+    def _prefetch(self, round_index: int, current_id: int | None) -> None:
         # let the browser take the frame just sent first: decoding now would share the cores with it
         time.sleep(self.prefetch_delay_s)
         try:
-            todo = [cid for cid, tri in self._next_open(round_id, current_id, self.n_prefetch)
+            todo = [cid for cid, tri in self._next_open(round_index, current_id, self.n_prefetch)
                     if not self.renderer.has(tri)]
             cands = [self.store.get_candidate(cid) for cid in todo]
             self.renderer.prefetch([self.frame(c) for c in cands if c is not None and c.triangulation_id])
         except Exception:  # prefetching is an optimisation only
             pass
 
-    def _next_open(self, round_id: int, current_id: int | None, n: int) -> list[tuple[int, int]]:
+    def _next_open(self, round_index: int, current_id: int | None, n: int) -> list[tuple[int, int]]:
         """(candidate id, triangulation id) of the next `n` unreviewed candidates nobody holds, in rank order."""
-        return self.store.open_candidates(round_id, n, exclude=current_id)
+        return self.store.open_candidates(round_index, n, exclude=current_id)
 
-    def queue_counts(self, round_id: int) -> dict[str, int]:
+    def queue_counts(self, round_index: int) -> dict[str, int]:
         """Active candidates of the round by decision."""
-        return self.store.queue_counts(round_id)
+        return self.store.queue_counts(round_index)
 
     def find_images(self, capture_id: int, frame: int | None = None, camera: str = "", limit: int = 500
                     ) -> tuple[list, int, set[int]]:

@@ -135,7 +135,7 @@ class VerifyView(CorrectionEdits):
                 return
             rnd = self.app.current_round()
             c = fr.candidate
-            if rnd is None or rnd.id != c.round_id or rnd.status in (RoundStatus.TRAINING, RoundStatus.FINISHED):
+            if rnd is None or rnd.index != c.round_index or rnd.status in (RoundStatus.TRAINING, RoundStatus.FINISHED):
                 self._load_next()  # the round moved on (retrain in another browser): show where it stands
                 return
             rejected = self._rejected_fingers()
@@ -302,7 +302,7 @@ class VerifyView(CorrectionEdits):
                 self.client.add_notification("Round closed", f"round {rnd.index} is {rnd.status}: its labels are "
                                              "built, so its verdicts stay", auto_close_seconds=4)
                 return
-            u = self.app.store.undo_last_verdict(self.reviewer, rnd.id, lease_seconds=self.app.lease_seconds)
+            u = self.app.store.undo_last_verdict(self.reviewer, rnd.index, lease_seconds=self.app.lease_seconds)
             if u is None:
                 self.client.add_notification("Nothing to undo", "", auto_close_seconds=2)
                 return
@@ -337,7 +337,7 @@ class VerifyView(CorrectionEdits):
             self.frame = None
             return
         self._show(fr, reclaimed=True, t_load=(t1 - t0) * 1e3)
-        self.app.prefetch_after(fr.candidate.round_id, fr.candidate.id)
+        self.app.prefetch_after(fr.candidate.round_index, fr.candidate.id)
 
     def _controls(self, frame: bool, undo: bool = True) -> None:
         """The verdict buttons and finger boxes only while a frame is shown (Undo also after the queue is done,
@@ -372,11 +372,11 @@ class VerifyView(CorrectionEdits):
             return None
         if self.app.read_only:  # nothing can be claimed: browse the queue in rank order
             shown = self.frame.candidate.id if self.frame is not None else None
-            cand = self.app.browse_candidate(rnd.id, shown)
+            cand = self.app.browse_candidate(rnd.index, shown)
         else:
-            cand = self.app.store.next_candidate(rnd.id, self.reviewer, lease_seconds=self.app.lease_seconds)
+            cand = self.app.store.next_candidate(rnd.index, self.reviewer, lease_seconds=self.app.lease_seconds)
         if cand is None or cand.triangulation_id is None:
-            counts = self.app.queue_counts(rnd.id)
+            counts = self.app.queue_counts(rnd.index)
             self.header.content = (f"**Round {rnd.index}: queue done** ({counts['done']} of {counts['total']} "
                                    "reviewed). Retrain below, or wait for other reviewers.")
             self.grid.content = "<div id='mvb-grid' data-candidate='none'>queue done</div>"
@@ -423,7 +423,7 @@ class VerifyView(CorrectionEdits):
     def _progress(self, rnd) -> None:
         if rnd is None:
             return
-        c = self.app.queue_counts(rnd.id)
+        c = self.app.queue_counts(rnd.index)
         fpm = self.session.frames_per_minute()
         self.progress_md.content = (f"{c['done']} of {c['total']} reviewed · ✓ {c['accept']} accepted · "
                                     f"✗ {c['reject']} rejected · {c['skip']} skipped · "

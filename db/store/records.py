@@ -77,9 +77,8 @@ class ModelInfo:
 @dataclass
 class RoundInfo:
     """One round of the loop: the model it detects with, the model it made, its status, parameters, counts and
-    metrics."""
+    metrics. Rounds are known by their `index` everywhere (the store's methods take it)."""
 
-    id: int
     index: int
     model_in_id: int | None
     model_out_id: int | None
@@ -154,7 +153,6 @@ class StoredTriangulations:
 @dataclass
 class CandidateInfo:
     id: int
-    round_id: int
     round_index: int
     capture_id: int
     frame_id: int

@@ -27,7 +27,7 @@ from db.models import (
 )
 from db.store.base import StoreCore
 from db.store.records import CandidateInfo, StandingVerdict, StoredCorrection
-from db.store.rounds import candidate_info, verdict_head
+from db.store.rounds import candidate_info, round_key, verdict_head
 from db.store.values import chunks, jsonable
 
 # A claim lasts this long without a heartbeat (`renew_lease`); a closed or frozen tab frees its frame soon after.
@@ -106,7 +106,7 @@ def _refuse_closed_rounds(s, round_ids, n: int) -> None:
 class ReviewArea(StoreCore):
     """Leases, verdicts and undo."""
 
-    def next_candidate(self, round_id: int, reviewer: str, lease_seconds: float = LEASE_SECONDS
+    def next_candidate(self, round_index: int, reviewer: str, lease_seconds: float = LEASE_SECONDS
                        ) -> CandidateInfo | None:
         """Claim the best-ranked unreviewed candidate for `reviewer` (atomic; renews the lease); once none is left,
         the skipped ones come back, best-ranked first (a skip defers a frame, it does not judge it).
@@ -123,8 +123,8 @@ class ReviewArea(StoreCore):
             with self.session(write=True) as s:
                 now = utcnow()
                 expires = now + timedelta(seconds=lease_seconds)
-                open_q = select(Candidate).where(Candidate.round_id == round_id, Candidate.active.is_(True),
-                                                 reviewable)
+                open_q = select(Candidate).where(Candidate.round_id == round_key(round_index),
+                                                 Candidate.active.is_(True), reviewable)
                 mine = s.scalar(open_q.where(Candidate.lease_reviewer == reviewer).order_by(*order).limit(1))
                 if mine is not None:
                     mine.lease_expires_at = expires
@@ -143,7 +143,7 @@ class ReviewArea(StoreCore):
                 if got == 1:
                     s.refresh(cand)
                     return candidate_info(s, cand)
-        raise StoreError(f"round {round_id}: could not claim a candidate for {reviewer!r} (contention)")
+        raise StoreError(f"round {round_index}: could not claim a candidate for {reviewer!r} (contention)")
 
     def renew_lease(self, candidate_id: int, reviewer: str, lease_seconds: float = LEASE_SECONDS) -> bool:
         """Heartbeat: extend `reviewer`'s claim on an undecided candidate. False when the claim is gone (it
@@ -270,7 +270,7 @@ class ReviewArea(StoreCore):
                 out.append(v.id)
         return out
 
-    def undo_last_verdict(self, reviewer: str, round_id: int | None = None,
+    def undo_last_verdict(self, reviewer: str, round_index: int | None = None,
                           lease_seconds: float = LEASE_SECONDS) -> Verdict | None:
         """Withdraw `reviewer`'s latest standing verdict with a new 'undo' row that supersedes it. The candidate
         goes back to the queue, leased to `reviewer` (so their next_candidate returns it). Repeated undos walk
@@ -279,8 +279,9 @@ class ReviewArea(StoreCore):
             superseding = select(Verdict.supersedes_id).where(Verdict.supersedes_id.is_not(None))
             q = select(Verdict).where(Verdict.reviewer == reviewer, Verdict.decision != UNDO,
                                       Verdict.id.not_in(superseding))
-            if round_id is not None:
-                q = q.join(Candidate, Candidate.id == Verdict.candidate_id).where(Candidate.round_id == round_id)
+            if round_index is not None:
+                q = q.join(Candidate, Candidate.id == Verdict.candidate_id).where(
+                    Candidate.round_id == round_key(round_index))
             for _ in range(20):
                 last = s.scalar(q.order_by(Verdict.id.desc()).limit(1))
                 if last is None:
@@ -307,21 +308,22 @@ class ReviewArea(StoreCore):
             s.flush()
             return undo
 
-    def open_candidates(self, round_id: int, limit: int, exclude: int | None = None) -> list[tuple[int, int]]:
+    def open_candidates(self, round_index: int, limit: int, exclude: int | None = None) -> list[tuple[int, int]]:
         """(candidate id, triangulation id) of the round's next `limit` unreviewed candidates nobody holds, in rank
         order, `exclude` left out (one small query: what a reviewer will likely be given next)."""
         q = (select(Candidate.id, Candidate.triangulation_id)
-             .where(Candidate.round_id == round_id, Candidate.active.is_(True), Candidate.decision.is_(None),
-                    Candidate.triangulation_id.is_not(None), Candidate.id != (exclude or -1), lease_free(utcnow()))
+             .where(Candidate.round_id == round_key(round_index), Candidate.active.is_(True),
+                    Candidate.decision.is_(None), Candidate.triangulation_id.is_not(None),
+                    Candidate.id != (exclude or -1), lease_free(utcnow()))
              .order_by(Candidate.rank, Candidate.id).limit(int(limit)))
         with self.session() as s:
             return [(int(a), int(b)) for a, b in s.execute(q).all()]
 
-    def queue_counts(self, round_id: int) -> dict[str, int]:
+    def queue_counts(self, round_index: int) -> dict[str, int]:
         """The round's active candidates by decision ('open': none yet), with 'total' and 'done' (one query)."""
         with self.session() as s:
-            rows = s.execute(select(Candidate.decision, func.count()).where(Candidate.round_id == round_id,
-                                                                            Candidate.active.is_(True))
+            rows = s.execute(select(Candidate.decision, func.count()).where(
+                Candidate.round_id == round_key(round_index), Candidate.active.is_(True))
                              .group_by(Candidate.decision)).all()
         out = {"accept": 0, "reject": 0, "skip": 0, "open": 0}
         for d, n in rows:
@@ -330,11 +332,11 @@ class ReviewArea(StoreCore):
         out["done"] = out["total"] - out["open"]
         return out
 
-    def standing_verdicts(self, round_id: int, decisions: Sequence[str] | None = None) -> list[StandingVerdict]:
+    def standing_verdicts(self, round_index: int, decisions: Sequence[str] | None = None) -> list[StandingVerdict]:
         """The standing verdict of each reviewed candidate of the round (the latest row of its chain, when that
         is not an undo), in candidate rank order."""
         latest = (select(func.max(Verdict.id).label("vid")).join(Candidate, Candidate.id == Verdict.candidate_id)
-                  .where(Candidate.round_id == round_id).group_by(Verdict.candidate_id).subquery())
+                  .where(Candidate.round_id == round_key(round_index)).group_by(Verdict.candidate_id).subquery())
         q = (select(Verdict, Candidate, Correction.id).join(latest, latest.c.vid == Verdict.id)
              .join(Candidate, Candidate.id == Verdict.candidate_id)
              .outerjoin(Correction, Correction.verdict_id == Verdict.id).where(Verdict.decision != UNDO)

@@ -23,22 +23,37 @@ def verdict_head(s: Session, candidate_id: int) -> int | None:
     return s.scalar(select(func.max(Verdict.id)).where(Verdict.candidate_id == candidate_id))
 
 
+def round_id_of(s: Session, round_index: int, must_exist: bool = True) -> int:
+    """The row id of round `round_index` (the store's one round key for its callers); -1 (no row matches) for a
+    round that does not exist unless `must_exist` (then StoreError)."""
+    rid = s.scalar(select(Round.id).where(Round.index == int(round_index)))
+    if rid is None and must_exist:
+        raise StoreError(f"no round {round_index}")
+    return -1 if rid is None else int(rid)
+
+
+def round_key(round_index: int):
+    """The row id of round `round_index` as a scalar subquery, for conditions such as `Candidate.round_id ==
+    round_key(i)` (no row matches for a round that does not exist)."""
+    return select(Round.id).where(Round.index == int(round_index)).scalar_subquery()
+
+
 def candidate_info(s: Session, cand: Candidate, head: int | None | object = ...) -> CandidateInfo:
     fr = s.get(Frame, cand.frame_id)
     rd = s.get(Round, cand.round_id)
     if head is ...:
         head = verdict_head(s, cand.id)
-    return CandidateInfo(cand.id, cand.round_id, rd.index, fr.capture_id, cand.frame_id, fr.number,
+    return CandidateInfo(cand.id, rd.index, fr.capture_id, cand.frame_id, fr.number,
                          cand.person, cand.hand, cand.rank, cand.triangulation_id, cand.decision,
                          cand.lease_reviewer, cand.lease_expires_at, head)
 
 
-def _decode_triangulation(round_id: int, rows) -> CoreTriangulation:
+def _decode_triangulation(round_index: int, rows) -> CoreTriangulation:
     """The geometry of `get_triangulations`' rows (points, inliers, reproj_error, residuals at 6..9); residuals
     NaN where a row has none stored."""
     lens = {len(r[7]) for r in rows}
     if len(lens) > 1:
-        raise StoreError(f"round {round_id}: triangulations with different view counts; pass capture_id")
+        raise StoreError(f"round {round_index}: triangulations with different view counts; pass capture_id")
     V = lens.pop() // P if lens else 0
     inliers = decode_many([r[7] for r in rows], "|b1", (V, P))
     res = np.full((len(rows), V, P), np.nan)
@@ -60,18 +75,16 @@ class RoundsArea(StoreCore):
             r = s.scalar(select(Round).where(Round.index == index))
             if r is not None:
                 if not exist_ok:
-                    raise StoreError(f"round {index} exists (id {r.id}, status {r.status})")
+                    raise StoreError(f"round {index} exists (status {r.status})")
                 return record_of(RoundInfo, r)
             r = Round(index=index, model_in_id=model_in_id, params=jsonable(params or {}))
             s.add(r)
             s.flush()
             return record_of(RoundInfo, r)
 
-    def get_round(self, index: int | None = None, *, id: int | None = None) -> RoundInfo | None:
-        """By index, by id, or (neither) the latest round."""
+    def get_round(self, index: int | None = None) -> RoundInfo | None:
+        """Round `index`, or (None) the latest round."""
         with self.session() as s:
-            if id is not None:
-                return record_of(RoundInfo, s.get(Round, id))
             if index is not None:
                 return record_of(RoundInfo, s.scalar(select(Round).where(Round.index == index)))
             return record_of(RoundInfo, s.scalar(select(Round).order_by(Round.index.desc()).limit(1)))
@@ -80,7 +93,7 @@ class RoundsArea(StoreCore):
         with self.session() as s:
             return [record_of(RoundInfo, r) for r in s.scalars(select(Round).order_by(Round.index))]
 
-    def update_round(self, round_id: int, *, status: str | None = None, model_in_id: int | None = None,
+    def update_round(self, round_index: int, *, status: str | None = None, model_in_id: int | None = None,
                      model_out_id: int | None = None, params: dict[str, Any] | None = None,
                      counts: dict[str, Any] | None = None, metrics: dict[str, Any] | None = None,
                      merge: bool = True) -> RoundInfo:
@@ -88,16 +101,14 @@ class RoundsArea(StoreCore):
         if status is not None and status not in ROUND_STATUSES:
             raise StoreError(f"round status {status!r}: expected one of {', '.join(ROUND_STATUSES)}")
         with self.session(write=True) as s:
-            r = s.get(Round, round_id)
-            if r is None:
-                raise StoreError(f"no round with id {round_id}")
+            r = s.get(Round, round_id_of(s, round_index))
             status = None if status is None else str(status)  # the plain value, not the enum member
             set_fields(r, {"status": status, "model_in_id": model_in_id, "model_out_id": model_out_id},
                         {"params": params, "counts": counts, "metrics": metrics}, merge)
             s.flush()
             return record_of(RoundInfo, r)
 
-    def add_triangulations(self, round_id: int, frame_ids: Sequence[int] | np.ndarray, tri: CoreTriangulation,
+    def add_triangulations(self, round_index: int, frame_ids: Sequence[int] | np.ndarray, tri: CoreTriangulation,
                            scores: Sequence[float] | np.ndarray, passed: Sequence[bool] | np.ndarray,
                            filters: Sequence[dict[str, Any]] | None = None, *, hands: int | Sequence[int] = 0,
                            persons: int | Sequence[int] = 0, replace: bool = True) -> list[int]:
@@ -129,12 +140,15 @@ class RoundsArea(StoreCore):
         pb, ib, eb = encode_many(pts, "<f8"), encode_many(inl, "|b1"), encode_many(err, "<f4")
         rb = encode_many(res, "<f4")
         now = utcnow()
-        rows = [{"round_id": round_id, "frame_id": int(frame_ids[i]), "person": int(persons_a[i]),
+        rows = [{"round_id": None, "frame_id": int(frame_ids[i]), "person": int(persons_a[i]),
                  "hand": int(hands_a[i]), "points": pb[i], "inliers": ib[i], "reproj_error": eb[i],
                  "residuals": rb[i], "score": float(sc[i]), "passed": bool(ok[i]), "filters": jsonable(filters[i]),
                  "created_at": now} for i in range(n)]
         keys = [(int(frame_ids[i]), int(persons_a[i]), int(hands_a[i])) for i in range(n)]
         with self.session(write=True) as s:
+            round_id = round_id_of(s, round_index)
+            for r in rows:
+                r["round_id"] = round_id
             if replace:
                 reviewed = set()
                 for chunk in chunks(keys):
@@ -144,7 +158,7 @@ class RoundsArea(StoreCore):
                                tuple_(Candidate.frame_id, Candidate.person, Candidate.hand).in_(chunk),
                                Candidate.id.in_(select(Verdict.candidate_id)))).all())
                 if reviewed:
-                    raise StoreError(f"round {round_id}: {len(reviewed)} of these frames already have verdicts "
+                    raise StoreError(f"round {round_index}: {len(reviewed)} of these frames already have verdicts "
                                      f"(e.g. frame id {next(iter(reviewed))[0]}); their triangulations are kept. "
                                      "Start a new round, or pass replace=False")
             upsert(s, Triangulation, rows, ["round_id", "frame_id", "person", "hand"],
@@ -158,7 +172,7 @@ class RoundsArea(StoreCore):
                            tuple_(Triangulation.frame_id, Triangulation.person, Triangulation.hand).in_(chunk)))})
         return [have[k] for k in keys]
 
-    def get_triangulations(self, round_id: int, *, capture_id: int | None = None, ids: Sequence[int] | None = None,
+    def get_triangulations(self, round_index: int, *, capture_id: int | None = None, ids: Sequence[int] | None = None,
                            passed_only: bool = False) -> StoredTriangulations:
         """A round's triangulations (optionally of one capture, or by id), ordered by capture, frame, person, hand.
         All rows must share the view count V (true within one capture)."""
@@ -166,7 +180,8 @@ class RoundsArea(StoreCore):
                     Triangulation.hand, raw(Triangulation.points), raw(Triangulation.inliers),
                     raw(Triangulation.reproj_error), raw(Triangulation.residuals), Triangulation.score,
                     Triangulation.passed, Triangulation.filters)
-             .join(Frame, Frame.id == Triangulation.frame_id).where(Triangulation.round_id == round_id))
+             .join(Frame, Frame.id == Triangulation.frame_id).join(Round, Round.id == Triangulation.round_id)
+             .where(Round.index == int(round_index)))
         if capture_id is not None:
             q = q.where(Frame.capture_id == capture_id)
         if ids is not None:
@@ -180,10 +195,10 @@ class RoundsArea(StoreCore):
         return StoredTriangulations(
             ids=col(0, np.int64), frame_ids=col(1, np.int64), frame_numbers=col(2, np.int64),
             capture_ids=col(3, np.int64), persons=col(4, np.int64), hands=col(5, np.int64),
-            tri=_decode_triangulation(round_id, rows), scores=col(10, np.float64), passed=col(11, bool),
+            tri=_decode_triangulation(round_index, rows), scores=col(10, np.float64), passed=col(11, bool),
             filters=[r[12] for r in rows])
 
-    def set_candidates(self, round_id: int, frame_ids: Sequence[int] | np.ndarray,
+    def set_candidates(self, round_index: int, frame_ids: Sequence[int] | np.ndarray,
                        ranks: Sequence[int] | np.ndarray | None = None, *, hands: int | Sequence[int] = 0,
                        persons: int | Sequence[int] = 0,
                        triangulation_ids: Sequence[int | None] | None = None) -> list[int]:
@@ -201,11 +216,10 @@ class RoundsArea(StoreCore):
         keys = [(int(frame_ids[i]), int(persons_a[i]), int(hands_a[i])) for i in range(n)]
         if len(set(keys)) != n:
             raise StoreError("set_candidates: a (frame, person, hand) appears twice")
-        rows = [{"round_id": round_id, "frame_id": k[0], "person": k[1], "hand": k[2], "rank": int(ranks_a[i]),
-                 "triangulation_id": tri[i], "active": True, "created_at": utcnow()} for i, k in enumerate(keys)]
         with self.session(write=True) as s:
-            if s.get(Round, round_id) is None:
-                raise StoreError(f"no round with id {round_id}")
+            round_id = round_id_of(s, round_index)
+            rows = [{"round_id": round_id, "frame_id": k[0], "person": k[1], "hand": k[2], "rank": int(ranks_a[i]),
+                     "triangulation_id": tri[i], "active": True, "created_at": utcnow()} for i, k in enumerate(keys)]
             existing = {(f, p, h): i for i, f, p, h in s.execute(
                 select(Candidate.id, Candidate.frame_id, Candidate.person, Candidate.hand)
                 .where(Candidate.round_id == round_id))}
@@ -220,9 +234,11 @@ class RoundsArea(StoreCore):
                 .where(Candidate.round_id == round_id))}
         return [have[k] for k in keys]
 
-    def candidates(self, round_id: int, *, active_only: bool = True) -> list[CandidateInfo]:
-        """The round's queue in rank order, with decision, lease and verdict head."""
+    def candidates(self, round_index: int, *, active_only: bool = True) -> list[CandidateInfo]:
+        """The round's queue in rank order, with decision, lease and verdict head (none for a round that does not
+        exist)."""
         with self.session() as s:
+            round_id = round_id_of(s, round_index, must_exist=False)
             q = select(Candidate).where(Candidate.round_id == round_id)
             if active_only:
                 q = q.where(Candidate.active.is_(True))

@@ -17,7 +17,7 @@ from core.progress import Progress
 from core.synth.capture import write_capture, write_singles
 from db.panoptic import import_panoptic
 from db.singles import import_singles
-from db.store import RoundStatus, Store
+from db.store import RoundInfo, RoundStatus, Store
 
 ROOT = Path(__file__).resolve().parents[2]
 STATIC_D0 = ROOT / "static" / "d0.pt"  # the paper's CPM trained on synthetic singles (bench/train_d0.sh)
@@ -46,8 +46,11 @@ class DemoOptions:
 
 @dataclass
 class DemoResult:
+    """The open store, round 0 (or the latest finished round), its queue length and how much of it is still to
+    review, and the d0 taken."""
+
     store: Store
-    round: object  # RoundInfo
+    round: RoundInfo
     queue: int
     open: int
     d0: str

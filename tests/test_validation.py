@@ -104,7 +104,7 @@ def shifted_detections(d0_id, shift):
     return detect
 
 
-@pytest.mark.parametrize("shift, taken", [(25.0, False), (0.0, True)])
+@pytest.mark.parametrize("shift, taken", [(25.0, False), (0.0, True), (3.0, False)])
 def test_a_worse_round_keeps_d_i_and_a_better_one_is_taken(world, tmp_path, monkeypatch, capsys, shift,  # noqa: F811
                                                           taken):
     root, cap, singles, d0 = world
@@ -148,6 +148,9 @@ def test_a_worse_round_keeps_d_i_and_a_better_one_is_taken(world, tmp_path, monk
             assert resolve_model(store, None).id == d1_id
         else:
             assert v["verdict"] == "worse" and v["rejected"] and r.model_out_id == model.id
+            if shift < 10:  # more precise than d_i's detections, 3 px off one way: only the offset check sees it
+                assert all(g["verdict"] != "worse" for k, g in v["groups"].items() if k != "all")
+                assert v["offset"]["verdict"] == "worse" and v["offset"]["interval_95"][0] > 0.01
             assert r.metrics["rejected_model_id"] == d1_id
             assert resolve_model(store, None).id == model.id  # the next round starts from d_i
             r2 = finish_round(store, rnd.index)  # a finished round stays as it is

@@ -186,3 +186,32 @@ def test_round_finish_says_so_in_one_line_and_accept_worse_takes_it(world, tmp_p
         r = store.get_round(0)
         assert r.metrics["validation"]["verdict"] == "worse" and not r.metrics["validation"]["rejected"]
         assert r.model_out_id != model.id
+
+
+def test_t0_labelled_in_every_view_of_a_frame_is_held_out_whole(world, tmp_path):  # noqa: F811
+    """T0 labels on the views of multiview frames (Annotate's "Label every view of the frame"): a held-out frame
+    leaves training with all its views, so no view of a training frame is scored against; singles stay per image."""
+    from app.loop.validate import held_out_labels
+
+    root, cap, singles, d0 = world
+    with Store(tmp_path / "t0.db") as store:
+        cid = import_panoptic(store, cap).capture_id
+        import_singles(store, singles)
+        ids = store.image_grid(cid).image_ids  # (F, V)
+        kp = np.nan_to_num(store.get_gt_hands2d(cid)["points"][:, :, 0]).reshape(-1, 21, 2)
+        store.add_labels(ids.ravel(), kp, np.ones((ids.size, 21)), source="manual")
+        labels = store.training_labels(manual=True)
+    frame_of = {int(i): f for (f, _), i in np.ndenumerate(ids)}
+    on_frames = np.array([int(i) in frame_of for i in labels.image_ids])
+    assert on_frames.sum() == ids.size and (~on_frames).sum() > 20
+    frames_held = 0
+    for seed in range(8):
+        held = held_out_labels(labels, seed)
+        by_frame: dict[int, set] = {}
+        for i, h in zip(labels.image_ids[on_frames], held[on_frames], strict=True):
+            by_frame.setdefault(frame_of[int(i)], set()).add(bool(h))
+        assert all(len(s) == 1 for s in by_frame.values()), by_frame  # a frame is held out whole or not at all
+        assert any(s == {False} for s in by_frame.values())
+        frames_held += sum(s == {True} for s in by_frame.values())
+        assert 0 < held[~on_frames].sum() < (~on_frames).sum()  # singles: a share of the images
+    assert frames_held > 0  # frames are drawn beside the singles, one key each

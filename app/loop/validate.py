@@ -21,15 +21,21 @@ T0_SHARE = 0.15  # of T0's images: labels no detector made, so unbiased (150 ima
 MIN_TRAIN_FRAMES = 3  # below this many accepted frames left to train on, nothing is held out
 
 
+def t0_keys(labels) -> np.ndarray:
+    """(N,) what T0 is held out and resampled by: the image for a single, the frame (a negative key, apart from
+    image ids) for the views of a multiview frame, so that no view of a training frame is scored against."""
+    return np.where(labels.frame_ids >= 0, -1 - labels.frame_ids, labels.image_ids)
+
+
 def held_out_labels(labels, seed: int, frame_share: float = FRAME_SHARE, t0_share: float = T0_SHARE) -> np.ndarray:
     """(N,) bool over `labels` (LabelArrays): every label of a held-out accepted frame (its triangulation: all its
-    views, so nothing of a held-out frame trains), and held-out T0 images."""
+    views, so nothing of a held-out frame trains), and held-out T0 images and frames (`t0_keys`)."""
     boot = np.array([s in ROUND_SOURCES for s in labels.sources], bool)
     out = np.zeros(len(labels.label_ids), bool)
     if boot.any():
         out[boot] = holdout(labels.triangulation_ids[boot], frame_share, seed, MIN_TRAIN_FRAMES, MIN_HELD_FRAMES)
     if (~boot).any():
-        out[~boot] = holdout(labels.image_ids[~boot], t0_share, seed + 1)
+        out[~boot] = holdout(t0_keys(labels)[~boot], t0_share, seed + 1)
     return out
 
 
@@ -104,8 +110,9 @@ def _t0_part(labels, t0: np.ndarray, model_in, model_out) -> HeldOut:
     hands = [samples[k].hand for k in ok]
     preds = [load_detector(m).detect([images[k] for k in ok], boxes, hands)[0] for m in (model_in, model_out)]
     ref = np.stack([samples[k].keypoints for k in ok])
+    keys = t0_keys(labels)  # the bootstrap resamples whole T0 frames too; clusters apart from the frames' part
     return HeldOut(preds[0], preds[1], ref, np.array([samples[k].norm for k in ok]), np.full(len(ok), "t0"),
-                   -1 - np.array([int(labels.image_ids[idx[k]]) for k in ok], np.int64))
+                   -(2**40) - np.array([int(keys[idx[k]]) for k in ok], np.int64))
 
 
 def validation_summary(metrics: dict) -> str | None:

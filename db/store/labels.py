@@ -174,7 +174,7 @@ class LabelsArea(StoreCore):
         cond = conds[0] if len(conds) == 1 else conds[0] | conds[1]
         q = (select(Label.id, Label.image_id, Capture.root, Image.path, Image.width, Image.height, Label.person,
                     Label.hand, raw(Label.keypoints), raw(Label.weight), raw(Label.visible), Label.source,
-                    Label.round_index, Label.triangulation_id, Label.verdict_id, Camera.name)
+                    Label.round_index, Label.triangulation_id, Label.verdict_id, Camera.name, Image.frame_id)
              .join(Image, Image.id == Label.image_id).join(Capture, Capture.id == Image.capture_id)
              .outerjoin(Camera, Camera.id == Image.camera_id)
              .where(Label.superseded.is_(False), Image.status == "ok", cond).order_by(Label.id))
@@ -192,4 +192,4 @@ class LabelsArea(StoreCore):
             weight=decode_many([r[9] for r in rows], "<f4", (P,)),
             visible=decode_many([r[10] for r in rows], "|b1", (P,)), sources=[r[11] for r in rows],
             round_index=col(12, np.int64), triangulation_ids=col(13, np.int64), verdict_ids=col(14, np.int64),
-            camera_names=[r[15] for r in rows])
+            camera_names=[r[15] for r in rows], frame_ids=col(16, np.int64))

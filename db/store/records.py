@@ -211,9 +211,10 @@ class LabelArrays:
     triangulation_ids: np.ndarray  # (N,), -1 where none
     verdict_ids: np.ndarray  # (N,), -1 where none
     camera_names: list[str | None] = field(default_factory=list)
+    frame_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (N,), -1: a single image
 
 
 def empty_labels() -> LabelArrays:
     z = np.zeros(0, dtype=np.int64)
     return LabelArrays(z, z, [], np.zeros((0, 2), np.int64), z, z, np.zeros((0, P, 2), np.float32),
-                       np.zeros((0, P), np.float32), np.zeros((0, P), bool), [], z, z, z, [])
+                       np.zeros((0, P), np.float32), np.zeros((0, P), bool), [], z, z, z, [], z)

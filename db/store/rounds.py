@@ -140,15 +140,13 @@ class RoundsArea(StoreCore):
         pb, ib, eb = encode_many(pts, "<f8"), encode_many(inl, "|b1"), encode_many(err, "<f4")
         rb = encode_many(res, "<f4")
         now = utcnow()
-        rows = [{"round_id": None, "frame_id": int(frame_ids[i]), "person": int(persons_a[i]),
-                 "hand": int(hands_a[i]), "points": pb[i], "inliers": ib[i], "reproj_error": eb[i],
-                 "residuals": rb[i], "score": float(sc[i]), "passed": bool(ok[i]), "filters": jsonable(filters[i]),
-                 "created_at": now} for i in range(n)]
         keys = [(int(frame_ids[i]), int(persons_a[i]), int(hands_a[i])) for i in range(n)]
         with self.session(write=True) as s:
             round_id = round_id_of(s, round_index)
-            for r in rows:
-                r["round_id"] = round_id
+            rows = [{"round_id": round_id, "frame_id": int(frame_ids[i]), "person": int(persons_a[i]),
+                     "hand": int(hands_a[i]), "points": pb[i], "inliers": ib[i], "reproj_error": eb[i],
+                     "residuals": rb[i], "score": float(sc[i]), "passed": bool(ok[i]),
+                     "filters": jsonable(filters[i]), "created_at": now} for i in range(n)]
             if replace:
                 reviewed = set()
                 for chunk in chunks(keys):

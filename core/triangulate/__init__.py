@@ -25,10 +25,10 @@ to 3 spreads (at most 2 σ); `inliers` are still the views within σ of the refi
 the views the refit used are `fit_views`. regate_joints=False is the paper's whole-finger gate.
 Everything is vectorised over frames, groups, hypotheses and views; only fixed-size chunks are looped over.
 
-Modules: `record` (the `Triangulation` result), `linear` (DLT), `ransac` (hypotheses from view pairs, scored per
-group or per joint), `gates` (the per-joint inlier gate of a finger), `refine` (Gauss–Newton on the reprojection
-error), `solve` (one chunk of groups: RANSAC, refinement, re-gating), `widen` (the widened final refit) and `robust`
-(`triangulate`: checks, grouping, chunking).
+Modules: `record` (the `Triangulation` result), `rows` (the records the steps pass between them), `linear`
+(DLT), `ransac` (hypotheses from view pairs, scored per group or per joint), `gates` (the per-joint inlier gate of
+a finger), `refine` (Gauss–Newton on the reprojection error), `solve` (one chunk of groups: RANSAC, refinement,
+re-gating), `widen` (the widened final refit) and `robust` (`triangulate`: checks, grouping, chunking).
 """
 
 from core.triangulate.linear import dlt, triangulate_dlt

@@ -17,10 +17,10 @@ from db.store import Store
 def make_capture(out: str | Path, *, rig: str = "dome10", frames: int = 12, width: int = 240, height: int = 180,
                  seed: int = 0) -> Path:
     """Render (or reuse) a synthetic capture."""
-    from core.synth.capture import write_capture
+    from core.synth.capture import is_rendered, write_capture
 
     out = Path(out)
-    if (out / "meta.json").exists() and (out / "gt" / "hands2d.npz").exists():
+    if is_rendered(out):
         return out  # reused as is: the folder is ours
     return write_capture(out, rig=rig, frames=frames, width=width, height=height, seed=seed, force=True)
 

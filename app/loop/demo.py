@@ -14,7 +14,7 @@ from app.loop.models_home import models_dir
 from app.loop.simulated import simulated_detections
 from app.loop.start import start_round
 from core.progress import Progress
-from core.synth.capture import write_capture, write_singles
+from core.synth.capture import is_rendered, write_capture, write_singles
 from db.panoptic import import_panoptic
 from db.singles import import_singles
 from db.store import RoundInfo, RoundStatus, Store
@@ -63,7 +63,7 @@ def run_demo(opts: DemoOptions, step: Callable[[int, str], None], note: Callable
     work.mkdir(parents=True, exist_ok=True)
 
     cap_dir = work / "capture"
-    if (cap_dir / "meta.json").exists() and (cap_dir / "gt" / "hands2d.npz").exists():
+    if is_rendered(cap_dir):
         step(1, f"capture: reusing {cap_dir}")
     else:
         step(1, f"capture: rendering {opts.rig} × {opts.frames} frames at {opts.width}x{opts.height} into {cap_dir}")

@@ -41,6 +41,12 @@ def _r(x, nd: int = 4) -> list:
 
 
 # -- output folder handling -------------------------------------------------------------------------------
+def is_rendered(out: str | Path) -> bool:
+    """Whether `out` holds a finished capture: its meta.json and the ground truth, written last."""
+    out = Path(out)
+    return (out / "meta.json").exists() and (out / "gt" / "hands2d.npz").exists()
+
+
 def prepare_output(out: str | Path, meta: dict, force: bool) -> Path:
     """Create or check `out`. Refuses (FileExistsError) a folder holding other files or a different capture
     unless `force`, which deletes the previous outputs; PermissionError when it cannot be written."""

@@ -23,13 +23,12 @@ def verdict_head(s: Session, candidate_id: int) -> int | None:
     return s.scalar(select(func.max(Verdict.id)).where(Verdict.candidate_id == candidate_id))
 
 
-def round_id_of(s: Session, round_index: int, must_exist: bool = True) -> int:
-    """The row id of round `round_index` (the store's one round key for its callers); -1 (no row matches) for a
-    round that does not exist unless `must_exist` (then StoreError)."""
+def round_id_of(s: Session, round_index: int) -> int:
+    """The row id of round `round_index` (callers know a round by its index); StoreError when there is none."""
     rid = s.scalar(select(Round.id).where(Round.index == int(round_index)))
-    if rid is None and must_exist:
+    if rid is None:
         raise StoreError(f"no round {round_index}")
-    return -1 if rid is None else int(rid)
+    return int(rid)
 
 
 def round_key(round_index: int):
@@ -235,8 +234,8 @@ class RoundsArea(StoreCore):
     def candidates(self, round_index: int, *, active_only: bool = True) -> list[CandidateInfo]:
         """The round's queue in rank order, with decision, lease and verdict head (none for a round that does not
         exist)."""
+        round_id = round_key(round_index)
         with self.session() as s:
-            round_id = round_id_of(s, round_index, must_exist=False)
             q = select(Candidate).where(Candidate.round_id == round_id)
             if active_only:
                 q = q.where(Candidate.active.is_(True))

@@ -16,7 +16,8 @@ The round's own verdict (validation: held-out frames and T0, by view class, boot
 beside the truth's: d0 and d1 detect every view of the held-out capture as a round does, and the same comparison
 (core.validation.compare: by easy / side class, 95 % bootstrap interval over frames) runs against the renderer's
 joints, at the validation's metric and at PCK@0.1. Printed: a row per round, the agreement rates, and the rounds
-called better (or not worse) while the truth found a class worse by more than 0.02 PCK@0.1.
+called better (or not worse) while the truth found a class worse by more than 0.02 PCK@0.1. How often a verdict
+made on other frames than the truth's can agree with it at all: bench/validation_ceiling.py, on these rounds.
 """
 
 from __future__ import annotations

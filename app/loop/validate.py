@@ -55,7 +55,7 @@ def validate(store: Store, rnd, model_in, model_out, labels, held: np.ndarray, p
                 frames += int(m.sum())
     t0 = held & ~boot
     if t0.any():
-        parts.append(_t0_part(labels, t0, model_in, model_out))
+        parts.append(t0_part(labels, t0, model_in, model_out))
         t0_images = int(len(np.unique(labels.image_ids[t0])))
     report = compare(HeldOut.concat(parts), seed=rnd.index)
     report["held_out"] = {"frames": frames, "t0_images": t0_images, "labels": int(held.sum())}
@@ -93,7 +93,7 @@ def _frames_part(store: Store, cid: int, hand: int, sub, labels, held, model_in,
                    sub.ids[f_idx].astype(np.int64))
 
 
-def _t0_part(labels, t0: np.ndarray, model_in, model_out) -> HeldOut:
+def t0_part(labels, t0: np.ndarray, model_in, model_out) -> HeldOut:
     """Held-out T0 images: both models on the label's training box (2.2 × its joints' tight box), normalised by
     that box's larger side."""
     from app.loop.detect import read_rgb

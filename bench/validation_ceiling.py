@@ -32,13 +32,12 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-from validation_agreement import RIGS, truth_examples  # noqa: E402
 
 from app.loop.detect import detect_capture  # noqa: E402
 from app.loop.validate import held_out_labels, t0_part, validate  # noqa: E402
+from bench.validation_agreement import RIGS, truth_examples  # noqa: E402
 from core.params import BootstrapParams  # noqa: E402
 from core.synth.capture import write_capture  # noqa: E402
 from core.triangulate import triangulate  # noqa: E402

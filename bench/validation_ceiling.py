@@ -40,7 +40,7 @@ from app.loop.validate import held_out_labels, t0_part, validate  # noqa: E402
 from bench.validation_agreement import RIGS, truth_examples  # noqa: E402
 from core.params import BootstrapParams  # noqa: E402
 from core.synth.capture import write_capture  # noqa: E402
-from core.triangulate import triangulate  # noqa: E402
+from core.triangulate import triangulate_round  # noqa: E402
 from core.validation import HeldOut, compare, leave_one_view_out, view_geometry  # noqa: E402
 from db.panoptic import import_panoptic  # noqa: E402
 from db.store import ROUND_SOURCES, Store  # noqa: E402
@@ -64,13 +64,9 @@ def consensus_examples(store: Store, cid: int, d0, d1, params: BootstrapParams) 
     rig = store.rig(cid)
     b, a = (store.get_detections(cid, int(m.id)) for m in (d0, d1))
     ref = leave_one_view_out(b.keypoints, b.confidence, rig, params)  # (F, V, P, 2)
-    tri = triangulate(b.keypoints.astype(np.float64), b.confidence.astype(np.float64), rig,
-                      conf_threshold=params.conf_threshold, sigma=params.sigma, min_inliers=params.min_inliers,
-                      groups=params.groups)
+    tri = triangulate_round(b.keypoints.astype(np.float64), b.confidence.astype(np.float64), rig, params)
     easy, norm = view_geometry(rig, tri.points3d)
-    f, v = np.nonzero(np.isfinite(ref).all(-1).any(-1))
-    return HeldOut(b.keypoints[f, v].astype(np.float64), a.keypoints[f, v].astype(np.float64), ref[f, v], norm[f, v],
-                   np.where(easy[f, v], "easy", "side"), f.astype(np.int64))
+    return HeldOut.from_views(b.keypoints, a.keypoints, ref, easy, norm, np.arange(len(ref)))
 
 
 def round_validation(store: Store, rnd, d0, d1) -> tuple[str, HeldOut]:

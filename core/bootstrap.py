@@ -28,7 +28,7 @@ from core.camera import Rig
 from core.filters import FrameFilters, filter_frames
 from core.params import BootstrapParams
 from core.selection import frame_scores, select_candidates
-from core.triangulate import Triangulation, triangulate
+from core.triangulate import Triangulation, triangulate_round
 
 
 @dataclass
@@ -46,8 +46,7 @@ def triangulate_and_rank(keypoints: np.ndarray, confidence: np.ndarray, rig: Rig
                          params: BootstrapParams, unit_m: float, body: np.ndarray | None = None) -> RoundResult:
     """Steps b–d on detections (F, V, 21, 2), (F, V, 21) of one hand (either: the body capsules leave out both
     forearms)."""
-    tri = triangulate(keypoints, confidence, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
-                      min_inliers=params.min_inliers, groups=params.groups)
+    tri = triangulate_round(keypoints, confidence, rig, params)
     occluded = occlusion_by_body(rig, tri.points3d, body, unit_m, params)
     filters = filter_frames(tri, frame_numbers, params, unit_m, occluded)
     scores = frame_scores(tri, confidence)

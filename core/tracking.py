@@ -13,7 +13,7 @@ from core.camera import Rig
 from core.crop import square_box_of_image, training_boxes
 from core.detect import boxes_from_centers, hand_centers_from_points, usable_boxes
 from core.params import BootstrapParams
-from core.triangulate import triangulate
+from core.triangulate import triangulate_round
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -52,8 +52,7 @@ def track_hand(keypoints: np.ndarray, confidence: np.ndarray, rig: Rig, params: 
                ) -> np.ndarray | None:
     """The 3D hand (21, 3) of one frame's detections (1, V, P, 2) / (1, V, P), triangulated with the round's settings
     (NaN joints where a finger does not triangulate); None where no joint does."""
-    tri = triangulate(keypoints, confidence, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
-                      min_inliers=params.min_inliers, groups=params.groups)
+    tri = triangulate_round(keypoints, confidence, rig, params)
     X = tri.points3d[0]
     return X if np.isfinite(X).all(axis=-1).any() else None
 

@@ -15,7 +15,7 @@ import numpy as np
 from core.camera import Rig
 from core.params import BootstrapParams
 from core.skeleton import FINGERS, NUM_KEYPOINTS
-from core.triangulate import triangulate
+from core.triangulate import triangulate_round
 
 EASY_ELEVATION_DEG = 45.0  # as core.evaluate: palm or back within 45° of facing the camera
 # What the verdict compares. The references are d_i's other views' consensus, which carries d_i's systematic error
@@ -62,8 +62,7 @@ def leave_one_view_out(keypoints: np.ndarray, confidence: np.ndarray, rig: Rig, 
     big_cf = np.repeat(np.asarray(confidence, np.float64), V, axis=0)
     v_out = np.tile(np.arange(V), F)
     big_cf[np.arange(F * V), v_out] = 0.0
-    tri = triangulate(big_kp, big_cf, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
-                      min_inliers=params.min_inliers, groups=params.groups)
+    tri = triangulate_round(big_kp, big_cf, rig, params)
     uv = rig.project(tri.points3d)  # (F*V, V, P, 2)
     return uv[np.arange(F * V), v_out].reshape(F, V, NUM_KEYPOINTS, 2)
 
@@ -103,6 +102,15 @@ class HeldOut:
     cluster: np.ndarray
 
     @staticmethod
+    def from_views(before: np.ndarray, after: np.ndarray, reference: np.ndarray, easy: np.ndarray,
+                   norm: np.ndarray, frame_keys: np.ndarray) -> HeldOut:
+        """The views of multiview frames with anything to score: predictions and references `(F, V, P, 2)`, easy
+        and the normaliser `(F, V)`, each frame's cluster key `(F,)`."""
+        f, v = np.nonzero(np.isfinite(reference).all(-1).any(-1))
+        return HeldOut(np.asarray(before, np.float64)[f, v], np.asarray(after, np.float64)[f, v], reference[f, v],
+                       norm[f, v], np.where(easy[f, v], "easy", "side"), np.asarray(frame_keys, np.int64)[f])
+
+    @staticmethod
     def concat(parts: list[HeldOut]) -> HeldOut:
         parts = [p for p in parts if len(p.norm)]
         if not parts:
@@ -122,8 +130,9 @@ def _scores(pred: np.ndarray, ref: np.ndarray, norm: np.ndarray) -> tuple[np.nda
     return scored.sum(1), ((e < 0.1) & scored).sum(1), ((e < 0.2) & scored).sum(1)
 
 
-def _summary(pred: np.ndarray, ref: np.ndarray, norm: np.ndarray) -> dict:
-    n, h1, h2 = _scores(pred, ref, norm)
+def _summary(pred: np.ndarray, ref: np.ndarray, scores: tuple[np.ndarray, np.ndarray, np.ndarray]) -> dict:
+    """Counts, PCK@0.1 / @0.2 and median px of one model from its `_scores`."""
+    n, h1, h2 = scores
     scored = np.isfinite(ref).all(-1)
     px = np.linalg.norm(pred - ref, axis=-1)[scored]
     tot = int(n.sum())
@@ -192,10 +201,9 @@ def compare(data: HeldOut, seed: int = 0, n_boot: int = BOOTSTRAP, metric: str =
     rng = np.random.default_rng(seed)
     for g in [*sorted(set(data.group.tolist())), "all"]:
         m = np.ones(len(data.norm), bool) if g == "all" else data.group == g
-        out = {"before": _summary(data.before[m], data.reference[m], data.norm[m]),
-               "after": _summary(data.after[m], data.reference[m], data.norm[m])}
-        sb, sa = _scores(data.before[m], data.reference[m], data.norm[m]), _scores(data.after[m],
-                                                                                    data.reference[m], data.norm[m])
+        sb, sa = (_scores(p[m], data.reference[m], data.norm[m]) for p in (data.before, data.after))
+        out = {"before": _summary(data.before[m], data.reference[m], sb),
+               "after": _summary(data.after[m], data.reference[m], sa)}
         cl = np.unique(data.cluster[m], return_inverse=True)[1]
         C = cl.max() + 1 if len(cl) else 0
         tot = np.bincount(cl, sb[0], C)

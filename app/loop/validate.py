@@ -86,11 +86,7 @@ def _frames_part(store: Store, cid: int, hand: int, sub, labels, held, model_in,
         if at is not None and labels.hands[i] == hand:
             mask[at] = (labels.weight[i] > 0) & labels.visible[i]
     ref = np.where(mask[..., None], ref, np.nan)
-    keep = np.isfinite(ref).all(-1).any(-1)  # (F, V) views with anything to score
-    f_idx, v_idx = np.nonzero(keep)
-    return HeldOut(before.keypoints[f_idx, v_idx].astype(np.float64), after.keypoints[f_idx, v_idx].astype(np.float64),
-                   ref[f_idx, v_idx], norm[f_idx, v_idx], np.where(easy[f_idx, v_idx], "easy", "side"),
-                   sub.ids[f_idx].astype(np.int64))
+    return HeldOut.from_views(before.keypoints, after.keypoints, ref, easy, norm, sub.ids)
 
 
 def t0_part(labels, t0: np.ndarray, model_in, model_out) -> HeldOut:

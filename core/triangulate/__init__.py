@@ -28,11 +28,12 @@ Everything is vectorised over frames, groups, hypotheses and views; only fixed-s
 Modules: `record` (the `Triangulation` result), `rows` (the records the steps pass between them), `linear`
 (DLT), `ransac` (hypotheses from view pairs, scored per group or per joint), `gates` (the per-joint inlier gate of
 a finger), `refine` (Gauss–Newton on the reprojection error), `solve` (one chunk of groups: RANSAC, refinement,
-re-gating), `widen` (the widened final refit) and `robust` (`triangulate`: checks, grouping, chunking).
+re-gating), `widen` (the widened final refit) and `robust` (`triangulate`: checks, grouping, chunking;
+`triangulate_round`: with a round's settings).
 """
 
 from core.triangulate.linear import dlt, triangulate_dlt
 from core.triangulate.record import Triangulation
-from core.triangulate.robust import triangulate
+from core.triangulate.robust import triangulate, triangulate_round
 
-__all__ = ["Triangulation", "dlt", "triangulate", "triangulate_dlt"]
+__all__ = ["Triangulation", "dlt", "triangulate", "triangulate_dlt", "triangulate_round"]

@@ -128,3 +128,11 @@ def triangulate(keypoints: np.ndarray, confidence: np.ndarray, rig: Rig | Iterab
     return Triangulation(points3d=points3d, inliers=inliers, reproj_error=mean_error(residuals, inliers),
                          n_inliers=inliers.sum(axis=1),
                          residuals=residuals, fit_views=fit_views, fit_gate=fit_gate)
+
+
+def triangulate_round(keypoints: np.ndarray, confidence: np.ndarray, rig: Rig | Iterable[Camera], params
+                      ) -> Triangulation:
+    """`triangulate` with a round's settings: `params` has conf_threshold (λ), sigma (σ), min_inliers and groups
+    (core.params.BootstrapParams)."""
+    return triangulate(keypoints, confidence, rig, conf_threshold=params.conf_threshold, sigma=params.sigma,
+                       min_inliers=params.min_inliers, groups=params.groups)
